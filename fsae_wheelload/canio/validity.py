@@ -1,0 +1,288 @@
+"""Input validity: which messages are stale and which channels not to trust.
+
+The estimator must degrade, not lie, when a sensor dies.  This tracker turns
+decoded frames into the ``EstimatorStatus.StaleInputs`` bitmask:
+
+* **stale** - a message is older than ``max(timeout_factor x GenMsgCycleTime,
+  min_timeout_s)`` (5 x cycle, >= 10 ms by default) or a per-message override.
+  A required message that never arrived is stale; an optional one that never
+  arrived is only *absent* (a car without upright accelerometers is normal).
+* **NaN/SNA** - the latest value of a channel is NaN (SNA on the bus).
+* **out of range** - outside the DBC ``[min|max]`` (converted to SI) or the
+  configured physical limits.
+* **stuck** - raw value unchanged for more than ``stuck_after_s`` while the
+  message keeps arriving; only for channels that are noisy in practice
+  (dampers, accelerometers), where a constant value means a dead ADC.
+
+Everything recovers by itself: a fresh frame clears stale, a valid value
+clears NaN/range, a changed value clears stuck.  :meth:`ValidityTracker.update`
+and :meth:`ValidityTracker.status` never raise.
+
+Timestamps: ``status(now)`` must use the same clock as the frames'
+``timestamp`` (python-can uses ``time.time()`` for live buses).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from enum import IntFlag
+from typing import Any
+
+from .decode import DecodedFrame
+from .signals import CORNERS, DEFAULT_CHANNEL_MAP, REQUIRED_CHANNELS, ChannelMap
+
+__all__ = ["StaleBits", "ValidityConfig", "ValidityStatus", "ValidityTracker", "bits_to_names", "channel_bit"]
+
+
+class StaleBits(IntFlag):
+    """Bit layout of ``EstimatorStatus.StaleInputs`` (see the DBC comment)."""
+
+    NONE = 0
+    DAMPERS = 1 << 0
+    STEERING = 1 << 1
+    IMU_ACCEL = 1 << 2
+    IMU_GYRO = 1 << 3
+    WHEEL_SPEEDS = 1 << 4
+    VEHICLE_SPEED = 1 << 5
+    UPRIGHT_ACCEL = 1 << 6
+    NAN_INPUT = 1 << 7
+    OUT_OF_RANGE = 1 << 8
+    STUCK = 1 << 9
+    MODEL = 1 << 10
+    BUS_ERROR = 1 << 11
+
+
+def channel_bit(channel: str) -> StaleBits:
+    """Staleness bit of a logical channel (``NONE`` for ground truth ``fz_true_*``)."""
+    if channel.startswith("damper_"):
+        return StaleBits.DAMPERS
+    if channel in ("rack", "steer_wheel"):
+        return StaleBits.STEERING
+    if channel.startswith("accel_"):
+        return StaleBits.IMU_ACCEL
+    if channel in ("roll_rate", "pitch_rate", "yaw_rate"):
+        return StaleBits.IMU_GYRO
+    if channel.startswith("wheel_speed_"):
+        return StaleBits.WHEEL_SPEEDS
+    if channel == "speed":
+        return StaleBits.VEHICLE_SPEED
+    if channel.startswith("upright_accel_"):
+        return StaleBits.UPRIGHT_ACCEL
+    return StaleBits.NONE
+
+
+_DEFAULT_STUCK = frozenset(
+    [f"damper_{c}" for c in CORNERS] + ["accel_x", "accel_y", "accel_z"] + [f"upright_accel_{c}" for c in CORNERS]
+)
+_DEFAULT_IGNORE = frozenset(f"fz_true_{c}" for c in CORNERS)
+
+
+@dataclass(frozen=True)
+class ValidityConfig:
+    """Thresholds; defaults suit the project DBC at 200-500 Hz."""
+
+    timeout_factor: float = 5.0
+    min_timeout_s: float = 0.010
+    fallback_timeout_s: float = 0.100  # message without GenMsgCycleTime
+    timeouts_s: Mapping[str, float] = field(default_factory=dict)  # per-message override
+    stuck_after_s: float = 0.5
+    stuck_channels: frozenset[str] = _DEFAULT_STUCK
+    physical_limits: Mapping[str, tuple[float, float]] = field(default_factory=dict)  # SI, per channel
+    check_dbc_range: bool = True
+    ignore_channels: frozenset[str] = _DEFAULT_IGNORE  # ground truth is not an input
+    bus_error_hold_s: float = 0.5
+
+
+@dataclass(frozen=True)
+class ValidityStatus:
+    """Snapshot at one instant; ``bitmask`` is what goes into ``StaleInputs``."""
+
+    bitmask: int
+    stale_messages: frozenset[str]
+    absent_messages: frozenset[str]
+    nan_channels: frozenset[str]
+    out_of_range_channels: frozenset[str]
+    stuck_channels: frozenset[str]
+    invalid_channels: frozenset[str]
+
+    @property
+    def ok(self) -> bool:
+        return self.bitmask == 0
+
+
+@dataclass
+class _MsgInfo:
+    timeout: float
+    bit: int
+    channels: tuple[str, ...]
+    required: bool
+    last_seen: float | None = None
+
+
+class ValidityTracker:
+    """Tracks message ages and channel health from decoded frames."""
+
+    def __init__(self, db: Any, channel_map: ChannelMap | None = None, config: ValidityConfig | None = None) -> None:
+        self.config = cfg = config if config is not None else ValidityConfig()
+        cmap = channel_map if channel_map is not None else DEFAULT_CHANNEL_MAP
+        self._msgs: dict[str, _MsgInfo] = {}
+        self._limits: dict[str, tuple[float, float]] = {}
+        self._chan_msg: dict[str, str] = {}
+        for mname in cmap.messages():
+            specs = [s for s in cmap.by_message(mname) if s.name not in cfg.ignore_channels]
+            if not specs:
+                continue
+            try:
+                msg = db.get_message_by_name(mname)
+            except (KeyError, AttributeError):
+                msg = None
+            cycle = getattr(msg, "cycle_time", None) if msg is not None else None
+            if mname in cfg.timeouts_s:
+                timeout = float(cfg.timeouts_s[mname])
+            elif cycle:
+                timeout = max(cfg.timeout_factor * cycle / 1000.0, cfg.min_timeout_s)
+            else:
+                timeout = cfg.fallback_timeout_s
+            bit = 0
+            for s in specs:
+                bit |= int(channel_bit(s.name))
+                self._chan_msg[s.name] = mname
+                self._limits[s.name] = self._range(s, msg)
+            self._msgs[mname] = _MsgInfo(
+                timeout, bit, tuple(s.name for s in specs), any(s.name in REQUIRED_CHANNELS for s in specs)
+            )
+        self._stuck_watch = frozenset(c for c in cfg.stuck_channels if c in self._chan_msg)
+        self.reset()
+
+    def _range(self, spec: Any, msg: Any) -> tuple[float, float]:
+        lo, hi = -math.inf, math.inf
+        if self.config.check_dbc_range and msg is not None:
+            sig = next((s for s in msg.signals if s.name == spec.signal), None)
+            if sig is not None and sig.minimum is not None and sig.maximum is not None:
+                a, b = spec.to_si(sig.minimum), spec.to_si(sig.maximum)
+                lo, hi = min(a, b), max(a, b)
+                tol = 1e-9 * max(1.0, hi - lo)  # quantisation round-off at the limits
+                lo, hi = lo - tol, hi + tol
+        if spec.name in self.config.physical_limits:
+            plo, phi = self.config.physical_limits[spec.name]
+            lo, hi = max(lo, float(plo)), min(hi, float(phi))
+        return lo, hi
+
+    # -- state ----------------------------------------------------------
+    def reset(self) -> None:
+        """Forget everything seen (e.g. when a replay seeks)."""
+        for m in self._msgs.values():
+            m.last_seen = None
+        self._nan: set[str] = set()
+        self._range_bad: set[str] = set()
+        self._last_raw: dict[str, Any] = {}
+        self._last_change: dict[str, float] = {}
+        self._last_bus_error: float | None = None
+        self.errors = 0  # frames update() could not use
+
+    @property
+    def monitored_messages(self) -> tuple[str, ...]:
+        return tuple(self._msgs)
+
+    def timeout_of(self, message: str) -> float:
+        return self._msgs[message].timeout
+
+    def mark_bus_error(self, now: float) -> None:
+        """Record a bus error (sets BUS_ERROR for ``bus_error_hold_s``)."""
+        self._last_bus_error = now
+
+    def update(self, frame: DecodedFrame) -> None:
+        """Feed one decoded frame (frames of unmonitored messages are ignored)."""
+        try:
+            info = self._msgs.get(frame.message)
+            if info is None:
+                return
+            t = float(frame.timestamp)
+            info.last_seen = t
+            chans = frame.channels
+            raws = frame.raw
+            for ch in info.channels:
+                if ch not in chans:
+                    continue
+                v = chans[ch]
+                if v != v:
+                    self._nan.add(ch)
+                    self._range_bad.discard(ch)
+                    self._last_change[ch] = t  # SNA is reported as NaN, not as stuck
+                    self._last_raw.pop(ch, None)
+                    continue
+                self._nan.discard(ch)
+                lo, hi = self._limits[ch]
+                if lo <= v <= hi:
+                    self._range_bad.discard(ch)
+                else:
+                    self._range_bad.add(ch)
+                if ch in self._stuck_watch:
+                    raw = raws.get(ch, v)
+                    if ch not in self._last_raw or self._last_raw[ch] != raw:
+                        self._last_raw[ch] = raw
+                        self._last_change[ch] = t
+        except Exception:  # noqa: BLE001 - never let a malformed frame stop the estimator
+            self.errors += 1
+
+    def status(self, now: float) -> ValidityStatus:
+        """Validity at time ``now`` (same clock as frame timestamps)."""
+        try:
+            return self._status(float(now))
+        except Exception:  # noqa: BLE001 - fail safe: everything stale
+            self.errors += 1
+            all_ch = frozenset(self._chan_msg)
+            bits = 0
+            for m in self._msgs.values():
+                bits |= m.bit
+            return ValidityStatus(bits, frozenset(self._msgs), frozenset(), frozenset(), frozenset(), frozenset(), all_ch)
+
+    def _status(self, now: float) -> ValidityStatus:
+        bits = 0
+        stale: set[str] = set()
+        absent: set[str] = set()
+        invalid: set[str] = set()
+        stuck: set[str] = set()
+        stuck_after = self.config.stuck_after_s
+        for name, m in self._msgs.items():
+            if m.last_seen is None:
+                if m.required:
+                    stale.add(name)
+                    bits |= m.bit
+                    invalid.update(m.channels)
+                else:
+                    absent.add(name)
+                continue
+            if now - m.last_seen > m.timeout:
+                stale.add(name)
+                bits |= m.bit
+                invalid.update(m.channels)
+                continue
+            for ch in m.channels:
+                if ch in self._stuck_watch and ch in self._last_raw:
+                    if m.last_seen - self._last_change[ch] > stuck_after:
+                        stuck.add(ch)
+        if self._nan:
+            bits |= StaleBits.NAN_INPUT
+        if self._range_bad:
+            bits |= StaleBits.OUT_OF_RANGE
+        if stuck:
+            bits |= StaleBits.STUCK
+        if self._last_bus_error is not None and 0 <= now - self._last_bus_error <= self.config.bus_error_hold_s:
+            bits |= StaleBits.BUS_ERROR
+        invalid |= self._nan | self._range_bad | stuck
+        return ValidityStatus(
+            int(bits),
+            frozenset(stale),
+            frozenset(absent),
+            frozenset(self._nan),
+            frozenset(self._range_bad),
+            frozenset(stuck),
+            frozenset(invalid),
+        )
+
+
+def bits_to_names(mask: int) -> list[str]:
+    """Human-readable names of the set bits (for logs and the CLI)."""
+    return [b.name for b in StaleBits if b.value and mask & b.value and b.name]
