@@ -480,7 +480,7 @@ def read_log(path: str | os.PathLike[str]) -> LogArrays:
     except ValueError as exc:
         raise LogReadError(f"{p}: unsupported CAN log format {p.suffix!r}: {exc}") from exc
     except Exception as exc:  # noqa: BLE001
-        raise LogReadError(f"{p}: cannot open CAN log: {type(exc).__name__}: {exc}") from exc
+        raise LogReadError(f"{p}: corrupt or unreadable CAN log: {type(exc).__name__}: {exc}") from exc
     try:
         with reader:
             for m in reader:
