@@ -219,6 +219,13 @@ def magic_formula(tyre: Tyre, kappa: ArrayLike, alpha: ArrayLike,
     return (np.where(lifted, 0.0, fx), np.where(lifted, 0.0, fy), np.where(lifted, 0.0, mz))
 
 
+def lateral_force(tyre: Tyre, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
+    """Pure-slip Fy0(alpha, Fz) [N] alone: the live estimator's split weights (no Fx, no Mz)."""
+    lifted, fzs = _lifted(fz)
+    by, cy, dy, ey = _lat_coeffs(tyre, fzs)
+    return np.where(lifted, 0.0, _mf(by, cy, dy, ey, alpha))
+
+
 def lateral_stiffness(tyre: Tyre, fz: ArrayLike) -> np.ndarray:
     """Cornering stiffness Ky = dFy/dalpha at alpha = 0, kappa = 0 [N/rad]; 0 when lifted.
 
@@ -289,3 +296,48 @@ def rolling_resistance_force(tyre: Tyre, fz: ArrayLike, vx: ArrayLike) -> np.nda
     instead of chattering in the simulator. Lifted wheels (Fz <= 0) give 0.
     """
     return -tyre.rolling_resistance * np.maximum(_f(fz), 0.0) * np.tanh(_f(vx) / V_RR)
+
+
+# ----------------------------------------------------------------------------- four corners at once
+
+
+class AxisForceModel:
+    """`damper_axis_force` for the four corners at once (N,4), for the 1 kHz loop.
+
+    Same curves as the per-axle functions above, rewritten so four different tables cost a
+    fixed handful of numpy calls: a piecewise-linear table with the last slope extended is
+    f(s) = k_0 s + sum_j (k_j - k_{j-1}) max(0, s - s_j) (a sum of hinges), evaluated on a
+    padded (4, K) knot array. Tests hold it equal to `damper_axis_force`.
+    """
+
+    def __init__(self, corner_springs: list[SpringDamper]):
+        def hinges(vel: np.ndarray, force: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            slope = np.diff(force) / np.diff(vel)
+            return vel[:-1], np.diff(np.concatenate([[0.0], slope]))
+
+        sets = [[hinges(sd.bump_velocity, sd.bump_force), hinges(sd.rebound_velocity, sd.rebound_force)]
+                for sd in corner_springs]
+        k = max(len(h[0]) for pair in sets for h in pair)
+
+        def pad(i: int, part: int) -> np.ndarray:
+            out = np.zeros((len(sets), k))
+            for c, pair in enumerate(sets):
+                vals = pair[i][part]
+                out[c, :len(vals)] = vals
+            return out
+
+        self.bump_knot, self.bump_dk = pad(0, 0), pad(0, 1)
+        self.reb_knot, self.reb_dk = pad(1, 0), pad(1, 1)
+        self.preload = np.array([sd.spring_preload for sd in corner_springs])
+        self.rate = np.array([sd.spring_rate for sd in corner_springs])
+        self.gap = np.array([sd.bumpstop_gap for sd in corner_springs])
+        self.bs_rate = np.array([sd.bumpstop_rate for sd in corner_springs])
+        self.bs_rate3 = np.array([sd.bumpstop_rate3 for sd in corner_springs])
+
+    def __call__(self, x_d: np.ndarray, v: np.ndarray) -> np.ndarray:
+        s = np.abs(v)[..., None]
+        fb = (np.maximum(s - self.bump_knot, 0.0) * self.bump_dk).sum(-1)
+        fr = (np.maximum(s - self.reb_knot, 0.0) * self.reb_dk).sum(-1)
+        damper = np.where(v >= 0.0, fb, -fr)
+        d = np.maximum(x_d - self.gap, 0.0)
+        return np.maximum(self.preload + self.rate * x_d, 0.0) + damper + d * (self.bs_rate + self.bs_rate3 * d * d)

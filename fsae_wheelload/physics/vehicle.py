@@ -141,6 +141,7 @@ class Vehicle:
     tyre: Tyre
     aero: Aero
     rack_per_steer: float  # m of rack per rad of steering wheel
+    rack_travel: float  # m, rack travel each way from centre (lookup-table range)
     brake_bias_front: float  # share of braking force on the front axle
     kind: str  # "fs" | "passenger"
     extras: dict[str, Any] = field(default_factory=dict)  # optional tables for tools (sim, channels)
@@ -411,6 +412,7 @@ def load_vehicle(path: str | Path) -> Vehicle:
         sprung_inertia=m.vector("sprung_inertia_kgm2", unit="kg m^2"),
         front=front, rear=rear, tyre=_tyre(r), aero=aero,
         rack_per_steer=st.number("rack_mm_per_deg", lo=0.01, hi=10, unit="mm/deg") * _MM * 180 / math.pi,
+        rack_travel=st.number("rack_travel_mm", default=30.0, lo=1, hi=200, unit="mm") * _MM,
         brake_bias_front=drv.number("brake_bias_front", lo=0, hi=1),
         kind=r.string("kind", ("fs", "passenger"), default="passenger"),
         extras={k: v for k, v in data.items() if k in ("sim", "channels", "sensors")},
