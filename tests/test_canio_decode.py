@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 import random
-from pathlib import Path
 
 import can
 import numpy as np

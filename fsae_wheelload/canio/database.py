@@ -14,7 +14,7 @@ from pathlib import Path
 import cantools
 import cantools.database
 
-__all__ = ["CanIoError", "DatabaseError", "DBC_ENV_VAR", "default_dbc_path", "load_database"]
+__all__ = ["DBC_ENV_VAR", "CanIoError", "DatabaseError", "default_dbc_path", "load_database"]
 
 DBC_ENV_VAR = "FSAE_WHEELLOAD_DBC"
 _DBC_NAME = "fsae_wheelload.dbc"

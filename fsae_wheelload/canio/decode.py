@@ -33,24 +33,24 @@ from .database import CanIoError
 from .signals import DEFAULT_CHANNEL_MAP, ChannelMap
 
 __all__ = [
+    "FLAG_ERROR",
+    "FLAG_EXTENDED",
+    "FLAG_FD",
+    "FLAG_REMOTE",
     "DecodeCounters",
     "DecodedFrame",
-    "FrameDecoder",
     "DecodedMessage",
+    "FrameDecoder",
     "LogArrays",
     "LogReadError",
+    "MessageLayout",
     "MissingMessagesError",
-    "FLAG_EXTENDED",
-    "FLAG_REMOTE",
-    "FLAG_ERROR",
-    "FLAG_FD",
+    "SignalLayout",
+    "compile_database",
     "decode_bulk",
+    "frames_to_arrays",
     "read_log",
     "require_messages",
-    "frames_to_arrays",
-    "compile_database",
-    "MessageLayout",
-    "SignalLayout",
 ]
 
 # bit flags of read_log's ``flags`` array
@@ -479,7 +479,7 @@ def read_log(path: str | os.PathLike[str]) -> LogArrays:
         reader = can.LogReader(str(p))
     except ValueError as exc:
         raise LogReadError(f"{p}: unsupported CAN log format {p.suffix!r}: {exc}") from exc
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise LogReadError(f"{p}: corrupt or unreadable CAN log: {type(exc).__name__}: {exc}") from exc
     try:
         with reader:
@@ -495,7 +495,7 @@ def read_log(path: str | os.PathLike[str]) -> LogArrays:
                     | (FLAG_ERROR if m.is_error_frame else 0)
                     | (FLAG_FD if m.is_fd else 0)
                 )
-    except Exception as exc:  # noqa: BLE001 - readers raise anything on corrupt input
+    except Exception as exc:
         raise LogReadError(
             f"{p}: corrupt or unreadable CAN log (after {len(ts)} frames): {type(exc).__name__}: {exc}"
         ) from exc

@@ -33,12 +33,12 @@ from .decode import MessageLayout, SignalLayout, _compile_message, compile_datab
 from .signals import DEFAULT_CHANNEL_MAP, ChannelMap
 
 __all__ = [
-    "EstimatorMode",
     "EncodeStats",
+    "EstimatorMode",
     "OutputEncoder",
     "crc8_sae_j1850",
-    "encode_sensor_frame",
     "encode_bulk",
+    "encode_sensor_frame",
 ]
 
 
@@ -106,7 +106,7 @@ def _to_float(x: Any) -> float:
 
 def _quantise(sl: SignalLayout, v: float, lo: float, hi: float, stats: EncodeStats | None) -> int:
     """Physical value -> raw int: NaN -> SNA/0, clip, round half-even like cantools."""
-    if v != v:  # NaN
+    if math.isnan(v):
         if stats is not None:
             stats.nan += 1
         if sl.sna is not None:
@@ -271,7 +271,7 @@ class OutputEncoder:
             self.stats.clipped += 1
             return 0 if v < 0 else hi
         f = _to_float(x)
-        if f != f:
+        if math.isnan(f):
             self.stats.nan += 1
             return hi
         if f < 0:
@@ -286,7 +286,7 @@ class OutputEncoder:
         if isinstance(x, (int, np.integer)):
             return int(x) & 0xFFFF
         f = _to_float(x)
-        if f != f or f < 0 or f > 0xFFFF:
+        if math.isnan(f) or f < 0 or f > 0xFFFF:
             self.stats.nan += 1
             return 0xFFFF
         return int(f) & 0xFFFF
@@ -335,12 +335,12 @@ def encode_sensor_frame(
         si = _to_float(si_values.get(spec.name if spec is not None else s.name, math.nan))
         v = spec.from_si(si) if spec is not None else si
         lo, hi = _phys_range(sl)
-        if v != v:
+        if math.isnan(v):
             if sl.sna is not None:
                 values[s.name] = s.choices[sl.sna]
                 continue
             v = 0.0
-        values[s.name] = lo if v < lo else hi if v > hi else v
+        values[s.name] = lo if v < lo else min(v, hi)
     data = msg.encode(values, scaling=True, strict=True)
     return can.Message(
         timestamp=float(timestamp),

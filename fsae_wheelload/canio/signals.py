@@ -22,14 +22,14 @@ from typing import Any
 from .database import CanIoError
 
 __all__ = [
+    "ALL_CHANNELS",
+    "CORNERS",
+    "DEFAULT_CHANNEL_MAP",
+    "OPTIONAL_CHANNELS",
+    "REQUIRED_CHANNELS",
+    "ChannelMap",
     "ChannelMapError",
     "ChannelSpec",
-    "ChannelMap",
-    "CORNERS",
-    "REQUIRED_CHANNELS",
-    "OPTIONAL_CHANNELS",
-    "ALL_CHANNELS",
-    "DEFAULT_CHANNEL_MAP",
 ]
 
 CORNERS = ("fl", "fr", "rl", "rr")

@@ -206,7 +206,7 @@ class ValidityTracker:
                 if ch not in chans:
                     continue
                 v = chans[ch]
-                if v != v:
+                if math.isnan(v):
                     self._nan.add(ch)
                     self._range_bad.discard(ch)
                     self._last_change[ch] = t  # SNA is reported as NaN, not as stuck
@@ -260,9 +260,12 @@ class ValidityTracker:
                 invalid.update(m.channels)
                 continue
             for ch in m.channels:
-                if ch in self._stuck_watch and ch in self._last_raw:
-                    if m.last_seen - self._last_change[ch] > stuck_after:
-                        stuck.add(ch)
+                if (
+                    ch in self._stuck_watch
+                    and ch in self._last_raw
+                    and m.last_seen - self._last_change[ch] > stuck_after
+                ):
+                    stuck.add(ch)
         if self._nan:
             bits |= StaleBits.NAN_INPUT
         if self._range_bad:

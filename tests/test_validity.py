@@ -1,0 +1,225 @@
+"""Stale / NaN / out-of-range / stuck flags and their recovery."""
+from __future__ import annotations
+
+import math
+
+import can
+import pytest
+
+from fsae_wheelload.canio import (
+    ChannelMap,
+    DecodedFrame,
+    FrameDecoder,
+    StaleBits,
+    ValidityConfig,
+    ValidityTracker,
+    bits_to_names,
+    encode_sensor_frame,
+    load_database,
+)
+
+CMAP = ChannelMap.default()
+INPUTS = {  # message -> a plausible SI sample
+    "Dampers": {"damper_fl": 0.001, "damper_fr": 0.002, "damper_rl": 0.003, "damper_rr": 0.004},
+    "Steering": {"rack": 0.0, "steer_wheel": 0.0},
+    "ImuAccel": {"accel_x": 0.1, "accel_y": 0.2, "accel_z": 9.81},
+    "ImuGyro": {"roll_rate": 0.0, "pitch_rate": 0.0, "yaw_rate": 0.0},
+    "WheelSpeeds": {f"wheel_speed_{c}": 30.0 for c in ("fl", "fr", "rl", "rr")},
+}
+
+
+@pytest.fixture(scope="module")
+def db():
+    return load_database()
+
+
+@pytest.fixture()
+def rig(db):
+    dec = FrameDecoder(db, CMAP)
+    vt = ValidityTracker(db, CMAP)
+
+    def feed(message, t, **over):
+        si = dict(INPUTS.get(message, {}))
+        si.update(over)
+        fr = dec.decode(encode_sensor_frame(db, message, si, CMAP, timestamp=t))
+        assert fr is not None
+        vt.update(fr)
+        return fr
+
+    def feed_all(t, **over):
+        for m, sample in INPUTS.items():
+            feed(m, t, **{k: v for k, v in over.items() if k in sample})
+
+    return vt, feed, feed_all
+
+
+def test_bit_layout_matches_dbc_comment(db):
+    comment = db.get_message_by_name("EstimatorStatus").get_signal_by_name("StaleInputs").comment
+    expect = {
+        StaleBits.DAMPERS: "bit0 Dampers", StaleBits.STEERING: "bit1 Steering", StaleBits.IMU_ACCEL: "bit2 ImuAccel",
+        StaleBits.IMU_GYRO: "bit3 ImuGyro", StaleBits.WHEEL_SPEEDS: "bit4 WheelSpeeds",
+        StaleBits.VEHICLE_SPEED: "bit5 VehicleSpeed", StaleBits.UPRIGHT_ACCEL: "bit6 UprightAccel",
+        StaleBits.NAN_INPUT: "bit7 NaN", StaleBits.OUT_OF_RANGE: "bit8 out-of-range", StaleBits.STUCK: "bit9 stuck",
+        StaleBits.MODEL: "bit10 model", StaleBits.BUS_ERROR: "bit11",
+    }
+    for bit, text in expect.items():
+        assert text in comment
+        n = int(text.split()[0][3:])
+        assert int(bit) == 1 << n
+    assert bits_to_names(0b101) == ["DAMPERS", "IMU_ACCEL"]
+
+
+def test_timeouts_from_cycle_time(db):
+    vt = ValidityTracker(db, CMAP)
+    assert vt.timeout_of("Dampers") == pytest.approx(0.010)  # max(5 x 2 ms, 10 ms)
+    assert vt.timeout_of("Steering") == pytest.approx(0.025)
+    assert vt.timeout_of("VehicleSpeed") == pytest.approx(0.050)
+    assert "WheelForceTransducer" not in vt.monitored_messages  # ground truth is not an input
+    vt2 = ValidityTracker(db, CMAP, ValidityConfig(timeout_factor=10, min_timeout_s=0.0, timeouts_s={"Steering": 1}))
+    assert vt2.timeout_of("Dampers") == pytest.approx(0.020) and vt2.timeout_of("Steering") == 1.0
+
+
+def test_initially_required_stale_optional_absent(db):
+    st = ValidityTracker(db, CMAP).status(0.0)
+    req_bits = (StaleBits.DAMPERS | StaleBits.STEERING | StaleBits.IMU_ACCEL | StaleBits.IMU_GYRO
+                | StaleBits.WHEEL_SPEEDS)
+    assert st.bitmask == req_bits
+    assert st.absent_messages == {"VehicleSpeed", "UprightAccel"}
+    assert "damper_fl" in st.invalid_channels and not st.ok
+
+
+def test_stale_after_timeout_and_recovery(rig):
+    vt, feed, feed_all = rig
+    for i in range(10):
+        feed_all(1.0 + i * 0.002)
+    t_last = 1.018
+    st = vt.status(t_last + 0.005)
+    assert st.ok and st.bitmask == 0 and not st.invalid_channels
+    # Dampers timeout is 10 ms: fresh just before, stale just after
+    assert not vt.status(t_last + 0.0099).bitmask & StaleBits.DAMPERS
+    assert vt.status(t_last + 0.0101).bitmask & StaleBits.DAMPERS
+    # dampers stop; everything else keeps coming
+    for i in range(1, 20):
+        for m in ("Steering", "ImuAccel", "ImuGyro", "WheelSpeeds"):
+            feed(m, t_last + i * 0.002)
+    now = t_last + 19 * 0.002
+    st = vt.status(now)
+    assert st.stale_messages == {"Dampers"}
+    assert st.bitmask == StaleBits.DAMPERS
+    assert {"damper_fl", "damper_rr"} <= st.invalid_channels and "rack" not in st.invalid_channels
+    feed("Dampers", now)
+    assert vt.status(now + 0.001).bitmask == 0
+
+
+def test_optional_message_stale_once_seen(rig):
+    vt, feed, feed_all = rig
+    feed_all(0.0)
+    feed("UprightAccel", 0.0, **{f"upright_accel_{c}": 1.0 for c in ("fl", "fr", "rl", "rr")})
+    assert vt.status(0.001).bitmask == 0
+    feed_all(0.05)
+    st = vt.status(0.05)
+    assert st.stale_messages == {"UprightAccel"} and st.bitmask == StaleBits.UPRIGHT_ACCEL
+
+
+def test_nan_sna_flagged_and_cleared(rig):
+    vt, feed, feed_all = rig
+    feed_all(0.0)
+    feed("Dampers", 0.001, damper_fr=float("nan"))  # encoded as SNA on the bus
+    st = vt.status(0.002)
+    assert st.nan_channels == {"damper_fr"} and st.bitmask == StaleBits.NAN_INPUT
+    assert st.invalid_channels == {"damper_fr"}
+    feed("Dampers", 0.003)
+    assert vt.status(0.004).bitmask == 0
+
+
+def test_out_of_range_flagged(db):
+    cfg = ValidityConfig(physical_limits={"damper_fl": (-0.05, 0.05), "accel_z": (-30.0, 30.0)})
+    vt = ValidityTracker(db, CMAP, cfg)
+    t = 0.0
+    for m, si in INPUTS.items():
+        vt.update(DecodedFrame(m, 0, t, dict(si)))
+    assert vt.status(t).bitmask == 0
+    vt.update(DecodedFrame("Dampers", 0x100, 0.001, {**INPUTS["Dampers"], "damper_fl": 0.08}))
+    st = vt.status(0.002)
+    assert st.out_of_range_channels == {"damper_fl"} and st.bitmask == StaleBits.OUT_OF_RANGE
+    vt.update(DecodedFrame("Dampers", 0x100, 0.003, dict(INPUTS["Dampers"])))
+    assert vt.status(0.003).bitmask == 0
+    # DBC range (converted to SI) applies even without physical limits
+    vt.update(DecodedFrame("ImuAccel", 0x102, 0.004, {**INPUTS["ImuAccel"], "accel_y": 40.0}))
+    st = vt.status(0.004)
+    assert st.out_of_range_channels == {"accel_y"} and st.bitmask == StaleBits.OUT_OF_RANGE
+    # the DBC limits themselves are valid (quantisation round-off tolerated)
+    vt.update(DecodedFrame("ImuAccel", 0x102, 0.005, {"accel_x": 32.767, "accel_y": -32.767, "accel_z": 9.81}))
+    assert vt.status(0.005).bitmask == 0
+
+
+def test_stuck_flagged_and_cleared(rig):
+    vt, feed, feed_all = rig
+    t = 0.0
+    k = 0
+    # dampers with noise: never stuck
+    while t < 1.0:
+        k += 1
+        feed_all(t, damper_fl=0.001 + 1e-4 * (k % 7), accel_x=0.1 + 1e-3 * (k % 5),
+                 damper_fr=0.002 + 1e-4 * (k % 3), damper_rl=0.003 + 1e-4 * (k % 4),
+                 damper_rr=0.004 + 1e-4 * (k % 6), accel_y=0.2 + 1e-3 * (k % 4), accel_z=9.81 + 1e-3 * (k % 3))
+        t += 0.002
+    assert vt.status(t).bitmask == 0
+    # damper_rl freezes (others keep moving) for 0.4 s: not yet stuck
+    t0 = t
+    while t < t0 + 0.8:
+        k += 1
+        feed_all(t, damper_fl=0.001 + 1e-4 * (k % 7), accel_x=0.1 + 1e-3 * (k % 5),
+                 damper_fr=0.002 + 1e-4 * (k % 3), damper_rl=0.0123,
+                 damper_rr=0.004 + 1e-4 * (k % 6), accel_y=0.2 + 1e-3 * (k % 4), accel_z=9.81 + 1e-3 * (k % 3))
+        st = vt.status(t)
+        if t - t0 < 0.49:
+            assert st.bitmask == 0, t - t0
+        t += 0.002
+    st = vt.status(t)
+    assert st.stuck_channels == {"damper_rl"} and st.bitmask == StaleBits.STUCK
+    assert "damper_rl" in st.invalid_channels
+    # constant steering / wheel speeds are normal, never "stuck"
+    assert not ({"rack", "wheel_speed_fl", "yaw_rate"} & st.stuck_channels)
+    feed("Dampers", t, damper_rl=0.0124)
+    assert vt.status(t).bitmask == 0
+
+
+def test_stuck_configurable(db):
+    cfg = ValidityConfig(stuck_after_s=0.1, stuck_channels=frozenset({"rack"}))
+    vt = ValidityTracker(db, CMAP, cfg)
+    for i in range(100):
+        t = i * 0.002
+        for m, si in INPUTS.items():
+            vt.update(DecodedFrame(m, 0, t, dict(si)))
+    st = vt.status(0.198)
+    assert st.stuck_channels == {"rack"}  # dampers constant too, but not watched here
+
+
+def test_bus_error_bit_and_robustness(db):
+    vt = ValidityTracker(db, CMAP)
+    for m, si in INPUTS.items():
+        vt.update(DecodedFrame(m, 0, 0.0, dict(si)))
+    vt.mark_bus_error(0.001)
+    assert vt.status(0.002).bitmask == StaleBits.BUS_ERROR
+    # garbage never raises
+    vt.update(DecodedFrame("Dampers", 0x100, "not a time", {"damper_fl": 1.0}))  # type: ignore[arg-type]
+    vt.update(None)  # type: ignore[arg-type]
+    vt.update(DecodedFrame("NoSuchMessage", 1, 0.0, {}))
+    vt.update(DecodedFrame("Dampers", 0x100, 0.003, {"damper_fl": "x"}))  # type: ignore[dict-item]
+    assert vt.errors >= 2
+    st = vt.status(float("nan"))
+    assert isinstance(st.bitmask, int)
+    vt.reset()
+    assert vt.status(0.0).bitmask & StaleBits.DAMPERS
+
+
+def test_decoder_to_tracker_with_sna_on_the_wire(db):
+    dec = FrameDecoder(db, CMAP)
+    vt = ValidityTracker(db, CMAP)
+    raw = bytes([0x00, 0x80]) + bytes(6)  # DamperFL = SNA
+    vt.update(dec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=raw, timestamp=0.0)))
+    st = vt.status(0.001)
+    assert "damper_fl" in st.nan_channels and st.bitmask & StaleBits.NAN_INPUT
+    assert math.isnan(dec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=raw)).channels[
+        "damper_fl"])
