@@ -212,6 +212,8 @@ def _make_frames(db) -> list[can.Message]:
         elif r < 0.022:
             out.append(can.Message(timestamp=t, arbitration_id=0x100, is_extended_id=False,
                                    is_remote_frame=True, dlc=8))
+        elif r < 0.024:
+            out.append(can.Message(timestamp=t, arbitration_id=0, is_extended_id=False, is_error_frame=True))
         else:
             m = rng.choice(msgs)
             out.append(can.Message(timestamp=t, arbitration_id=m.frame_id, is_extended_id=False,
@@ -282,7 +284,24 @@ def test_bulk_decode_bit_identical_through_logs(db, cmap, generated, suffix):
     counters, total = _check_bulk_against_cantools(db, cmap, arr)
     assert total >= 10_000
     assert counters.unknown_id > 0 and counters.bad_dlc > 0
+    assert counters.error_frame > 0 and counters.remote_frame > 0
     assert counters.received == len(frames_)
+
+
+@pytest.mark.parametrize("suffix", [".log", ".csv", ".mf4"])
+def test_read_log_other_formats(db, tmp_path, suffix):
+    frames_ = _make_frames(db)[:1500]
+    p = tmp_path / f"small{suffix}"
+    with can.Logger(str(p)) as w:
+        for f in frames_:
+            w.on_message_received(f)
+    arr = read_log(p)
+    assert len(arr.t) == len(frames_)
+    for i, f in enumerate(frames_):
+        if not (f.is_remote_frame or f.is_error_frame):
+            assert arr.ids[i] == f.arbitration_id
+            assert bytes(arr.data[i, : arr.dlc[i]]) == bytes(f.data)
+    _check_bulk_against_cantools(db, ChannelMap.default(), arr)
 
 
 def test_bulk_in_memory_and_remapped(db, tmp_path):

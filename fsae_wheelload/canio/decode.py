@@ -240,6 +240,19 @@ class FrameDecoder:
         self.channel_map = channel_map if channel_map is not None else DEFAULT_CHANNEL_MAP
         self.layouts = compile_database(db, self.channel_map)
         self.counters = DecodeCounters()
+        # flat per-signal tuples: attribute lookups dominate a pure-Python decode loop
+        self._plans: dict[tuple[int, bool], tuple] = {
+            k: tuple(
+                (
+                    sl.key, sl.big_endian, sl.shift, sl.mask,
+                    (1 << (sl.bits - 1)) if sl.signed else 0, 1 << sl.bits,
+                    sl.sna, sl.scale, sl.offset, sl.mapped, sl.ch_scale, sl.ch_offset, sl.ch_sign,
+                )
+                for sl in lay.signals
+            )
+            for k, lay in self.layouts.items()
+            if lay.fast
+        }
 
     def decode(self, msg: can.Message) -> DecodedFrame | None:
         """Decode one frame, or count why not and return None."""
@@ -255,7 +268,8 @@ class FrameDecoder:
             if msg.is_fd:
                 c.fd_frame += 1
                 return None
-            lay = self.layouts.get((msg.arbitration_id, bool(msg.is_extended_id)))
+            key = (msg.arbitration_id, bool(msg.is_extended_id))
+            lay = self.layouts.get(key)
             if lay is None:
                 c.unknown_id += 1
                 return None
@@ -264,7 +278,10 @@ class FrameDecoder:
             if n != lay.length or msg.dlc != n:
                 c.bad_dlc += 1
                 return None
-            frame = self._decode_fast(lay, data, msg.timestamp) if lay.fast else self._decode_slow(lay, data, msg)
+            if lay.fast:
+                frame = self._decode_fast(lay, self._plans[key], data, msg.timestamp)
+            else:
+                frame = self._decode_slow(lay, data, msg)
         except Exception:  # noqa: BLE001 - a live decoder must not die on one bad frame
             c.exception += 1
             return None
@@ -272,17 +289,23 @@ class FrameDecoder:
         return frame
 
     @staticmethod
-    def _decode_fast(lay: MessageLayout, data: bytes | bytearray, ts: float) -> DecodedFrame:
+    def _decode_fast(lay: MessageLayout, plan: tuple, data: bytes | bytearray, ts: float) -> DecodedFrame:
+        """Shift/mask extraction; same float operations as cantools + ``ChannelSpec.to_si``."""
         le = int.from_bytes(data, "little")
         be = int.from_bytes(data, "big") if lay.has_big_endian else 0
         channels: dict[str, float] = {}
         raws: dict[str, int] = {}
-        for sl in lay.signals:
-            raw = ((be if sl.big_endian else le) >> sl.shift) & sl.mask
-            if sl.signed and raw >> (sl.bits - 1):
-                raw -= 1 << sl.bits
-            raws[sl.key] = raw
-            channels[sl.key] = _convert(sl, raw)
+        for key, big, shift, mask, signbit, full, sna, scale, off, mapped, cs, co, sgn in plan:
+            raw = ((be if big else le) >> shift) & mask
+            if raw & signbit:
+                raw -= full
+            raws[key] = raw
+            if raw == sna:
+                channels[key] = _NAN
+            elif mapped:
+                channels[key] = float(sgn * (cs * (raw * scale + off) + co))
+            else:
+                channels[key] = float(raw * scale + off)
         return DecodedFrame(lay.name, lay.frame_id, float(ts), channels, raws)
 
     def _decode_slow(self, lay: MessageLayout, data: bytes | bytearray, msg: can.Message) -> DecodedFrame:

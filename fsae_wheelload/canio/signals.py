@@ -17,6 +17,7 @@ import os
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 from .database import CanIoError
@@ -109,6 +110,10 @@ class ChannelMap:
 
     specs: Mapping[str, ChannelSpec] = field(default_factory=dict)
     source: str = "<default>"
+
+    def __post_init__(self) -> None:
+        # read-only view: a map shared by decoder, tracker and encoder must not change under them
+        object.__setattr__(self, "specs", MappingProxyType(dict(self.specs)))
 
     # -- construction ---------------------------------------------------
     @classmethod
