@@ -35,7 +35,9 @@ from .vehicle import G, Vehicle
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+    """Unit vectors; a zero vector (the unused pushrod of a direct-acting corner) stays zero."""
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
 
 
 @dataclass(frozen=True)

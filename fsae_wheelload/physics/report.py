@@ -1,0 +1,115 @@
+"""`vehicle check`: the numbers a race engineer checks before trusting a vehicle file."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .equilibrium import LinkageModel, SensorState, corner_system, influence_coefficients
+from .kinematics import CornerKinematics
+from .lut import FIELDS, POINT_FIELDS, LookupTable, build_lut, pose_features
+from .vehicle import CORNERS, G, Vehicle
+
+
+def contact_point_velocity(kin: CornerKinematics, x_d: float = 0.0, x_a: float = 0.0,
+                           h: float = 1e-5) -> np.ndarray:
+    """d(contact point as a point of the upright)/d(x_d) at a state: the virtual displacement
+    that carries the tyre forces' work (not the moving geometric contact point)."""
+    p0 = kin.solve(np.array([x_d]), np.array([x_a]))
+    p1 = kin.solve(np.array([x_d + h]), np.array([x_a]))
+    return (kin.upright_point(p0, p0.contact, p1) - p0.contact)[0] / h
+
+
+def corner_geometry_figures(v: Vehicle) -> dict[str, dict[str, float]]:
+    """Motion ratio, roll-centre height and anti-dive / anti-squat at design, per corner."""
+    out: dict[str, dict[str, float]] = {}
+    h_cg = float(v.cg[2])
+    for c in v.corners:
+        kin = CornerKinematics(c)
+        dcp = contact_point_velocity(kin)
+        p = kin.solve(np.array([-1e-5, 1e-5]))
+        mr = 2e-5 / float(np.diff(kin.wheel_travel(p))[0])  # damper per wheel travel
+        half_track = abs(float(c.points["wheel_centre"][1]))
+        # Front-view: the force line through the contact point, normal to its path,
+        # crosses the centreline at the roll-centre height.
+        rc = half_track * c.side * dcp[1] / dcp[2]
+        # Side-view: slope of the contact-point (outboard brakes) or wheel-centre (inboard
+        # drive) path gives the anti- percentage against h / L.
+        dwc = (p.wheel_centre[1] - p.wheel_centre[0]) / np.linalg.norm(p.wheel_centre[1] - p.wheel_centre[0])
+        # Virtual work: a braking force at the contact (Fx < 0) resists bump when the contact
+        # point moves forward in bump; a drive force at the wheel centre (inboard drive,
+        # Fx > 0) resists squat when the wheel centre moves rearward in bump.
+        if c.name[0] == "f":
+            tan_sv = dcp[0] / dcp[2]
+            anti = 100.0 * tan_sv * v.wheelbase / h_cg * v.brake_bias_front
+            key = "anti_dive_pct"
+        else:
+            tan_sv = -dwc[0] / dwc[2]
+            anti = 100.0 * tan_sv * v.wheelbase / h_cg
+            key = "anti_squat_pct"
+        out[c.name] = {"motion_ratio": mr, "roll_centre_height_mm": rc * 1e3, key: anti,
+                       "camber_deg": 0.0}
+    return out
+
+
+def lut_accuracy(v: Vehicle, lut: LookupTable, n: int = 400, seed: int = 0) -> dict[str, float]:
+    """Interpolated table vs the exact closure at random off-grid states."""
+    rng = np.random.default_rng(seed)
+    x_d = np.stack([rng.uniform(c.travel_min, c.travel_max, n) for c in v.corners], -1)
+    x_a = rng.uniform(-v.rack_travel, v.rack_travel, n)
+    model = LinkageModel(v, lut)
+    vals, _ = model.geometry(x_d, x_a)
+    exact = np.empty_like(vals[..., :model.n_geo])
+    for i, c in enumerate(v.corners):
+        kin = CornerKinematics(c)
+        exact[:, i] = pose_features(kin, kin.solve(x_d[:, i], x_a))
+    points = [FIELDS[f] for f in POINT_FIELDS if f != "spin_axis"]
+    pos_err = max(float(np.abs(exact[..., sl] - vals[..., sl]).max()) for sl in points)
+    coef = influence_coefficients(corner_system(model.k, lut, exact))
+    s = SensorState(x_d, np.zeros_like(x_d), x_a, np.tile([0.0, 0.0, G], (n, 1)), np.zeros(n), np.zeros(n))
+    fz_a = model.fz(s, vals)
+    fz_b = model.fz(s, np.concatenate([exact, coef], -1))
+    return {"position_error_max_mm": pos_err * 1e3, "fz_error_max_n": float(np.abs(fz_a - fz_b).max()),
+            "fz_mean_n": float(fz_b.mean())}
+
+
+def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = True) -> dict:
+    table = lut if lut is not None else build_lut(v)
+    model = LinkageModel(v, table)
+    x_d, fz = model.static_state()
+    geo = corner_geometry_figures(v)
+    rep = {
+        "vehicle": v.name, "file": str(v.path), "file_hash": v.file_hash, "kind": v.kind,
+        "total_mass_kg": v.total_mass, "sprung_mass_kg": v.sprung_mass,
+        "wheelbase_mm": v.wheelbase * 1e3, "track_front_mm": v.front.track * 1e3,
+        "track_rear_mm": v.rear.track * 1e3, "cg_mm": [float(x) for x in v.cg * 1e3],
+        "static_fz_n": {c: float(f) for c, f in zip(CORNERS, fz)},
+        "static_fz_sum_over_mg": float(fz.sum() / (v.total_mass * G)),
+        "front_weight_fraction": float(fz[:2].sum() / fz.sum()),
+        "static_damper_travel_mm": {c: float(x * 1e3) for c, x in zip(CORNERS, x_d)},
+        "corners": geo,
+        "lookup_table": None if lut is None else {"path": str(lut.path), "shape": list(lut.table.shape)},
+    }
+    if lut is not None and accuracy:
+        rep["lookup_table"].update(lut_accuracy(v, lut))
+    return rep
+
+
+def format_report(rep: dict) -> str:
+    lines = [f"vehicle {rep['vehicle']} ({rep['kind']})  {rep['file']}  hash {rep['file_hash']}",
+             f"  mass {rep['total_mass_kg']:.1f} kg (sprung {rep['sprung_mass_kg']:.1f} kg), "
+             f"wheelbase {rep['wheelbase_mm']:.0f} mm, tracks {rep['track_front_mm']:.0f} / "
+             f"{rep['track_rear_mm']:.0f} mm, front weight {100 * rep['front_weight_fraction']:.1f} %",
+             "  corner   static Fz [N]  sag x_d [mm]  motion ratio  roll centre [mm]  anti [%]"]
+    for c in CORNERS:
+        g = rep["corners"][c]
+        anti = g.get("anti_dive_pct", g.get("anti_squat_pct"))
+        lines.append(f"  {c.upper():6} {rep['static_fz_n'][c]:14.1f} {rep['static_damper_travel_mm'][c]:13.2f}"
+                     f" {g['motion_ratio']:13.3f} {g['roll_centre_height_mm']:17.1f} {anti:9.1f}")
+    lines.append(f"  sum Fz / m g = {rep['static_fz_sum_over_mg']:.6f}")
+    lt = rep.get("lookup_table")
+    if lt is None:
+        lines.append("  lookup table: none found (build with `fsae-wheelload lut build`)")
+    elif "position_error_max_mm" in lt:
+        lines.append(f"  lookup table {lt['path']}: max position error {lt['position_error_max_mm']:.4f} mm, "
+                     f"max Fz error {lt['fz_error_max_n']:.3f} N (mean Fz {lt['fz_mean_n']:.0f} N)")
+    return "\n".join(lines)
