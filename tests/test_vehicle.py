@@ -343,14 +343,10 @@ def test_state_outside_declared_travel(tmp_path):
         k.solve(np.array([0.0, np.nan]))
 
 
-# ----------------------------------------------------------------------------- known gaps
-# Behaviour the loader / kinematics should have but does not yet (reported, not fixed here:
-# vehicle.py and kinematics.py belong to other owners). Non-strict xfail: an XPASS in the
-# summary means the gap was closed and the marker can go.
+# ----------------------------------------------------------------------------- closed gaps
+# Behaviour first reported missing by the catalog review, now enforced.
 
 
-@pytest.mark.xfail(reason="vehicle.py: right-side check tests CornerGeometry.side (always -1 for 'r'), "
-                          "not the explicit [<axle>.right] wheel-centre y", strict=False)
 def test_explicit_right_table_on_the_left_side_is_rejected(tmp_path, sedan_text):
     raw = _raw(MODELS / "sedan" / "vehicle.toml")["front"]
     lines = ["", "[front.right]", "tyre_loaded_radius_mm = 310.0", "", "[front.right.hardpoints_mm]"]
@@ -363,9 +359,6 @@ def test_explicit_right_table_on_the_left_side_is_rejected(tmp_path, sedan_text)
         load_vehicle(path)
 
 
-@pytest.mark.xfail(reason="vehicle.py does not reject a direct damper point on its wishbone's hinge axis; "
-                          "kinematics then raises numpy LinAlgError (singular Jacobian), not TravelError",
-                   strict=False)
 def test_damper_on_the_hinge_axis_is_a_clear_error(tmp_path, sedan_text):
     hp = _raw(MODELS / "sedan" / "vehicle.toml")["front"]["hardpoints_mm"]
     on_axis = (np.array(hp["l1"]) + np.array(hp["l2"])) / 2
@@ -378,8 +371,6 @@ def test_damper_on_the_hinge_axis_is_a_clear_error(tmp_path, sedan_text):
         CornerKinematics(v.front.left).solve(0.01)
 
 
-@pytest.mark.xfail(reason="vehicle.py formats point values with list(np.ndarray): numpy>=2 prints "
-                          "'np.float64(130.0)' in the message; .tolist() would print 130.0", strict=False)
 def test_geometry_messages_print_plain_numbers(tmp_path, sedan_text):
     u1 = _raw(MODELS / "sedan" / "vehicle.toml")["front"]["hardpoints_mm"]["u1"]
     path = write(tmp_path, edit(sedan_text, "front.hardpoints_mm", "u2", vec(u1)))
@@ -400,3 +391,11 @@ def test_carrier_angles_of_mirrored_corners_are_opposite_in_heave(name: str):
         np.testing.assert_allclose(kl.wheel_travel(pl), kr.wheel_travel(pr), atol=1e-9)
         np.testing.assert_allclose(kl.carrier_angle(pl), -kr.carrier_angle(pr), atol=1e-9)
         assert np.all(np.abs(kl.carrier_angle(pl)) > 1e-3)
+
+
+def test_misspelt_key_is_rejected_not_defaulted(tmp_path):
+    text = (MODELS / "fs_car" / "vehicle.toml").read_text().replace("rate3_n_per_mm3 = 5.0", "rate3_n_per_mm = 5.0", 1)
+    bad = tmp_path / "vehicle.toml"
+    bad.write_text(text)
+    with pytest.raises(VehicleConfigError, match=r"front\.bumpstop\.rate3_n_per_mm'.*unknown key"):
+        load_vehicle(bad)

@@ -338,8 +338,11 @@ class LinkageModel:
         """Physics-only Fz (N,4) >= 0 by the influence coefficients (the fast path)."""
         return self.fz_details(s, geo)["fz"]
 
-    def fz_details(self, s: "SensorState", geo: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """Fz and the intermediate physics (damper force, geometry) the learned model also uses."""
+    def fz_details(self, s: "SensorState", geo: np.ndarray | None = None,
+                   clamp: bool = True) -> dict[str, np.ndarray]:
+        """Fz and the intermediate physics (damper force, geometry) the learned model also uses.
+
+        clamp=False keeps the statics' negative Fz (a wheel the springs would lift) for solvers."""
         if geo is None:
             geo, _ = self.geometry(s.x_d, s.x_a)
         cf = self.coefficient
@@ -348,14 +351,15 @@ class LinkageModel:
         f_u = self.unsprung_specific_force(s)
         lf = geo[..., self.n_geo:self.n_geo + 3]
         num = self.m_u * (lf * f_u).sum(-1) + cf(geo, "g_axis") * f_axis + cf(geo, "g_torque") * arb
-        fz = np.maximum(num, 0.0)
+        lo = 0.0 if clamp else -np.inf
+        fz = np.maximum(num, lo)
         totals = self.axle_forces(s)
         lx = np.where(totals[3], cf(geo, "l_x_contact"), cf(geo, "l_x_centre"))
         ly = cf(geo, "l_y")
         for _ in range(self.passes):
             c_x, c_y = self.tyre_force_shares(totals, fz)
             den = 1.0 + c_x * lx + c_y * ly
-            fz = np.maximum(num / np.where(np.abs(den) < 1e-3, 1e-3, den), 0.0)
+            fz = np.maximum(num / np.where(np.abs(den) < 1e-3, 1e-3, den), lo)
         return {"fz": fz, "f_axis": f_axis, "arb_torque": arb, "fz_vertical": num, "geo": geo}
 
     def solve(self, s: "SensorState") -> CornerLoads:
@@ -371,39 +375,48 @@ class LinkageModel:
 
     # -- statics of the whole car ------------------------------------------------------
     def static_state(self, speed: float = 0.0, iters: int = 30) -> tuple[np.ndarray, np.ndarray]:
-        """Damper travel and Fz of the car at rest (or rolling straight at `speed`) on flat ground.
+        """Damper travel and Fz of the car at rest (or rolling straight at `speed`) on flat ground."""
+        return self.steady_state(speed=speed, iters=iters)
 
-        Unknowns: the four x_d. Equations: vertical force and the two moment balances of the
-        whole car, plus coplanarity of the four contact points (the body is rigid).
+    def steady_state(self, speed: float = 0.0, accel_x: float = 0.0, accel_y: float = 0.0,
+                     iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
+        """Quasi-static x_d and Fz under steady accelerations on flat ground (no dampers moving).
+
+        Unknowns: the four x_d. Equations: the whole car's vertical force and its pitch and
+        roll moment balances about the ground (d'Alembert forces -m a at the CG, downforce at
+        the centre of pressure, drag at its height), plus coplanarity of the four contact
+        points (the body is rigid). Each corner's Fz comes from its own linkage statics.
         """
         v = self.vehicle
-        m = v.total_mass
-        df = 0.5 * v.aero.air_density * v.aero.cla * speed**2
+        m, h = v.total_mass, float(v.cg[2])
+        q = 0.5 * v.aero.air_density * speed**2
+        df, drag = q * v.aero.cla, q * v.aero.cda
         x = np.zeros(4)
 
-        def residual(xd: np.ndarray) -> np.ndarray:
+        def state(xd: np.ndarray) -> SensorState:
             n = xd.shape[0]
-            st = SensorState(xd, np.zeros_like(xd), np.zeros(n), np.tile([0.0, 0.0, G], (n, 1)),
-                             np.zeros(n), np.full(n, speed))
-            geo, _ = self.geometry(xd, st.x_a)
-            fz = self.fz_details(st, geo)["fz_vertical"]
+            return SensorState(xd, np.zeros_like(xd), np.zeros(n), np.tile([accel_x, accel_y, G], (n, 1)),
+                               np.zeros(n), np.full(n, speed))
+
+        def residual(xd: np.ndarray) -> np.ndarray:
+            geo, _ = self.geometry(xd, np.zeros(xd.shape[0]))
+            fz = self.fz_details(state(xd), geo, clamp=False)["fz"]
             cp = self.lut.field(geo, "contact")
             r0 = fz.sum(-1) - m * G - df
-            r1 = (fz * cp[..., 0]).sum(-1) - m * G * v.cg[0] - df * v.aero.cop_x
-            r2 = (fz * cp[..., 1]).sum(-1) - m * G * v.cg[1]
+            r1 = (fz * cp[..., 0]).sum(-1) - (m * G * v.cg[0] + df * v.aero.cop_x - m * accel_x * h
+                                               - drag * v.aero.cop_z)
+            r2 = (fz * cp[..., 1]).sum(-1) - (m * G * v.cg[1] - m * accel_y * h)
             pts = np.concatenate([cp, np.ones(cp.shape[:-1] + (1,))], -1)
             r3 = np.linalg.det(pts) / 1e-2  # coplanarity volume, scaled to ~N
             return np.stack([r0, r1 * 10, r2 * 10, r3 * 1e3], -1)
 
-        h = 1e-6
+        hstep = 1e-6
         for _ in range(iters):
             r = residual(x[None])[0]
             if np.max(np.abs(r)) < 1e-8:
                 break
-            X = x[None] + np.concatenate([h * np.eye(4), -h * np.eye(4)])
+            X = x[None] + np.concatenate([hstep * np.eye(4), -hstep * np.eye(4)])
             R = residual(X)
-            J = (R[:4] - R[4:]).T / (2 * h)
-            x = x - np.linalg.solve(J, r)
-        st = SensorState(x[None], np.zeros((1, 4)), np.zeros(1), np.array([[0.0, 0.0, G]]),
-                         np.zeros(1), np.array([speed]))
-        return x, self.fz(st)[0]
+            J = (R[:4] - R[4:]).T / (2 * hstep)
+            x = x - np.clip(np.linalg.solve(J, r), -0.01, 0.01)
+        return x, self.fz(state(x[None]))[0]

@@ -165,7 +165,13 @@ class CornerKinematics:
                 dq = np.zeros(self.n_q)
                 dq[j] = h
                 J[:, :, j] = (self.residual(q + dq, x_d, x_a) - self.residual(q - dq, x_d, x_a)) / (2 * h)
-            step = np.linalg.solve(J, r[..., None])[..., 0]
+            try:
+                step = np.linalg.solve(J, r[..., None])[..., 0]
+            except np.linalg.LinAlgError:
+                # A singular closure (e.g. a damper point on its wishbone's hinge axis): no
+                # answer at all rather than a numpy error; the caller reports it as TravelError.
+                step = np.linalg.lstsq(J.reshape(-1, self.n_q), r.reshape(-1), rcond=None)[0] \
+                    if J.shape[0] == 1 else np.full_like(q, np.nan)
             step = np.clip(step, -0.2, 0.2)  # rad: keep Newton on the assembly branch
             q = q - step
         return q, self.residual(q, x_d, x_a)

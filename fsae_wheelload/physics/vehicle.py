@@ -209,7 +209,8 @@ class _Reader:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise self.fail(k, f"a finite number{' in ' + unit if unit else ''}", v)
         if lo is not None and v < lo or hi is not None and v > hi:
-            raise self.fail(k, f"a number in [{lo}, {hi}]{' ' + unit if unit else ''}", v)
+            rng = f">= {lo}" if hi is None else f"<= {hi}" if lo is None else f"in [{lo}, {hi}]"
+            raise self.fail(k, f"a number {rng}{' ' + unit if unit else ''}", v)
         return float(v)
 
     def vector(self, k: str, n: int = 3, unit: str = "mm") -> np.ndarray:
@@ -293,7 +294,7 @@ def _check_geometry(r: _Reader, c: CornerGeometry) -> None:
     def far(a: str, b: str, pa: np.ndarray, pb: np.ndarray) -> None:
         if np.linalg.norm(pa - pb) < tol:
             raise r.fail(f"hardpoints_mm.{a}", f"a point at least 1 mm away from '{b}' (coincident pivots)",
-                         list(np.round(pa / _MM, 3)))
+                         np.round(pa / _MM, 3).tolist())
 
     far("u1", "u2", p["u1"], p["u2"])
     far("l1", "l2", p["l1"], p["l2"])
@@ -304,20 +305,20 @@ def _check_geometry(r: _Reader, c: CornerGeometry) -> None:
         lever = np.cross(axis / np.linalg.norm(axis), p[s] - p[a])
         if np.linalg.norm(lever) < 5e-3:
             raise r.fail(f"hardpoints_mm.{s}", f"the {arm} ball joint at least 5 mm off the {a}-{b} axis "
-                         "(collinear pivot points)", list(np.round(p[s] / _MM, 3)))
+                         "(collinear pivot points)", np.round(p[s] / _MM, 3).tolist())
     # s2 must be off the s1-s3 (steering) axis, or the tie rod cannot hold the upright.
     ax = p["s1"] - p["s3"]
     if np.linalg.norm(np.cross(ax / np.linalg.norm(ax), p["s2"] - p["s3"])) < 5e-3:
         raise r.fail("hardpoints_mm.s2", "a point at least 5 mm off the s1-s3 axis (collinear)",
-                     list(np.round(p["s2"] / _MM, 3)))
+                     np.round(p["s2"] / _MM, 3).tolist())
     if c.rocker is not None:
         rk = c.rocker
         if np.linalg.norm(rk.pivot_b - rk.pivot_a) < tol:
             raise r.fail("actuation.rocker_pivot_b_mm", "a point at least 1 mm from rocker_pivot_a_mm",
-                         list(np.round(rk.pivot_b / _MM, 3)))
+                         np.round(rk.pivot_b / _MM, 3).tolist())
     if p["wheel_centre"][2] <= 0:
         raise r.fail("hardpoints_mm.wheel_centre", "a point above the ground (z > 0)",
-                     list(np.round(p["wheel_centre"] / _MM, 3)))
+                     np.round(p["wheel_centre"] / _MM, 3).tolist())
 
 
 def _springs(r: _Reader) -> SpringDamper:
@@ -350,8 +351,11 @@ def _axle(r: _Reader, name: str, drive: str) -> Axle:
     left = _corner(a, name, "left", steered, None)
     rt = a.table("right", required=False)
     right = _corner(rt, name, "right", steered, None) if rt is not None else _corner(a, name, "right", steered, left)
-    if right.side > 0 or left.points["wheel_centre"][1] <= 0:
-        raise a.fail("hardpoints_mm.wheel_centre", "the left side (y > 0)", list(left.points["wheel_centre"] / _MM))
+    if left.points["wheel_centre"][1] <= 0:
+        raise a.fail("hardpoints_mm.wheel_centre", "the left side (y > 0)", (left.points["wheel_centre"] / _MM).tolist())
+    if right.points["wheel_centre"][1] >= 0:
+        raise a.fail("right.hardpoints_mm.wheel_centre", "the right side (y < 0)",
+                     (right.points["wheel_centre"] / _MM).tolist())
     us = a.table("unsprung")
     driven = drive == "awd" or (drive == "rwd") == (name == "rear")
     return Axle(
@@ -379,6 +383,53 @@ def _tyre(r: _Reader) -> Tyre:
     )
 
 
+_AXLE_KEYS = {"steered", "tyre_loaded_radius_mm", "brakes_outboard", "drive_inboard", "hardpoints_mm",
+              "actuation", "travel", "spring", "damper", "bumpstop", "arb", "unsprung", "right"}
+_SCHEMA: dict[str, set[str]] = {
+    "": {"name", "kind", "mass", "aero", "drivetrain", "steering", "tyre", "front", "rear", "sim", "channels",
+         "sensors"},
+    "mass": {"total_mass_kg", "cg_mm", "wheelbase_mm", "sprung_inertia_kgm2"},
+    "aero": {"cla_m2", "cda_m2", "cop_x_mm", "cop_z_mm", "air_density_kg_m3", "cla_pitch_sensitivity_per_deg"},
+    "drivetrain": {"drive", "brake_bias_front"},
+    "steering": {"rack_mm_per_deg", "rack_travel_mm"},
+    "tyre": {"fz0_n", "pcx1", "pdx1", "pdx2", "pkx1", "pex1", "pcy1", "pdy1", "pdy2", "pky1", "pky2", "pey1",
+             "rbx1", "rby1", "trail0_mm", "qbz1", "vertical_stiffness_n_per_mm", "vertical_damping_n_s_per_m",
+             "rolling_resistance"},
+    "axle": _AXLE_KEYS,
+    "axle.right": _AXLE_KEYS - {"right", "steered", "brakes_outboard", "drive_inboard"},
+    "axle.hardpoints_mm": set(LINKAGE_POINTS),
+    "axle.actuation": {"type", "attach", "pushrod_outer_mm", "pushrod_inner_mm", "rocker_pivot_a_mm",
+                       "rocker_pivot_b_mm", "rocker_damper_mm", "damper_chassis_mm", "damper_lower_mm"},
+    "axle.travel": {"damper_min_mm", "damper_max_mm"},
+    "axle.spring": {"rate_n_per_mm", "preload_n"},
+    "axle.damper": {"bump_velocity_mm_s", "bump_force_n", "rebound_velocity_mm_s", "rebound_force_n"},
+    "axle.bumpstop": {"gap_mm", "rate_n_per_mm", "rate3_n_per_mm3"},
+    "axle.arb": {"rate_nm_per_deg"},
+    "axle.unsprung": {"mass_kg", "inertia_kgm2"},
+}
+
+
+def _check_unknown_keys(path: Path, data: dict[str, Any]) -> None:
+    """A misspelt key would silently take its default: refuse it and list what is allowed."""
+
+    def walk(table: dict[str, Any], schema_key: str, dotted: str) -> None:
+        allowed = _SCHEMA.get(schema_key)
+        if allowed is None:
+            return
+        for k, v in table.items():
+            if k not in allowed:
+                raise VehicleConfigError(f"{path}: key '{dotted}{k}': unknown key; expected one of "
+                                         f"{', '.join(sorted(allowed))}")
+            if isinstance(v, dict):
+                sub = "axle" if schema_key == "" and k in ("front", "rear") else (
+                    f"{schema_key}.{k}" if schema_key else k)
+                if schema_key == "axle.right":
+                    sub = f"axle.{k}"
+                walk(v, sub, f"{dotted}{k}.")
+
+    walk(data, "", "")
+
+
 def load_vehicle(path: str | Path) -> Vehicle:
     """Parse and validate a vehicle TOML file."""
     path = Path(path)
@@ -390,6 +441,9 @@ def load_vehicle(path: str | Path) -> Vehicle:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise VehicleConfigError(f"{path}: not valid TOML ({e})") from None
+    if not isinstance(data.get("name", ""), str):
+        raise VehicleConfigError(f"{path}: key 'name': expected a string, got {data['name']!r}")
+    _check_unknown_keys(path, data)
     r = _Reader(path, data)
     m = r.table("mass")
     drv = r.table("drivetrain")
