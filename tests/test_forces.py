@@ -33,11 +33,11 @@ def tyre(car):
 
 
 def test_spring_hand_numbers_and_unseating(sd):
-    # front: 35 N/mm, 700 N preload -> unseats at x_d = -20 mm
-    assert F.spring_force(sd, 0.0) == pytest.approx(700.0)
-    assert F.spring_force(sd, 0.010) == pytest.approx(1050.0)
-    assert F.spring_force(sd, -0.010) == pytest.approx(350.0)
-    assert F.spring_force(sd, -0.020) == pytest.approx(0.0, abs=1e-9)
+    # front: 35 N/mm, 548 N preload -> unseats at x_d = -15.66 mm
+    assert F.spring_force(sd, 0.0) == pytest.approx(548.0)
+    assert F.spring_force(sd, 0.010) == pytest.approx(898.0)
+    assert F.spring_force(sd, -0.010) == pytest.approx(198.0)
+    assert F.spring_force(sd, -548.0 / 35e3) == pytest.approx(0.0, abs=1e-9)
     assert F.spring_force(sd, -0.025) == 0.0  # full droop: no pull
 
 
@@ -72,9 +72,9 @@ def test_bumpstop(sd):
 
 def test_damper_axis_force_sums(sd):
     x, v = 0.027, 0.075
-    expected = (700 + 35e3 * x) + 490.0 + 1375.0 + 123.0
+    expected = (548 + 35e3 * x) + 490.0 + 1375.0 + 123.0
     assert F.damper_axis_force(sd, x, v, arb_equivalent=123.0) == pytest.approx(expected)
-    assert F.damper_axis_force(sd, 0.0, 0.0) == pytest.approx(700.0)
+    assert F.damper_axis_force(sd, 0.0, 0.0) == pytest.approx(548.0)
 
 
 def test_derivs_match_finite_differences(sd):
