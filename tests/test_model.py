@@ -1,0 +1,173 @@
+"""Damper-B-PINN pieces (torch, tools/train) and the ONNX runtime backend (fsae_wheelload.model)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from fsae_wheelload import features as feat  # noqa: E402
+from fsae_wheelload.features import ModelInputs  # noqa: E402
+from fsae_wheelload.model import ModelError, OnnxBackend, lut_hash, read_metadata  # noqa: E402
+from fsae_wheelload.physics.lut import load_lut  # noqa: E402
+from fsae_wheelload.physics.vehicle import load_vehicle  # noqa: E402
+from fsae_wheelload.window import DPC_DIM  # noqa: E402
+from tools.train.export import export_onnx, torch_predict  # noqa: E402
+from tools.train.losses import PhysicsWeights, elbo_terms  # noqa: E402
+from tools.train.model import DPC, BayesLinear, DamperBPINN, ModelConfig, Normalisation, ns_multiplier  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+VEH = ROOT / "models" / "fs_car" / "vehicle.toml"
+F = feat.N_FEATURES
+
+
+def _net(seed: int = 0, **kw) -> DamperBPINN:
+    torch.manual_seed(seed)
+    norm = Normalisation([0.0] * F, [1.0] * F, [0.0] * DPC_DIM, [1.0] * DPC_DIM, [1.0] * DPC_DIM, [100.0] * 4)
+    net = DamperBPINN(ModelConfig(F, DPC_DIM, hidden=(32, 32), **kw), norm)
+    with torch.no_grad():  # an "untrained" net is nearly the identity; perturb so tests see something
+        for p in net.parameters():
+            p += 0.3 * torch.randn_like(p)
+    return net
+
+
+def _inputs(b: int, seed: int = 1) -> dict:
+    rng = np.random.default_rng(seed)
+    return dict(features=rng.normal(size=(b, F)), dpc_now=rng.normal(size=(b, DPC_DIM)),
+                dpc_prev=rng.normal(size=(b, DPC_DIM)), fz_phys=rng.uniform(300, 1200, (b, 4)))
+
+
+@pytest.fixture(scope="module")
+def vehicle_lut():
+    v = load_vehicle(VEH)
+    return v, load_lut(VEH.parent / "hardpoints_lut.npz", v)
+
+
+@pytest.fixture(scope="module")
+def onnx_file(tmp_path_factory, vehicle_lut):
+    v, lut = vehicle_lut
+    net = _net()
+    p = tmp_path_factory.mktemp("m") / "m.onnx"
+    export_onnx(net, p, n_samples=32, vehicle_hash=v.file_hash, lut_hash=lut_hash(lut), training_data_hash="test")
+    return net, p
+
+
+def test_ns_dropout_bounds_and_mean():
+    h = torch.randn(100000, dtype=torch.float64) * 3.0  # float64: the open bounds are resolvable
+    m = ns_multiplier(h)
+    assert float(m.min()) > 0.5 and float(m.max()) < 1.0
+    assert float(ns_multiplier(torch.zeros(1))) == pytest.approx(0.75)
+    assert float(m.mean()) == pytest.approx(0.75, abs=3e-3)  # E[H] = 0.75 for any sigma
+
+
+def test_dpc_shapes_and_identity_init():
+    d = DPC(DPC_DIM, 16, (32, 24))
+    out = d(torch.randn(5, DPC_DIM), torch.randn(5, DPC_DIM))
+    assert [tuple(g.shape) for g, _ in out] == [(5, 32), (5, 24)]
+    assert [tuple(b.shape) for _, b in out] == [(5, 32), (5, 24)]
+    assert torch.allclose(out[0][0], torch.ones(5, 32)) and torch.allclose(out[1][1], torch.zeros(5, 24))
+
+
+def test_kl_positive_and_zero_at_prior():
+    layer = BayesLinear(8, 4, prior_sigma=0.5)
+    assert float(layer.kl()) > 0
+    with torch.no_grad():
+        layer.w_mu.zero_(), layer.b_mu.zero_()
+        rho0 = float(np.log(np.expm1(0.5)))  # softplus^-1(prior sigma)
+        layer.w_rho.fill_(rho0), layer.b_rho.fill_(rho0)
+    assert abs(float(layer.kl())) < 1e-4
+
+
+def test_elbo_terms_present():
+    net = _net()
+    b = 16
+    x = {k: torch.tensor(v, dtype=torch.float32) for k, v in _inputs(b).items()}
+    x["fz_true"] = x["fz_phys"] + 10.0
+    x["fz_link"] = x["fz_phys"]
+    x["f_vert"] = x["fz_phys"].sum(-1)
+    x["labelled"] = torch.arange(b) % 2 == 0
+    out = elbo_terms(net, x, 1000, PhysicsWeights([50.0] * 4, 100.0), torch.randn(1, b, net.n_noise),
+                     torch.randn(1, b, net.n_out))
+    for k in ("data", "physics", "kl", "loss"):
+        assert torch.isfinite(out[k]) and k in out
+    assert float(out["kl"]) > 0 and float(out["physics"]) > 0
+    assert float(out["loss"]) == pytest.approx(float(out["data"] + out["physics"] + out["kl"]), rel=1e-6)
+
+
+def test_export_parity_torch_vs_ort(onnx_file):
+    import onnxruntime as ort
+
+    net, p = onnx_file
+    assert p.stat().st_size < 2_000_000
+    inp = _inputs(9)
+    rng = np.random.default_rng(3)
+    nz = rng.normal(size=(6, 9, net.n_noise)).astype(np.float32)
+    wn = rng.normal(size=(6, 9, net.n_out)).astype(np.float32)
+    ref = torch_predict(net, inp, nz, wn)
+    sess = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])  # default (full) optimisation
+    got = sess.run(["fz_mean", "fz_sigma", "fz_samples"],
+                   {**{k: v.astype(np.float32) for k, v in inp.items()}, "noise": nz, "wnoise": wn})
+    for a, b in zip(ref, got):
+        assert a.shape == b.shape
+        assert np.abs(a - b).max() <= 0.5
+    assert np.std(got[2], axis=0).max() > 1.0  # the noise inputs matter (nothing was optimised away)
+
+
+def test_metadata_present(onnx_file, vehicle_lut):
+    _, p = onnx_file
+    meta = read_metadata(p)
+    for k in ("feature_names", "feature_units", "dpc_names", "normalisation", "n_samples", "noise_sigma",
+              "vehicle_hash", "lut_hash", "training_data_hash", "format_version"):
+        assert k in meta
+    assert tuple(json.loads(meta["feature_names"])) == feat.FEATURE_NAMES
+    assert meta["vehicle_hash"] == vehicle_lut[0].file_hash
+
+
+def _model_inputs(n: int) -> ModelInputs:
+    d = _inputs(n)
+    return ModelInputs(d["features"], d["dpc_now"], d["dpc_prev"], d["fz_phys"], np.ones(n, bool))
+
+
+def test_backend_determinism(onnx_file, vehicle_lut):
+    _, p = onnx_file
+    v, lut = vehicle_lut
+    mi = _model_inputs(5)
+    a = OnnxBackend(p, v, lut, seed=0).predict(mi)
+    b = OnnxBackend(p, v, lut, seed=0).predict(mi)
+    c = OnnxBackend(p, v, lut, seed=1).predict(mi)
+    assert np.array_equal(a.mean, b.mean) and np.array_equal(a.sigma, b.sigma)
+    assert not np.allclose(a.sigma, c.sigma)
+    assert a.mean.shape == (5, 4) and (a.sigma > 0).all()
+
+
+def test_backend_invalid_rows_fall_back_to_physics(onnx_file, vehicle_lut):
+    _, p = onnx_file
+    mi = _model_inputs(4)
+    mi.features[1, 0] = np.nan
+    mi = ModelInputs(mi.features, mi.dpc_now, mi.dpc_prev, mi.fz_phys, np.array([True, False, True, True]))
+    out = OnnxBackend(p, *vehicle_lut).predict(mi)
+    assert np.allclose(out.mean[1], mi.fz_phys[1]) and np.isfinite(out.mean).all()
+
+
+def test_backend_rejects_mismatch_and_corrupt(tmp_path, vehicle_lut):
+    v, lut = vehicle_lut
+    net = _net()
+    bad = tmp_path / "other_vehicle.onnx"
+    export_onnx(net, bad, n_samples=32, vehicle_hash="0123456789abcdef", lut_hash=lut_hash(lut), training_data_hash="x")
+    with pytest.raises(ModelError, match="other_vehicle.onnx.*vehicle hash"):
+        OnnxBackend(bad, v, lut)
+    badl = tmp_path / "other_lut.onnx"
+    export_onnx(net, badl, n_samples=32, vehicle_hash=v.file_hash, lut_hash="ffff", training_data_hash="x")
+    with pytest.raises(ModelError, match="other_lut.onnx.*lookup-table hash"):
+        OnnxBackend(badl, v, lut)
+    corrupt = tmp_path / "corrupt.onnx"
+    corrupt.write_bytes(b"\x08\x01garbage" * 50)
+    with pytest.raises(ModelError, match="corrupt.onnx"):
+        OnnxBackend(corrupt, v, lut)
+    with pytest.raises(ModelError, match="missing.onnx.*not found"):
+        OnnxBackend(tmp_path / "missing.onnx", v, lut)
+    assert issubclass(ModelError, ValueError)

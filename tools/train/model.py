@@ -1,0 +1,263 @@
+"""Damper-B-PINN in torch (paper Sec. III-C/D), written so the ONNX export is deterministic.
+
+Every random draw is an explicit input tensor:
+  * ``noise``  (K, B, H_total): NS-Dropout pre-sigmoid noise h ~ N(0, sigma_ns^2), one column
+    per hidden unit (hidden layers concatenated in order).
+  * ``wnoise`` (K, B, 2*4): standard normal noise of the Bayesian output layer (local
+    reparameterisation: the pre-activation of a mean-field Gaussian layer is itself Gaussian,
+    so one draw per output and row replaces a weight draw, with lower gradient variance).
+
+K samples are broadcast on a leading axis: the first layer is computed once for the batch,
+everything after the first NS-Dropout carries (K, B, .). One ``session.run`` gives all K.
+
+NS-Dropout (Sec. III-C): H = 1/2 * sigmoid(h) + 1/2 in (1/2, 1), x' = H * x. The
+deterministic "mean pass" feeds h = 0, i.e. H = 0.75 for every unit; because sigmoid(-h) =
+1 - sigmoid(h), E[H] = 0.75 *exactly* for any sigma, so the h = 0 pass is the expectation
+of the multiplier (no rescaling is applied in training or prediction: the network learns
+with multipliers around 0.75 and the mean pass uses exactly that mean).
+
+DPC / FiLM (Sec. III-D): dx = x_t - x_{t-1}; D = MLP_D([dx, x_t]); g = sigmoid(MLP_g(x_t));
+[gamma, beta] = Linear(g * D), one (gamma, beta) per hidden layer, applied as
+gamma * F + beta to the layer's pre-activation F. The Linear is initialised at zero and
+gamma is written as 1 + Linear_gamma(.), so an untrained DPC is the identity modulation.
+
+Bayesian part: the output layer's weights and biases are mean-field Gaussian,
+q(w) = prod N(mu, softplus(rho)^2), prior p(w) = prod N(0, prior_sigma^2); the KL is analytic
+(`BayesLinear.kl`).
+
+Output: per corner a residual r and an aleatoric log-variance, both in units of the
+per-corner residual scale s: Fz = fz_phys + s * r (the linkage statics carries the bulk of
+the load and its geometry; the network learns what the quasi-static model leaves out:
+unsprung inertia, tyre-force share errors, damper hysteresis).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+N_CORNERS = 4
+
+
+@dataclass
+class ModelConfig:
+    n_features: int
+    dpc_dim: int
+    hidden: tuple[int, ...] = (64, 64)
+    dpc_hidden: int = 32
+    dropout: str = "ns"  # "ns" (NS-Dropout) | "standard" (MC dropout) | "none"
+    noise_sigma: float = 1.0  # sigma of h for NS-Dropout
+    dropout_p: float = 0.1  # for "standard"
+    dpc: bool = True
+    bayes: bool = True
+    prior_sigma: float = 1.0
+    init_rho: float = -6.0  # softplus(-6) ~ 2.5e-3: start near-deterministic
+    residual: bool = True  # Fz = fz_phys + s * r, else Fz = s * r + offset
+    aleatoric: bool = True
+    logvar_min: float = -9.0
+    logvar_max: float = 4.0
+    feature_mask: tuple[bool, ...] | None = None  # None = all features used
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class Normalisation:
+    """Affine maps baked into the graph (all float lists, JSON-able for metadata)."""
+
+    feat_mean: list[float]
+    feat_std: list[float]
+    dpc_mean: list[float]
+    dpc_std: list[float]
+    ddpc_std: list[float]  # scale of x_t - x_{t-1}
+    res_scale: list[float]  # s per corner [N]
+    out_offset: list[float] = field(default_factory=lambda: [0.0] * N_CORNERS)  # direct mode only
+    sigma_data: float = 5.0  # N, transducer noise floor added to the aleatoric variance
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def ns_multiplier(h: torch.Tensor) -> torch.Tensor:
+    """NS-Dropout multiplier H = sigmoid(h)/2 + 1/2, in (1/2, 1)."""
+    return 0.5 * torch.sigmoid(h) + 0.5
+
+
+class BayesLinear(nn.Module):
+    """Mean-field Gaussian linear layer, local reparameterisation, analytic KL to N(0, s_p^2)."""
+
+    def __init__(self, n_in: int, n_out: int, prior_sigma: float = 1.0, init_rho: float = -6.0):
+        super().__init__()
+        self.w_mu = nn.Parameter(torch.empty(n_in, n_out))
+        nn.init.kaiming_uniform_(self.w_mu.T, a=math.sqrt(5))
+        self.w_mu.data *= 0.1
+        self.b_mu = nn.Parameter(torch.zeros(n_out))
+        self.w_rho = nn.Parameter(torch.full((n_in, n_out), init_rho))
+        self.b_rho = nn.Parameter(torch.full((n_out,), init_rho))
+        self.prior_sigma = prior_sigma
+
+    def sigmas(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return F.softplus(self.w_rho), F.softplus(self.b_rho)
+
+    def forward(self, x: torch.Tensor, eps: torch.Tensor | None) -> torch.Tensor:
+        mean = x @ self.w_mu + self.b_mu
+        if eps is None:
+            return mean
+        sw, sb = self.sigmas()
+        var = (x * x) @ (sw * sw) + sb * sb
+        return mean + torch.sqrt(var + 1e-12) * eps
+
+    def kl(self) -> torch.Tensor:
+        """KL(q || p) = sum log(s_p/s_q) + (s_q^2 + mu^2) / (2 s_p^2) - 1/2."""
+        sp = self.prior_sigma
+        out = torch.zeros(())
+        for mu, s in ((self.w_mu, self.sigmas()[0]), (self.b_mu, self.sigmas()[1])):
+            out = out + (math.log(sp) - torch.log(s) + (s * s + mu * mu) / (2 * sp * sp) - 0.5).sum()
+        return out
+
+
+class DPC(nn.Module):
+    """Damper-characteristic physics conditioning: FiLM parameters from x_t, x_{t-1}."""
+
+    def __init__(self, dim: int, hidden: int, film_sizes: tuple[int, ...]):
+        super().__init__()
+        self.mlp_d = nn.Sequential(nn.Linear(2 * dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        self.mlp_g = nn.Sequential(nn.Linear(dim, hidden), nn.SiLU(), nn.Linear(hidden, hidden))
+        self.film = nn.Linear(hidden, 2 * sum(film_sizes))
+        nn.init.zeros_(self.film.weight)
+        nn.init.zeros_(self.film.bias)
+        self.sizes = film_sizes
+
+    def forward(self, x_t: torch.Tensor, dx: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        d = self.mlp_d(torch.cat([dx, x_t], -1))
+        g = torch.sigmoid(self.mlp_g(x_t))
+        gb = self.film(g * d)
+        out, i = [], 0
+        for n in self.sizes:
+            gamma = 1.0 + gb[..., i:i + n]
+            beta = gb[..., i + n:i + 2 * n]
+            out.append((gamma, beta))
+            i += 2 * n
+        return out
+
+
+class DamperBPINN(nn.Module):
+    """Main network + DPC + Bayesian output; normalisation inside (raw SI inputs)."""
+
+    def __init__(self, cfg: ModelConfig, norm: Normalisation):
+        super().__init__()
+        self.cfg = cfg
+        self.norm = norm
+        f = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        mask = torch.ones(cfg.n_features) if cfg.feature_mask is None else f([float(m) for m in cfg.feature_mask])
+        self.register_buffer("feat_mean", f(norm.feat_mean))
+        self.register_buffer("feat_istd", mask / f(norm.feat_std))  # masked features read as 0
+        self.register_buffer("dpc_mean", f(norm.dpc_mean))
+        self.register_buffer("dpc_istd", 1.0 / f(norm.dpc_std))
+        self.register_buffer("ddpc_istd", 1.0 / f(norm.ddpc_std))
+        self.register_buffer("res_scale", f(norm.res_scale))
+        self.register_buffer("out_offset", f(norm.out_offset))
+        self.register_buffer("var_floor", torch.tensor(float(norm.sigma_data) ** 2))
+        layers, n_in = [], cfg.n_features
+        for h in cfg.hidden:
+            layers.append(nn.Linear(n_in, h))
+            n_in = h
+        self.hidden = nn.ModuleList(layers)
+        n_out = 2 * N_CORNERS if cfg.aleatoric else N_CORNERS
+        self.n_out = n_out
+        if cfg.bayes:
+            self.out = BayesLinear(n_in, n_out, cfg.prior_sigma, cfg.init_rho)
+        else:
+            self.out = nn.Linear(n_in, n_out)
+            self.out.weight.data *= 0.1
+            nn.init.zeros_(self.out.bias)
+        self.dpc = DPC(cfg.dpc_dim, cfg.dpc_hidden, tuple(cfg.hidden)) if cfg.dpc else None
+
+    @property
+    def n_noise(self) -> int:
+        return int(sum(self.cfg.hidden))
+
+    def _mult(self, z: torch.Tensor, n: int) -> torch.Tensor | None:
+        if self.cfg.dropout == "ns":
+            return ns_multiplier(z)
+        if self.cfg.dropout == "standard":
+            # Inverted MC dropout driven by the same standard-normal input: keep where z > z_p.
+            # (the "noise" input is then N(0,1), and the mean pass uses the keep-all mask 1.)
+            p = self.cfg.dropout_p
+            zp = math.sqrt(2.0) * torch.erfinv(torch.tensor(2 * p - 1.0))
+            return (z > zp).to(z.dtype) / (1 - p)
+        return None
+
+    def forward(self, features: torch.Tensor, dpc_now: torch.Tensor, dpc_prev: torch.Tensor,
+                noise: torch.Tensor | None = None, wnoise: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """-> (r, logvar), each (K, B, 4) (K = 1 without noise), in residual-scale units.
+
+        noise: (K, B, H_total) pre-sigmoid NS-Dropout noise (None = mean pass);
+        wnoise: (K, B, n_out) Bayesian-layer noise (None = mean weights).
+        """
+        x = (features - self.feat_mean) * self.feat_istd
+        films = None
+        if self.dpc is not None:
+            xt = (dpc_now - self.dpc_mean) * self.dpc_istd
+            dx = (dpc_now - dpc_prev) * self.ddpc_istd
+            films = self.dpc(xt, dx)
+        h = x.unsqueeze(0)
+        j = 0
+        for i, lin in enumerate(self.hidden):
+            n = lin.out_features
+            a = lin(h)
+            if films is not None:
+                gamma, beta = films[i]
+                a = gamma * a + beta
+            a = F.silu(a)
+            if noise is not None and self.cfg.dropout != "none":
+                a = a * self._mult(noise[..., j:j + n], n)
+            elif self.cfg.dropout == "ns":
+                a = a * 0.75  # mean pass: h = 0 -> H = E[H] = 0.75
+            h = a
+            j += n
+        if self.cfg.bayes:
+            o = self.out(h, wnoise)
+        else:
+            o = self.out(h)
+        r = o[..., :N_CORNERS]
+        if self.cfg.aleatoric:
+            logvar = self.cfg.logvar_min + (self.cfg.logvar_max - self.cfg.logvar_min) * torch.sigmoid(
+                o[..., N_CORNERS:] + 2.0)
+        else:
+            logvar = torch.full_like(r, self.cfg.logvar_min)
+        return r, logvar
+
+    def fz(self, r: torch.Tensor, fz_phys: torch.Tensor) -> torch.Tensor:
+        base = fz_phys if self.cfg.residual else self.out_offset
+        return base + self.res_scale * r
+
+    def kl(self) -> torch.Tensor:
+        return self.out.kl() if self.cfg.bayes else torch.zeros(())
+
+    def aleatoric_var(self, logvar: torch.Tensor) -> torch.Tensor:
+        """Aleatoric variance in N^2: exp(logvar) s^2 + sigma_data^2."""
+        return torch.exp(logvar) * self.res_scale ** 2 + self.var_floor
+
+
+class PredictiveHead(nn.Module):
+    """The exported graph: K MC samples on the batch axis -> mean, sigma, samples (N)."""
+
+    def __init__(self, net: DamperBPINN):
+        super().__init__()
+        self.net = net
+
+    def forward(self, features, dpc_now, dpc_prev, fz_phys, noise, wnoise):
+        net = self.net
+        r, logvar = net(features, dpc_now, dpc_prev, noise, wnoise if net.cfg.bayes else None)
+        samples = net.fz(r, fz_phys.unsqueeze(0))  # (K, B, 4)
+        mean = samples.mean(0)
+        epi = ((samples - mean.unsqueeze(0)) ** 2).mean(0)
+        ale = net.aleatoric_var(logvar).mean(0)
+        return mean, torch.sqrt(epi + ale), samples
