@@ -1,0 +1,338 @@
+"""The estimation core: `SensorWindow` rows in, per-wheel Fz, sigma and a status out.
+
+One implementation for live (N = 1 per trigger) and offline (N = tens of thousands per
+batch): window -> `features.model_inputs` (linkage physics) -> backend (physics-only or
+the ONNX Damper-B-PINN) -> the fallback rule below -> `EstimateResult`.
+
+Fallback rule (per row; docs/runtime.md has the same table)
+-----------------------------------------------------------
+A channel is *usable* when its window value is finite, the validity tracker does not
+list it as invalid (stale message, SNA, out of range, stuck) and, for damper travel and
+rack, it lies inside the lookup table. A corner is *physics-ready* when its damper (and,
+for a front corner, the rack) is usable.
+
+==================  ===============================================================  ==========
+condition            output                                                           mode
+==================  ===============================================================  ==========
+model backend        model mean and sigma, all four corners                           MODEL
+loaded, did not
+raise, finite
+output, every
+model input usable
+and all 4 corners
+physics-ready
+all 4 corners        physics Fz, physics sigma (floor + rel * Fz)                     PHYSICS_
+physics-ready, but                                                                     FALLBACK
+no model / model
+raised / model
+inputs not usable
+(IMU accel or gyro,
+speed, NaN)
+>= 1 corner not      that corner: basic whole-vehicle model (static load + load       DEGRADED
+physics-ready, IMU   transfer from the accelerometer + aero), sigma x
+accel usable         `degraded_sigma_factor`; the other corners: physics
+>= 1 corner not      the physics-ready corners as above, the others NaN (SNA on       DEGRADED
+physics-ready, IMU   the bus); if no corner is physics-ready: all NaN                 / NO_OUTPUT
+accel unusable
+==================  ===============================================================  ==========
+
+Nothing is latched: every row is decided from its own inputs, so the estimate recovers
+as soon as the inputs do. A model backend that raises is caught, counted
+(`Estimator.model_errors`) and the rows fall back to physics; it never propagates.
+
+`stale_bits` is the tracker's bitmask (if given) OR what the estimator saw itself:
+NAN_INPUT for a non-finite input it needed, OUT_OF_RANGE for damper/rack travel outside
+the lookup table, MODEL (bit 10) on rows where the model was unavailable (not loaded,
+raised, or non-finite output).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .backend import Backend, BackendOutput, PhysicsBackend
+from .canio.encode import EstimatorMode
+from .canio.signals import ChannelMap
+from .canio.validity import StaleBits, ValidityStatus
+from .features import ModelInputs, model_inputs
+from .physics.basic import BasicModel
+from .physics.equilibrium import LinkageModel
+from .physics.lut import LookupTable
+from .physics.vehicle import Vehicle
+from .window import ACCEL_CHANNELS, DAMPER_CHANNELS, GYRO_CHANNELS, SensorWindow
+
+__all__ = ["EstimateResult", "Estimator", "RowValidity"]
+
+log = logging.getLogger(__name__)
+
+_MODE_MODEL = int(EstimatorMode.MODEL)
+_MODE_PHYS = int(EstimatorMode.PHYSICS_FALLBACK)
+_MODE_DEG = int(EstimatorMode.DEGRADED)
+_MODE_NONE = int(EstimatorMode.NO_OUTPUT)
+
+
+@dataclass(frozen=True)
+class RowValidity:
+    """Per-row validity for offline batches: the replay's equivalent of `ValidityStatus`.
+
+    ``bitmask`` (N,) StaleInputs bits; ``invalid`` maps a logical channel to an (N,) bool
+    mask of rows where it must not be trusted (stale message, SNA, out of range, stuck).
+    """
+
+    bitmask: np.ndarray
+    invalid: dict[str, np.ndarray] = field(default_factory=dict)
+
+    def rows(self, sl: slice | np.ndarray) -> RowValidity:
+        return RowValidity(self.bitmask[sl], {k: v[sl] for k, v in self.invalid.items()})
+
+
+@dataclass
+class EstimateResult:
+    """Estimator output for N rows (corners FL, FR, RL, RR)."""
+
+    fz: np.ndarray  # (N,4) N, NaN where no estimate
+    sigma: np.ndarray  # (N,4) N, NaN where no estimate
+    mode: np.ndarray  # (N,) int, EstimatorMode values
+    stale_bits: np.ndarray  # (N,) int, StaleInputs bitmask
+    physics_fz: np.ndarray  # (N,4) physics-only Fz (NaN where not physics-ready)
+    backend_name: str
+    t: np.ndarray | None = None  # (N,) trigger times
+
+    @property
+    def n(self) -> int:
+        return int(self.mode.shape[0])
+
+    @staticmethod
+    def concat(parts: list[EstimateResult]) -> EstimateResult:
+        if not parts:
+            raise ValueError("EstimateResult.concat: nothing to concatenate")
+        cat = np.concatenate
+        t = cat([p.t for p in parts]) if all(p.t is not None for p in parts) else None
+        return EstimateResult(cat([p.fz for p in parts]), cat([p.sigma for p in parts]),
+                              cat([p.mode for p in parts]), cat([p.stale_bits for p in parts]),
+                              cat([p.physics_fz for p in parts]), parts[0].backend_name, t)
+
+
+def _invalid_masks(status: ValidityStatus | RowValidity | None, n: int) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """(bitmask (N,), channel -> (N,) invalid) from a live status or offline row validity."""
+    if status is None:
+        return np.zeros(n, np.int64), {}
+    if isinstance(status, RowValidity):
+        return np.asarray(status.bitmask, np.int64).reshape(-1), status.invalid
+    ones = np.ones(n, bool)
+    return np.full(n, int(status.bitmask), np.int64), {ch: ones for ch in status.invalid_channels}
+
+
+class Estimator:
+    """Vehicle + lookup table + backend -> `estimate(window)`; see the module doc for the rule.
+
+    ``backend=None`` (or a `PhysicsBackend`) is physics-only: rows are at best
+    PHYSICS_FALLBACK with bit 10 (no model). ``channel_map`` is kept for callers that need
+    to know which channels exist (the service builds its decoder from it).
+    """
+
+    def __init__(self, vehicle: Vehicle, lut: LookupTable, backend: Backend | None = None,
+                 channel_map: ChannelMap | None = None, *, physics: PhysicsBackend | None = None,
+                 degraded_sigma_factor: float = 3.0, model_unavailable_reason: str | None = None) -> None:
+        self.vehicle, self.lut = vehicle, lut
+        self.channel_map = channel_map if channel_map is not None else ChannelMap.default()
+        self.linkage = LinkageModel(vehicle, lut)
+        self.basic = BasicModel(vehicle, lut, linkage=self.linkage)
+        self.physics = physics if physics is not None else PhysicsBackend()
+        self.model: Backend | None = None if isinstance(backend, PhysicsBackend) else backend
+        self.degraded_sigma_factor = float(degraded_sigma_factor)
+        self.model_unavailable_reason = model_unavailable_reason if self.model is None else None
+        self.model_errors = 0  # model.predict raised
+        self.model_bad_output = 0  # model returned a wrong shape / non-finite values
+        self.last_model_error: str | None = None
+        self.physics_errors = 0
+        self._last_log = -1e9
+
+    @property
+    def backend_name(self) -> str:
+        return getattr(self.model, "name", "model") if self.model is not None else self.physics.name
+
+    # ------------------------------------------------------------------ model call
+    def _model_predict(self, inputs: ModelInputs, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(mean, sigma, ok) for `rows`; ok False where the model failed. Never raises."""
+        m = int(rows.sum())
+        mean = np.full((m, 4), np.nan)
+        sig = np.full((m, 4), np.nan)
+        ok = np.zeros(m, bool)
+        if self.model is None or m == 0:
+            return mean, sig, ok
+        sub = inputs if m == inputs.features.shape[0] else ModelInputs(
+            inputs.features[rows], inputs.dpc_now[rows], inputs.dpc_prev[rows], inputs.fz_phys[rows],
+            inputs.valid[rows])
+        try:
+            out: BackendOutput = self.model.predict(sub)
+            mu = np.asarray(out.mean, float).reshape(m, 4)
+            sd = np.asarray(out.sigma, float).reshape(m, 4)
+        except Exception as e:  # noqa: BLE001 - a broken model must never take the estimator down
+            self.model_errors += 1
+            self.last_model_error = f"{type(e).__name__}: {e}"
+            self._log_model(f"model backend {self.backend_name!r} raised ({self.last_model_error}); "
+                            f"physics fallback (errors so far: {self.model_errors})")
+            return mean, sig, ok
+        ok = np.isfinite(mu).all(1) & np.isfinite(sd).all(1) & (sd >= 0).all(1)
+        if not ok.all():
+            self.model_bad_output += int((~ok).sum())
+            self._log_model(f"model backend {self.backend_name!r} returned non-finite output on "
+                            f"{int((~ok).sum())} row(s); physics fallback")
+        return mu, sd, ok
+
+    def _log_model(self, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_log > 5.0:  # rate-limited: a model failing at 500 Hz must not flood the log
+            self._last_log = now
+            log.warning(text)
+
+    # ------------------------------------------------------------------ estimate
+    def estimate(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None = None
+                 ) -> EstimateResult:
+        """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
+        n = window.n
+        bits, invalid = _invalid_masks(validity_status, n)
+        bits = bits.copy()
+        nan_bit = int(StaleBits.NAN_INPUT)
+        rng_bit = int(StaleBits.OUT_OF_RANGE)
+
+        def usable(name: str, values: np.ndarray) -> np.ndarray:
+            ok = np.isfinite(values)
+            bad = invalid.get(name)
+            return ok if bad is None else ok & ~bad
+
+        lut = self.lut
+        x_d = window.x_d
+        damper_ok = np.stack([usable(c, x_d[:, i]) for i, c in enumerate(DAMPER_CHANNELS)], -1)
+        nan_seen = ~np.isfinite(x_d).all(1)
+        with np.errstate(invalid="ignore"):
+            xd_in = (x_d >= lut.xd_min) & (x_d <= lut.xd_max)
+            xa_in = (window.x_a >= lut.xa_min[0]) & (window.x_a <= lut.xa_max[0])
+        rng_bad = (np.isfinite(x_d) & ~xd_in).any(1) | (np.isfinite(window.x_a) & ~xa_in)
+        damper_ok &= xd_in
+        rack_ok = usable("rack", window.x_a) & xa_in
+        nan_seen |= ~np.isfinite(window.x_a)
+        accel_ok = np.stack([usable(c, window.accel[:, i]) for i, c in enumerate(ACCEL_CHANNELS)], -1).all(1)
+        gyro_ok = np.stack([usable(c, window.gyro[:, i]) for i, c in enumerate(GYRO_CHANNELS)], -1).all(1)
+        speed_ok = usable("speed", window.speed)
+        nan_seen |= ~np.isfinite(window.accel).all(1) | ~np.isfinite(window.gyro).all(1)
+        corner_ok = damper_ok & np.stack([rack_ok, rack_ok, np.ones(n, bool), np.ones(n, bool)], -1)
+        all_ok = corner_ok.all(1)
+
+        # physics (never sees NaN: features.sensor_state substitutes them)
+        try:
+            inputs = model_inputs(self.linkage, window)
+            phys = self.physics.predict(inputs)
+            phys_fz, phys_sig = np.asarray(phys.mean, float), np.asarray(phys.sigma, float)
+        except Exception as e:  # noqa: BLE001 - treat as "no physics": basic model / NO_OUTPUT
+            self.physics_errors += 1
+            log.debug("physics failed: %s", e)
+            inputs = None
+            phys_fz = phys_sig = np.full((n, 4), np.nan)
+            corner_ok = np.zeros((n, 4), bool)
+            all_ok = np.zeros(n, bool)
+        phys_fz = np.where(corner_ok, phys_fz, np.nan)
+        phys_sig = np.where(corner_ok, phys_sig, np.nan)
+
+        fz = phys_fz.copy()
+        sigma = phys_sig.copy()
+        mode = np.where(all_ok, _MODE_PHYS, _MODE_DEG).astype(np.int64)
+
+        # model rows: physics-ready everywhere + every model input usable
+        model_bit = np.zeros(n, bool)
+        if self.model is None:
+            model_bit[:] = True
+        elif inputs is not None:
+            want = all_ok & accel_ok & gyro_ok & speed_ok & inputs.valid
+            if want.any():
+                mu, sd, ok = self._model_predict(inputs, want)
+                idx = np.flatnonzero(want)
+                good = idx[ok]
+                fz[good] = mu[ok]
+                sigma[good] = sd[ok]
+                mode[good] = _MODE_MODEL
+                model_bit[idx[~ok]] = True
+        else:
+            model_bit[:] = True
+
+        # degraded corners: basic model where the accelerometer is usable
+        need = ~corner_ok
+        if need.any():
+            basic = self.basic.fz(window.accel, window.speed)
+            fill = need & accel_ok[:, None]
+            fz = np.where(fill, basic, fz)
+            bsig = self.degraded_sigma_factor * (self.physics.sigma_floor_n + self.physics.sigma_rel * basic)
+            sigma = np.where(fill, bsig, sigma)
+            none = ~np.isfinite(fz).any(1)
+            mode[none] = _MODE_NONE
+
+        bits |= np.where(nan_seen, nan_bit, 0) | np.where(rng_bad, rng_bit, 0)
+        bits |= np.where(model_bit, int(StaleBits.MODEL), 0)
+        return EstimateResult(fz, sigma, mode, bits, phys_fz, self.backend_name, window.t)
+
+    def estimate_batched(self, window: SensorWindow, validity: RowValidity | None = None,
+                         batch: int = 20_000) -> EstimateResult:
+        """`estimate` over a long window in slices of ``batch`` rows (bounded memory)."""
+        parts = []
+        for s in range(0, max(window.n, 1), batch):
+            sl = slice(s, min(s + batch, window.n))
+            parts.append(self.estimate(window.rows(sl), validity.rows(sl) if validity is not None else None))
+        return EstimateResult.concat(parts)
+
+    def describe(self) -> dict[str, Any]:
+        return {"backend": self.backend_name, "model_errors": self.model_errors,
+                "model_bad_output": self.model_bad_output, "last_model_error": self.last_model_error,
+                "model_unavailable_reason": self.model_unavailable_reason}
+
+
+# ---------------------------------------------------------------------- construction helpers
+def default_model_path(vehicle: Vehicle) -> Path:
+    """``models/<vehicle>/damper_b_pinn.onnx``: where a trained model for the vehicle lives."""
+    return Path(vehicle.path).parent / "damper_b_pinn.onnx"
+
+
+def load_model_backend(path: str | Path | None, vehicle: Vehicle, lut: LookupTable
+                       ) -> tuple[Backend | None, str | None]:
+    """(backend, None) or (None, reason): a missing, corrupt or mismatched model is not fatal.
+
+    ``path=None`` uses `default_model_path` if that file exists. The ONNX backend module
+    is imported lazily so the physics-only estimator works without it.
+    """
+    explicit = path is not None
+    p = Path(path) if explicit else default_model_path(vehicle)
+    if not p.is_file():
+        why = "not found" if not p.exists() else "not a regular file"
+        return None, (f"{p}: model file {why}" if explicit else f"no model ({p} {why}); physics only")
+    try:
+        from . import model as model_mod
+    except ImportError as e:
+        return None, f"{p}: ONNX backend unavailable ({e})"
+    try:
+        return model_mod.OnnxBackend(p, vehicle, lut), None
+    except Exception as e:  # noqa: BLE001 - ModelError or anything onnxruntime throws
+        return None, f"{p}: {type(e).__name__}: {e}"
+
+
+def build_estimator(vehicle_path: str | Path, *, lut_path: str | Path | None = None,
+                    model_path: str | Path | None = None, channels_path: str | Path | None = None,
+                    physics_only: bool = False) -> Estimator:
+    """Vehicle file (+ table, model, channel map) -> ready Estimator; config errors raise
+    the loaders' own errors (VehicleConfigError, LutError, ChannelMapError) naming the file."""
+    from .physics.lut import lut_for
+    from .physics.vehicle import load_vehicle
+
+    vehicle = load_vehicle(vehicle_path)
+    lut = lut_for(vehicle, lut_path)
+    cmap = ChannelMap.from_toml(channels_path) if channels_path is not None else ChannelMap.default()
+    if physics_only:
+        backend, reason = None, "physics only (requested)"
+    else:
+        backend, reason = load_model_backend(model_path, vehicle, lut)
+    return Estimator(vehicle, lut, backend, cmap, model_unavailable_reason=reason)
