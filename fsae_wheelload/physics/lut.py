@@ -60,6 +60,7 @@ class LookupTable:
     xa_max: np.ndarray
     vehicle_hash: str
     path: Path | None = None
+    CHUNK = 2048
 
     def __post_init__(self) -> None:
         nd, na = self.table.shape[1], self.table.shape[2]
@@ -71,6 +72,8 @@ class LookupTable:
         object.__setattr__(self, "_mid_idx", np.array([(nd - 1) / 2, (na - 1) / 2]))
         object.__setattr__(self, "_corner_offset", np.arange(self.table.shape[0]) * nd * na)
         object.__setattr__(self, "_nbr", np.array([0, na, 1, na + 1]))
+        # A corner whose table does not change along x_a (the rear) ignores the rack.
+        object.__setattr__(self, "_steered", ~np.all(self.table[:, :, :1] == self.table[:, :, -1:], axis=(1, 2, 3)))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -83,24 +86,31 @@ class LookupTable:
         the caller decides what a state outside travel means (the live loop flags it).
         """
         x_d = np.asarray(x_d, dtype=float)
+        x_a = np.asarray(x_a, dtype=float)
+        if x_d.shape[0] > self.CHUNK:
+            # The gather touches 16 table rows per sample: chunks keep it in cache (~3x faster).
+            parts = [self.interpolate(x_d[i:i + self.CHUNK], x_a[i:i + self.CHUNK])
+                     for i in range(0, x_d.shape[0], self.CHUNK)]
+            return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         # Fractional node coordinates of x_d and x_a together: (N, 4, 2), one op per step.
         f = np.empty(x_d.shape + (2,))
         f[..., 0] = x_d
-        f[..., 1] = np.asarray(x_a, dtype=float)[..., None]
+        f[..., 1] = x_a[..., None]
         f -= self._lo
         f *= self._scale
         finite = np.isfinite(f)
-        in_range = (finite & (f >= -1e-9) & (f <= self._hi_idx + 1e-9)).all(-1)
+        inside = finite & (f >= -1e-9) & (f <= self._hi_idx + 1e-9)
+        in_range = inside[..., 0] & (inside[..., 1] | ~self._steered)  # rack is irrelevant at the rear
         f = np.where(finite, f, self._mid_idx)
         np.clip(f, 0.0, self._hi_idx, out=f)
         i = np.minimum(f.astype(np.intp), self._hi_idx.astype(np.intp) - 1)
         w = f - i
-        wi, wj = w[..., 0:1], w[..., 1:2]
-        # One gather of the 4 neighbours: flat index into (4*nd*na, F), neighbours on a new axis.
+        wi, wj = w[..., 0], w[..., 1]
+        # One gather of the 4 neighbours: flat index into (4*nd*na, F), neighbours on a new axis,
+        # then the bilinear weights as one small matmul per corner.
         idx = (self._corner_offset + i[..., 0] * self.shape[1] + i[..., 1])[..., None] + self._nbr
-        g = self._flat[idx]  # (N, 4, 4, F)
-        v = (g[..., 0, :] * ((1 - wi) * (1 - wj)) + g[..., 1, :] * (wi * (1 - wj))
-             + g[..., 2, :] * ((1 - wi) * wj) + g[..., 3, :] * (wi * wj))
+        wts = np.stack([(1 - wi) * (1 - wj), wi * (1 - wj), (1 - wi) * wj, wi * wj], -1)
+        v = np.matmul(wts[..., None, :], self._flat[idx])[..., 0, :]
         return v, in_range
 
     def field(self, values: np.ndarray, name: str) -> np.ndarray:
