@@ -21,9 +21,11 @@ def fs():
     return load_vehicle(FS_PATH)
 
 
-def test_shipped_table_matches_the_shipped_vehicle(fs):
-    lut = load_lut(MODELS / "fs_car" / "hardpoints_lut.npz", fs)
-    assert lut.vehicle_hash == fs.file_hash
+@pytest.mark.parametrize("vehicle_file", sorted(MODELS.glob("*/vehicle.toml")), ids=lambda p: p.parent.name)
+def test_every_shipped_table_matches_its_vehicle(vehicle_file):
+    v = load_vehicle(vehicle_file)
+    lut = load_lut(vehicle_file.parent / "hardpoints_lut.npz", v)
+    assert lut.vehicle_hash == v.file_hash
 
 
 def test_off_grid_accuracy_position_and_fz(fs):
