@@ -1,0 +1,224 @@
+"""Offline replay: CAN logs -> bulk decode -> windows -> batched estimate -> CSV / metrics.
+
+The same `Estimator` as the live service, fed thousands of rows per call instead of one.
+Each log is one *segment* (the paper's MaxError averages each segment's largest error).
+
+Offline validity mirrors the live `ValidityTracker` where it can be vectorised: a message
+older than its timeout (the tracker's own per-message timeouts from the DBC cycle times)
+at a trigger is stale (its bit set, its channels unusable), a value outside the DBC range
+sets OUT_OF_RANGE, NaN (SNA) is seen by the estimator itself. The *stuck* check needs the
+per-frame history and is live-only.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import os
+from collections import Counter
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .canio.database import load_database
+from .canio.decode import DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
+from .canio.encode import EstimatorMode
+from .canio.validity import StaleBits, ValidityConfig, ValidityTracker, channel_bit
+from .estimator import EstimateResult, Estimator, RowValidity
+from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
+from .window import CORNERS, SensorWindow, windows_from_streams
+
+__all__ = ["ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
+
+DEFAULT_BATCH = 20_000
+
+
+@dataclass
+class ReplayResult:
+    """Estimates of every trigger of every log, in log order."""
+
+    t: np.ndarray  # (N,) trigger time in its log's clock
+    segment: np.ndarray  # (N,) index of the log
+    estimate: EstimateResult
+    truth: np.ndarray | None  # (N,4) transducer Fz, NaN where not logged
+    frames: int
+    counters: DecodeCounters
+    logs: list[str] = field(default_factory=list)
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+    def mode_counts(self) -> dict[str, int]:
+        c = Counter(int(m) for m in self.estimate.mode)
+        return {m.name: int(c.get(int(m), 0)) for m in EstimatorMode}
+
+
+def needed_messages(estimator: Estimator) -> list[str]:
+    """Messages without which no estimate is possible: dampers (trigger), rack, accelerometer."""
+    cm = estimator.channel_map
+    return list(dict.fromkeys(cm[c].message for c in ("damper_fl", "rack", "accel_x") if c in cm))
+
+
+def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: ValidityTracker,
+                 estimator: Estimator, db: Any) -> RowValidity:
+    """Vectorised staleness / range flags at the trigger times ``t``."""
+    cm = estimator.channel_map
+    bits = np.zeros(t.shape, np.int64)
+    invalid: dict[str, np.ndarray] = {}
+    for mname in tracker.monitored_messages:
+        specs = [s for s in cm.by_message(mname) if not s.name.startswith("fz_true")]
+        msg = decoded.get(mname)
+        timeout = tracker.timeout_of(mname)
+        required = any(s.name in cm.required for s in specs)
+        if msg is None or len(msg.t) == 0:
+            if required:
+                bit = 0
+                for s in specs:
+                    bit |= int(channel_bit(s.name))
+                bits |= bit
+                for s in specs:
+                    invalid[s.name] = np.ones(t.shape, bool)
+            continue
+        idx = np.searchsorted(msg.t, t, side="right") - 1
+        last = np.where(idx >= 0, msg.t[np.clip(idx, 0, None)], -np.inf)
+        stale = (t - last) > timeout
+        stale &= idx >= 0 if not required else np.ones(t.shape, bool)
+        bit = 0
+        for s in specs:
+            bit |= int(channel_bit(s.name))
+        bits |= np.where(stale, bit, 0)
+        try:
+            dbmsg = db.get_message_by_name(mname)
+        except KeyError:
+            dbmsg = None
+        for s in specs:
+            bad = stale.copy()
+            sig = next((g for g in dbmsg.signals if g.name == s.signal), None) if dbmsg is not None else None
+            if sig is not None and sig.minimum is not None and sig.maximum is not None and s.name in msg.channels:
+                a, b = s.to_si(sig.minimum), s.to_si(sig.maximum)
+                lo, hi = min(a, b), max(a, b)
+                tol = 1e-9 * max(1.0, hi - lo)
+                vals = msg.channels[s.name][np.clip(idx, 0, None)]
+                with np.errstate(invalid="ignore"):
+                    oor = (idx >= 0) & np.isfinite(vals) & ((vals < lo - tol) | (vals > hi + tol))
+                if oor.any():
+                    bits |= np.where(oor, int(StaleBits.OUT_OF_RANGE), 0)
+                    bad |= oor
+            invalid[s.name] = bad
+    return RowValidity(bits, invalid)
+
+
+def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: str = "log",
+                  batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None,
+                  counters: DecodeCounters | None = None) -> tuple[SensorWindow, EstimateResult]:
+    """One log's `LogArrays` -> (windows, estimates)."""
+    db = db if db is not None else load_database()
+    decoded = decode_bulk(arrays.t, arrays.ids, arrays.data, arrays.dlc, flags=arrays.flags, db=db,
+                          channel_map=estimator.channel_map, counters=counters)
+    require_messages(decoded, needed_messages(estimator), source=source)
+    trigger = estimator.channel_map["damper_fl"].message
+    win = windows_from_streams(decoded, trigger=trigger)
+    tracker = ValidityTracker(db, estimator.channel_map, validity_config)
+    val = row_validity(decoded, win.t, tracker, estimator, db)
+    return win, estimator.estimate_batched(win, val, batch)
+
+
+def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *, db: Any = None,
+                batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None) -> ReplayResult:
+    """Every log through the estimator; raises LogReadError / MissingMessagesError naming the file."""
+    db = db if db is not None else load_database()
+    counters = DecodeCounters()
+    ts, segs, ests, truths = [], [], [], []
+    frames = 0
+    for i, p in enumerate(paths):
+        arr = read_log(p)
+        frames += int(arr.t.shape[0])
+        win, est = replay_arrays(arr, estimator, db=db, source=str(p), batch=batch,
+                                 validity_config=validity_config, counters=counters)
+        ts.append(win.t)
+        segs.append(np.full(win.n, i, np.int64))
+        ests.append(est)
+        truths.append(win.fz_true if win.fz_true is not None else np.full((win.n, 4), np.nan))
+    truth = np.concatenate(truths)
+    return ReplayResult(np.concatenate(ts), np.concatenate(segs), EstimateResult.concat(ests),
+                        truth if np.isfinite(truth).any() else None, frames, counters,
+                        [str(p) for p in paths])
+
+
+def metrics(r: ReplayResult) -> dict[str, Any]:
+    """Per-corner accuracy (when truth exists), mode counts and frame counts."""
+    out: dict[str, Any] = {}
+    e = r.estimate
+    if r.truth is not None:
+        vals = {
+            "rmse_n": rmse(e.fz, r.truth),
+            "max_error_n": max_error_mean_over_segments(e.fz, r.truth, r.segment),
+            "coverage_95": coverage_95(e.fz, e.sigma, r.truth),
+            "mean_sigma_n": mean_sigma(e.sigma, r.truth),
+            "nll": gaussian_nll(e.fz, e.sigma, r.truth),
+            "physics_rmse_n": rmse(e.physics_fz, r.truth),
+        }
+        for i, c in enumerate(CORNERS):
+            out[c] = {k: _num(v[i]) for k, v in vals.items()}
+    out["mode_counts"] = r.mode_counts()
+    out["frames"] = r.frames
+    out["triggers"] = r.n
+    out["decode"] = r.counters.as_dict()
+    out["backend"] = e.backend_name
+    out["segments"] = len(r.logs)
+    return out
+
+
+def _num(x: float) -> float | None:
+    x = float(x)
+    return None if math.isnan(x) else round(x, 4)
+
+
+def format_table(m: dict[str, Any]) -> str:
+    lines = []
+    if "fl" in m:
+        lines.append(f"{'corner':<7}{'RMSE [N]':>10}{'MaxError [N]':>14}{'cov95':>8}{'mean sigma':>12}"
+                     f"{'physics RMSE':>14}")
+        for c in CORNERS:
+            d = m[c]
+
+            def f(k: str, fmt: str = ".1f", d: dict = d) -> str:
+                return "n/a" if d[k] is None else format(d[k], fmt)
+            lines.append(f"{c.upper():<7}{f('rmse_n'):>10}{f('max_error_n'):>14}{f('coverage_95', '.3f'):>8}"
+                         f"{f('mean_sigma_n'):>12}{f('physics_rmse_n'):>14}")
+    else:
+        lines.append("no WheelForceTransducer frames: no accuracy metrics")
+    modes = ", ".join(f"{k} {v}" for k, v in m["mode_counts"].items())
+    lines.append(f"backend {m['backend']}; {m['frames']} frames, {m['triggers']} estimates "
+                 f"over {m['segments']} log(s); modes: {modes}")
+    return "\n".join(lines)
+
+
+def write_csv(r: ReplayResult, path: str | os.PathLike[str]) -> Path:
+    """t, segment, fz_est_*, fz_sigma_*, mode, stale_bits, fz_true_* (if logged)."""
+    p = Path(path)
+    if p.parent and not p.parent.exists():
+        p.parent.mkdir(parents=True, exist_ok=True)
+    e = r.estimate
+    cols = ["t", "segment"] + [f"fz_est_{c}" for c in CORNERS] + [f"fz_sigma_{c}" for c in CORNERS] \
+        + ["mode", "stale_bits"]
+    data = [r.t[:, None], r.segment[:, None], e.fz, e.sigma, e.mode[:, None], e.stale_bits[:, None]]
+    fmt = ["%.6f", "%d"] + ["%.2f"] * 8 + ["%d", "%d"]
+    if r.truth is not None:
+        cols += [f"fz_true_{c}" for c in CORNERS]
+        data.append(r.truth)
+        fmt += ["%.2f"] * 4
+    arr = np.concatenate([np.asarray(d, float) for d in data], axis=1)
+    buf = io.StringIO()
+    np.savetxt(buf, arr, fmt=fmt, delimiter=",", header=",".join(cols), comments="")
+    p.write_text(buf.getvalue().replace("nan", "NaN"))
+    return p
+
+
+def metrics_json(m: dict[str, Any]) -> str:
+    return json.dumps(m)

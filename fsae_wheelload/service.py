@@ -1,0 +1,377 @@
+"""The live service: python-can Bus + Notifier -> decode -> window -> Estimator -> send.
+
+Design for a small logger that must run for hours whatever the bus throws at it:
+
+* **One thread does the work.** The Notifier's receive thread calls
+  `ServiceListener.on_message_received` for every frame; per frame it only decodes
+  (`FrameDecoder`, shift/mask, ~5 us), updates the `ValidityTracker` and the
+  `WindowAssembler` (dict stores). Only a trigger (a `Dampers` frame) runs the
+  estimator (N = 1) and sends the three output frames. No hand-off queue, so no GIL
+  ping-pong between threads and no second copy of the state; the consumer keeps up with
+  the bus, which matters on python-can's `virtual` bus where a full receive queue blocks
+  the *sender*.
+* **Dropped frames** (EstimatorStatus.DroppedFrames): triggers whose estimate was skipped
+  because the service was behind - the trigger frame was already older than
+  `deadline_s` when its turn came (checked only when the frame timestamps are on the
+  wall clock, as python-can's live interfaces stamp them). The frame itself is still
+  decoded and assembled (nothing logged is lost); only that estimate is not sent, so the
+  service catches up instead of falling further behind. In fixed-rate mode a tick that
+  could not run on time counts the same way. There is no internal queue to overflow.
+* **Never raises on bus input.** Unknown IDs, wrong DLC, error/remote/FD frames are
+  counted by the decoder (``frames in = decoded + rejected``) and logged rate-limited;
+  an exception anywhere in the handler is caught and counted; `on_error` is implemented
+  (python-can's Notifier thread otherwise dies silently on a bus error) and marks the
+  bus failed, the supervisor loop then tears it down and reconnects with exponential
+  backoff. Send failures are counted and set StaleBits.BUS_ERROR (bit 11) for a while.
+* **Clean stop**: `stop()` (the CLI wires SIGINT/SIGTERM to it) stops the Notifier and
+  shuts the bus down.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import can
+
+from .canio.database import load_database
+from .canio.decode import FrameDecoder
+from .canio.encode import EstimatorMode, OutputEncoder
+from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
+from .estimator import EstimateResult, Estimator
+from .live import WindowAssembler
+from .window import SensorWindow
+
+__all__ = ["EstimatorService", "RateLimitedLog", "ServiceConfig", "ServiceListener", "ServiceStats", "make_bus_factory"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class ServiceConfig:
+    """Knobs of the live service (defaults suit 500 Hz dampers on a 1 Mbit/s bus)."""
+
+    rate_hz: float | None = None  # None: estimate on every damper frame; else fixed rate
+    deadline_s: float = 0.004  # a trigger older than this when processed is skipped (counted dropped)
+    send_timeout_s: float = 0.002
+    reconnect_min_s: float = 0.1
+    reconnect_max_s: float = 5.0
+    log_interval_s: float = 5.0  # rate limit per kind of complaint
+    stats_interval_s: float = 30.0  # periodic one-line health log (0: never)
+    poll_s: float = 0.05  # supervisor wake-up
+
+
+@dataclass
+class ServiceStats:
+    """Everything the service counts; ``frames_in == decoded + rejected`` always."""
+
+    frames_in: int = 0
+    decoded: int = 0
+    rejected: int = 0
+    triggers: int = 0
+    estimates: int = 0
+    dropped: int = 0
+    sent: int = 0
+    send_errors: int = 0
+    bus_errors: int = 0  # error frames + bus exceptions
+    reconnects: int = 0
+    connect_failures: int = 0
+    handler_errors: int = 0
+    inference_us_last: int = 0
+    inference_us_max: int = 0
+    mode_counts: dict[str, int] = field(default_factory=lambda: {m.name: 0 for m in EstimatorMode})
+    reject_reasons: dict[str, int] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class RateLimitedLog:
+    """At most one line per key per interval, with the number suppressed in between."""
+
+    def __init__(self, logger: logging.Logger, interval_s: float) -> None:
+        self.logger, self.interval = logger, interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def __call__(self, key: str, text: str, level: int = logging.WARNING) -> None:
+        now = time.monotonic()
+        last = self._last.get(key)
+        if last is not None and now - last < self.interval:
+            self._suppressed[key] = self._suppressed.get(key, 0) + 1
+            return
+        n = self._suppressed.pop(key, 0)
+        self._last[key] = now
+        self.logger.log(level, "%s%s", text, f" ({n} more suppressed)" if n else "")
+
+
+class ServiceListener(can.Listener):
+    """The Notifier's callbacks; both never raise."""
+
+    def __init__(self, service: EstimatorService) -> None:
+        self.service = service
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self.service.handle(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self.service.bus_failed(exc)
+
+    def stop(self) -> None:  # Listener API; the service owns the lifecycle
+        pass
+
+
+BusFactory = Callable[[], can.BusABC]
+
+
+def make_bus_factory(interface: str, channel: Any, bitrate: int | None = None, **kwargs: Any) -> BusFactory:
+    """``can.Bus(interface=..., channel=..., [bitrate=...])`` as a factory, for reconnects."""
+    def factory() -> can.BusABC:
+        kw = dict(kwargs)
+        if bitrate:
+            kw["bitrate"] = int(bitrate)
+        return can.Bus(interface=interface, channel=channel, **kw)
+    return factory
+
+
+class EstimatorService:
+    """Live estimator on one CAN bus; see the module doc for the design."""
+
+    def __init__(self, estimator: Estimator, bus_factory: BusFactory | None = None, *, db: Any = None,
+                 config: ServiceConfig | None = None, validity_config: ValidityConfig | None = None,
+                 on_estimate: Callable[[EstimateResult, list[can.Message]], None] | None = None) -> None:
+        self.estimator = estimator
+        self.db = db if db is not None else load_database()
+        self.config = config if config is not None else ServiceConfig()
+        cmap = estimator.channel_map
+        self.decoder = FrameDecoder(self.db, cmap)
+        self.tracker = ValidityTracker(self.db, cmap, validity_config)
+        self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message)
+        self.encoder = OutputEncoder(self.db)
+        self.bus_factory = bus_factory
+        self.bus: can.BusABC | None = None
+        self.notifier: can.Notifier | None = None
+        self.listener = ServiceListener(self)
+        self.stats = ServiceStats()
+        self.on_estimate = on_estimate
+        self.rlog = RateLimitedLog(log, self.config.log_interval_s)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._failed = threading.Event()
+        self._last_ts: float | None = None  # latest frame timestamp (the frames' clock)
+        self._last_mono = time.monotonic()
+        self._fixed = self.config.rate_hz is not None and self.config.rate_hz > 0
+        if estimator.model is None and estimator.model_unavailable_reason:
+            log.warning("model unavailable: %s -> PHYSICS_FALLBACK, status bit 10", estimator.model_unavailable_reason)
+
+    # ------------------------------------------------------------------ clock
+    def now(self) -> float:
+        """Current time on the frames' clock (latest frame stamp + monotonic time since)."""
+        if self._last_ts is None:
+            return time.time()
+        return self._last_ts + (time.monotonic() - self._last_mono)
+
+    @staticmethod
+    def _lateness(ts: float) -> float:
+        d = time.time() - ts
+        return d if -1.0 < d < 60.0 else 0.0  # frames on another clock (replays, tests): no deadline
+
+    # ------------------------------------------------------------------ per frame
+    def handle(self, msg: can.Message) -> None:
+        """Process one received frame; never raises (see module doc)."""
+        st = self.stats
+        st.frames_in += 1
+        try:
+            frame = self.decoder.decode(msg)
+            if frame is None:
+                st.rejected += 1
+                self._rejected(msg)
+                return
+            st.decoded += 1
+            ts = frame.timestamp
+            with self._lock:
+                if self._last_ts is None or ts >= self._last_ts:
+                    self._last_ts = ts
+                    self._last_mono = time.monotonic()
+                self.tracker.update(frame)
+                if not self.assembler.update(frame) or self._fixed:
+                    return
+                st.triggers += 1
+                if self._lateness(ts) > self.config.deadline_s:
+                    st.dropped += 1
+                    self.assembler.window()  # keep x_{t-1} in step; the estimate is skipped
+                    self.rlog("late", f"service behind: trigger {self._lateness(ts) * 1e3:.1f} ms late, "
+                              f"estimate skipped (dropped so far: {st.dropped})")
+                    return
+                win = self.assembler.window()
+                status = self.tracker.status(ts)
+            self._estimate_and_send(win, status, ts)
+        except Exception as e:  # noqa: BLE001 - the live loop must survive anything
+            st.handler_errors += 1
+            self.rlog("handler", f"frame handler error ({type(e).__name__}: {e}); continuing")
+
+    def _rejected(self, msg: can.Message) -> None:
+        c = self.decoder.counters
+        if getattr(msg, "is_error_frame", False):
+            self.stats.bus_errors += 1
+            self.tracker.mark_bus_error(self.now())
+            reason = "error frame"
+        elif getattr(msg, "is_remote_frame", False):
+            reason = "remote frame"
+        elif getattr(msg, "is_fd", False):
+            reason = "CAN FD frame"
+        else:
+            known = (getattr(msg, "arbitration_id", None), bool(getattr(msg, "is_extended_id", False)))
+            reason = "wrong DLC" if known in self.decoder.layouts else "unknown ID"
+        r = self.stats.reject_reasons
+        r[reason] = r.get(reason, 0) + 1
+        self.rlog(reason, f"rejected {reason} (id {getattr(msg, 'arbitration_id', '?')!r}); "
+                  f"rejected so far {c.rejected}", logging.INFO)
+
+    def _estimate_and_send(self, win: SensorWindow, status: ValidityStatus, ts: float) -> list[can.Message]:
+        st = self.stats
+        t0 = time.perf_counter()
+        res = self.estimator.estimate(win, status)
+        us = int((time.perf_counter() - t0) * 1e6)
+        st.inference_us_last = us
+        st.inference_us_max = max(st.inference_us_max, us)
+        mode = int(res.mode[0])
+        st.mode_counts[EstimatorMode(mode).name] += 1
+        st.estimates += 1
+        frames = self.encoder.encode(res.fz[0], res.sigma[0], mode, int(res.stale_bits[0]), us, st.dropped,
+                                     timestamp=ts)
+        self._send(frames)
+        if self.on_estimate is not None:
+            try:
+                self.on_estimate(res, frames)
+            except Exception as e:  # noqa: BLE001
+                self.rlog("callback", f"on_estimate callback failed: {e}")
+        return frames
+
+    def _send(self, frames: list[can.Message]) -> None:
+        bus = self.bus
+        if bus is None:
+            return
+        for m in frames:
+            try:
+                bus.send(m, timeout=self.config.send_timeout_s)
+                self.stats.sent += 1
+            except Exception as e:  # noqa: BLE001 - CanError, OSError, a bus half torn down
+                self.stats.send_errors += 1
+                self.tracker.mark_bus_error(self.now())
+                self.rlog("send", f"send failed ({type(e).__name__}: {e}); send errors {self.stats.send_errors}")
+
+    def bus_failed(self, exc: Exception) -> None:
+        """Notifier `on_error`: count, flag BUS_ERROR, ask the supervisor to reconnect."""
+        self.stats.bus_errors += 1
+        self.tracker.mark_bus_error(self.now())  # never raises: a float store
+        self.rlog("bus", f"bus error ({type(exc).__name__}: {exc}); reconnecting")
+        self._failed.set()
+        time.sleep(0.01)  # the Notifier retries recv() at once: do not spin until the supervisor acts
+
+    # ------------------------------------------------------------------ fixed-rate tick
+    def tick(self) -> list[can.Message]:
+        """One fixed-rate estimate at the current time (also usable by tests)."""
+        with self._lock:
+            now = self.now()
+            win = self.assembler.window(t=now)
+            status = self.tracker.status(now)
+        self.stats.triggers += 1
+        return self._estimate_and_send(win, status, now)
+
+    # ------------------------------------------------------------------ lifecycle
+    def _connect(self) -> bool:
+        if self.bus_factory is None:
+            raise RuntimeError("EstimatorService.run needs a bus_factory")
+        try:
+            self.bus = self.bus_factory()
+            self.notifier = can.Notifier(self.bus, [self.listener], timeout=0.1)
+        except Exception as e:  # noqa: BLE001 - interface missing, device down, server not up yet
+            self.stats.connect_failures += 1
+            self.rlog("connect", f"cannot open the CAN bus ({type(e).__name__}: {e}); retrying")
+            self._teardown()
+            return False
+        self._failed.clear()
+        log.info("listening on %s", getattr(self.bus, "channel_info", self.bus))
+        return True
+
+    def _teardown(self) -> None:
+        n, self.notifier = self.notifier, None
+        if n is not None:
+            try:
+                n.stop(timeout=1.0)
+            except Exception as e:  # noqa: BLE001
+                log.debug("notifier stop: %s", e)
+        b, self.bus = self.bus, None
+        if b is not None:
+            try:
+                b.shutdown()
+            except Exception as e:  # noqa: BLE001
+                log.debug("bus shutdown: %s", e)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._stop.is_set()
+
+    def run(self, duration: float | None = None) -> ServiceStats:
+        """Serve until `stop()` or ``duration`` seconds; reconnects with backoff on bus failure."""
+        cfg = self.config
+        end = None if duration is None else time.monotonic() + duration
+        backoff = cfg.reconnect_min_s
+        period = 1.0 / cfg.rate_hz if self._fixed else None
+        next_tick = time.monotonic()
+        next_stats = time.monotonic() + cfg.stats_interval_s if cfg.stats_interval_s > 0 else math.inf
+        first = True
+        backoff_at_connect = 0
+        try:
+            while not self._stop.is_set() and (end is None or time.monotonic() < end):
+                if self.bus is None:
+                    if not first:
+                        self.stats.reconnects += 1
+                    first = False
+                    if not self._connect():
+                        self._stop.wait(backoff)
+                        backoff = min(backoff * 2, cfg.reconnect_max_s)
+                        continue
+                    backoff_at_connect = self.stats.frames_in
+                if self._failed.is_set():
+                    self._teardown()
+                    if self.stats.frames_in > backoff_at_connect:
+                        backoff = cfg.reconnect_min_s  # it worked for a while: start over
+                    self._stop.wait(backoff)
+                    backoff = min(backoff * 2, cfg.reconnect_max_s)
+                    continue
+                now = time.monotonic()
+                if period is not None:
+                    if now >= next_tick:
+                        missed = int((now - next_tick) / period)
+                        if missed:
+                            self.stats.dropped += missed
+                        next_tick += (missed + 1) * period
+                        self.tick()
+                    self._stop.wait(max(0.0, min(next_tick - time.monotonic(), cfg.poll_s)))
+                else:
+                    self._stop.wait(cfg.poll_s)
+                if now >= next_stats:
+                    next_stats = now + cfg.stats_interval_s
+                    log.info("health: %s", self.summary())
+        finally:
+            self._teardown()
+        return self.stats
+
+    def summary(self) -> str:
+        s = self.stats
+        modes = " ".join(f"{k}={v}" for k, v in s.mode_counts.items() if v)
+        return (f"frames in {s.frames_in} (decoded {s.decoded}, rejected {s.rejected}), triggers {s.triggers}, "
+                f"estimates {s.estimates}, dropped {s.dropped}, sent {s.sent}, send errors {s.send_errors}, "
+                f"bus errors {s.bus_errors}, reconnects {s.reconnects}, inference {s.inference_us_last} us "
+                f"(max {s.inference_us_max}), modes {modes or '-'}; stale bits now "
+                f"{int(self.tracker.status(self.now()).bitmask) | int(StaleBits.NONE):#06x}")
