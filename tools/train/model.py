@@ -229,7 +229,7 @@ class DamperBPINN(nn.Module):
         r = o[..., :N_CORNERS]
         if self.cfg.aleatoric:
             logvar = self.cfg.logvar_min + (self.cfg.logvar_max - self.cfg.logvar_min) * torch.sigmoid(
-                o[..., N_CORNERS:] + 2.0)
+                o[..., N_CORNERS:] + 0.8)  # init: logvar ~ 0, var ~ s^2
         else:
             logvar = torch.full_like(r, self.cfg.logvar_min)
         return r, logvar

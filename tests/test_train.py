@@ -1,0 +1,51 @@
+"""A tiny training run on synthetic rows: the negative ELBO goes down and the net beats physics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from fsae_wheelload import features as feat  # noqa: E402
+from fsae_wheelload.window import DPC_DIM  # noqa: E402
+from tools.train.train import TrainConfig, default_config, fit, predict  # noqa: E402
+
+
+def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:
+    rng = np.random.default_rng(seed)
+    f = rng.normal(size=(n, feat.N_FEATURES))
+    now = rng.normal(size=(n, DPC_DIM))
+    prev = now - 0.1 * rng.normal(size=(n, DPC_DIM))
+    phys = 700 + 100 * f[:, :4]
+    truth = phys + 60 * np.tanh(f[:, 4:8]) + 40 * (now[:, 1:5] - prev[:, 1:5]) * 10 + rng.normal(0, 5, (n, 4))
+    lab = rng.random(n) < labelled
+    return dict(features=f, dpc_now=now, dpc_prev=prev, fz_phys=phys, fz_basic=phys, f_vert=truth.sum(1) + rng.normal(0, 30, n),
+                fz_true=np.where(lab[:, None], truth, np.nan), labelled=lab, seg=np.arange(n) // 200)
+
+
+def test_tiny_training_reduces_loss():
+    tr, va = synthetic(4000, 0), synthetic(1000, 1)
+    cfg = default_config(hidden=(32, 32), dpc_hidden=16)
+    net, hist = fit(cfg, tr, va, TrainConfig(max_steps=1000, eval_every=100, batch=256, patience=10), progress=False)
+    assert hist["loss"][-1] < hist["loss"][0]
+    m, s = predict(net, va, "linkage", k=8)
+    rmse_net = np.sqrt(np.mean((m - va["fz_true"]) ** 2))
+    rmse_phys = np.sqrt(np.mean((va["fz_phys"] - va["fz_true"]) ** 2))
+    assert rmse_net < 0.8 * rmse_phys
+    assert np.isfinite(s).all() and (s > 0).all()
+
+
+@pytest.mark.slow
+def test_cli_on_fake_dataset(tmp_path):
+    from fsae_wheelload.model import read_metadata
+    from tools.train.__main__ import main
+    from tools.train.fake import make_dataset
+
+    data = make_dataset(tmp_path / "sim", n_segments=6, seconds=3.0)
+    out = tmp_path / "m.onnx"
+    assert main(["--data", str(data), "--out", str(out), "--cache", str(tmp_path / "cache"), "--max-steps", "200",
+                 "--no-progress", "--checkpoint", str(tmp_path / "ck.pt")]) == 0
+    assert out.stat().st_size < 2_000_000
+    assert "Held-out test metrics" in (tmp_path / "model_card.md").read_text()
+    assert read_metadata(out)["training_data_hash"]

@@ -1,0 +1,209 @@
+"""python -m tools.train --data data/sim --vehicle models/fs_car/vehicle.toml --out models/fs_car/damper_b_pinn.onnx
+
+Reads every segment of the vehicle through the runtime's decoder, trains the Damper-B-PINN
+(negative ELBO, early stopping on the validation split), exports it to ONNX and writes the
+model card beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fsae_wheelload import metrics
+from fsae_wheelload.model import OnnxBackend, lut_hash
+from fsae_wheelload.features import ModelInputs
+from fsae_wheelload.physics.lut import lut_for
+from fsae_wheelload.physics.vehicle import load_vehicle
+
+from . import data as D
+from .export import export_onnx
+from .train import TrainConfig, default_config, fit
+
+
+def parse(argv: list[str] | None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(prog="python -m tools.train", description=__doc__.splitlines()[0])
+    p.add_argument("--data", default="data/sim")
+    p.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
+    p.add_argument("--lut", default=None, help="lookup table (default: beside vehicle.toml)")
+    p.add_argument("--out", default="models/fs_car/damper_b_pinn.onnx")
+    p.add_argument("--card", default=None, help="model card path (default: model_card.md beside --out)")
+    p.add_argument("--labelled-fraction", type=float, default=None)
+    p.add_argument("--epochs", type=float, default=None, help="passes over the training rows (default: step budget)")
+    p.add_argument("--max-steps", type=int, default=8000)
+    p.add_argument("--max-minutes", type=float, default=12.0)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=2, help="use every n-th 500 Hz window for training")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--hidden", default="64,64")
+    p.add_argument("--noise-sigma", type=float, default=1.0)
+    p.add_argument("--n-samples", type=int, default=32)
+    p.add_argument("--all-vehicles", action="store_true", help="also train on segments of other vehicles")
+    p.add_argument("--cache", default="data/cache")
+    p.add_argument("--checkpoint", default="checkpoints/damper_b_pinn.pt")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def load_splits(args, vehicle, lut) -> tuple[list, dict]:
+    segs = D.discover(args.data)
+    if not args.all_vehicles:
+        segs = D.select(segs, vehicle.path.parent.name)
+    if not segs:
+        raise SystemExit(f"{args.data}: no segments of vehicle {vehicle.path.parent.name}")
+    loader = D.Loader(vehicle, lut, args.cache)
+    for s in segs:
+        loader.load(s)
+    segs = D.apply_labelled_fraction(segs, args.labelled_fraction, args.seed)
+    by = {k: [s for s in segs if s.split == k] for k in ("train", "val", "test")}
+    return segs, by
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse(argv)
+    torch.set_num_threads(args.threads)
+    t0 = time.time()
+    vehicle = load_vehicle(args.vehicle)
+    lut = lut_for(vehicle, args.lut)
+    segs, by = load_splits(args, vehicle, lut)
+    tr = D.stack(by["train"], stride=args.stride)
+    va = D.stack(by["val"], stride=args.stride * 2)
+    print(f"data: {len(segs)} segments ({', '.join(f'{k} {len(v)}' for k, v in by.items())}); "
+          f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
+          f"[{time.time() - t0:.0f} s]", flush=True)
+    hidden = tuple(int(h) for h in args.hidden.split(","))
+    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma)
+    steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
+    tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed)
+    net, hist = fit(cfg, tr, va, tc, progress=not args.no_progress, checkpoint=args.checkpoint)
+    dhash = D.data_hash(segs)
+    export_onnx(net, args.out, n_samples=args.n_samples, vehicle_hash=vehicle.file_hash, lut_hash=lut_hash(lut),
+                training_data_hash=dhash, extra={"version": f"damper_b_pinn-{time.strftime('%Y%m%d')}-s{args.seed}",
+                                                 "vehicle": vehicle.name})
+    size = Path(args.out).stat().st_size
+    print(f"exported {args.out} ({size / 1024:.0f} KiB), {hist['steps']} steps, {hist['stopped']}, "
+          f"best val RMSE {hist['best_val_rmse']:.1f} N [{time.time() - t0:.0f} s]", flush=True)
+    test = evaluate_test(args.out, vehicle, lut, by["test"], args.seed)
+    card = Path(args.card) if args.card else Path(args.out).with_name("model_card.md")
+    write_card(card, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, time.time() - t0)
+    print(f"wrote {card}; test RMSE {test.get('rmse', float('nan')):.1f} N "
+          f"(physics {test.get('rmse_phys', float('nan')):.1f} N), coverage {test.get('coverage', float('nan')):.3f}")
+    return 0
+
+
+def evaluate_test(path, vehicle, lut, test_segs, seed) -> dict:
+    segs = [s for s in test_segs if s.has_truth]
+    if not segs:
+        return {}
+    be = OnnxBackend(path, vehicle, lut, seed=seed)
+    d = D.stack(segs, labelled_only=False)
+    ok = np.isfinite(d["fz_true"]).all(1)
+    d = {k: v[ok] for k, v in d.items()}
+    means, sigmas = [], []
+    for i in range(0, len(d["t"]), 8192):
+        sl = slice(i, i + 8192)
+        mi = ModelInputs(d["features"][sl], d["dpc_now"][sl], d["dpc_prev"][sl], d["fz_phys"][sl], d["valid"][sl])
+        o = be.predict(mi)
+        means.append(o.mean), sigmas.append(o.sigma)
+    m, s, y = np.concatenate(means), np.concatenate(sigmas), d["fz_true"]
+    return {"rmse": float(np.sqrt(np.mean(metrics.rmse(m, y) ** 2))),
+            "rmse_corner": metrics.rmse(m, y).tolist(),
+            "max_error": float(np.mean(metrics.max_error_mean_over_segments(m, y, d["seg"]))),
+            "rmse_phys": float(np.sqrt(np.mean(metrics.rmse(d["fz_phys"], y) ** 2))),
+            "coverage": float(np.mean(metrics.coverage_95(m, s, y))),
+            "mean_sigma": float(np.mean(metrics.mean_sigma(s, y))),
+            "nll": float(np.mean(metrics.gaussian_nll(m, s, y))), "rows": int(len(y)), "segments": len(segs)}
+
+
+def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, seconds) -> None:
+    cmd = "python -m tools.train " + " ".join(sys.argv[1:]) if sys.argv[0].endswith(("tools/train", "__main__.py")) \
+        else f"python -m tools.train --data {args.data} --vehicle {args.vehicle} --out {args.out}"
+    styles = {}
+    for s in segs:
+        styles.setdefault(s.split, {}).setdefault(s.style, 0)
+        styles[s.split][s.style] += 1
+    f = lambda x: "n/a" if x is None else f"{x:.1f}"  # noqa: E731
+    lines = [
+        "# Model card: Damper-B-PINN wheel-load estimator", "",
+        f"Generated by `{cmd}` in {seconds / 60:.1f} min on {platform.machine()} "
+        f"({torch.get_num_threads()} torch threads). File `{args.out}`, {size / 1024:.0f} KiB, one ONNX file "
+        "(opset 17), run by `fsae_wheelload.model.OnnxBackend` with onnxruntime only.", "",
+        "## What it does", "",
+        "Per 500 Hz damper trigger it estimates the vertical load Fz of each wheel and its predictive sigma. "
+        "Inputs are the runtime's `features.model_inputs` (sensor channels + the linkage physics: Fz, damper-axis "
+        "force, geometry gain, wheel travel), the DPC state x_t and x_{t-1}, and the physics Fz.", "",
+        "## Design (see docs/model.md for the full derivation)", "",
+        f"* Main MLP {list(cfg.hidden)} (SiLU) over normalised features; FiLM (gamma, beta) from the DPC module "
+        f"on every hidden layer; NS-Dropout (sigma = {cfg.noise_sigma}) after every hidden layer; mean-field "
+        f"Gaussian (Bayesian) output layer with prior N(0, {cfg.prior_sigma}^2) and analytic KL.",
+        "* Output: Fz = Fz_linkage + s * r (residual on the linkage statics, s = per-corner std of the training "
+        "residual) and an aleatoric log-variance. Residual rather than direct: the statics already explains "
+        "most of the load variance and all of its geometry; the network only has to learn what a quasi-static "
+        "model leaves out (unsprung inertia without upright accelerometers, tyre-force share errors, damper "
+        "hysteresis/friction), which keeps it small and makes it degrade towards the physics, not to nonsense, "
+        "away from the training data.",
+        "* Physics residual at collocation points (all training rows, unlabelled segments included): "
+        "(Fz_i - Fz_linkage_i)/sigma_link_i per corner and the whole-car vertical balance "
+        "(sum Fz - (m a_z + downforce))/sigma_vert. The first is the linkage statics as a prior (the network "
+        "may depart from it by about the statics' own error); the second is a Newton law the per-corner statics "
+        "does not enforce and that holds on unlabelled logs, so it carries information where there is no "
+        "transducer. sigma_phy are set from the labelled training rows (empirical Bayes): "
+        f"sigma_link = {[round(x, 1) for x in (hist.get('sigma_link') or [])]} N, sigma_vert = "
+        f"{f(hist.get('sigma_vert'))} N.",
+        f"* Prediction: {args.n_samples} MC samples (NS-Dropout noise + local-reparameterisation noise, drawn "
+        "by the caller with a seeded numpy Generator and fed as graph inputs); sigma = sqrt(var of samples + "
+        "mean aleatoric variance + sigma_data^2).", "",
+        "## Data", "",
+        f"* Source: `{args.data}` ({len(segs)} segments of vehicle `{vehicle.name}`"
+        f"{'' if not args.all_vehicles else ', all vehicles'}), read with read_log -> decode_bulk -> "
+        "windows_from_streams -> model_inputs.",
+        f"* Splits (from the manifests): " + "; ".join(f"{k}: {len(v)} segments {styles.get(k, {})}" for k, v in by.items()),
+        f"* Labelled-fraction option: {args.labelled_fraction if args.labelled_fraction is not None else 'all labelled'}; "
+        f"training rows {len(tr['t'])} (stride {args.stride}), {int(tr['labelled'].sum())} labelled.",
+        f"* Training-data hash `{dhash}` (segment names, splits, labels, log sha256).", "",
+        "## Hyper-parameters", "",
+        f"* Model: `{json.dumps(cfg.to_dict())}`",
+        f"* Training: `{json.dumps(tc.to_dict())}` (Adam, cosine LR, batch {tc.batch}, early stopping on the "
+        "validation RMSE of the mean pass)",
+        f"* Ran {hist['steps']} steps in {hist['seconds'] / 60:.1f} min, stopped by {hist['stopped']}; best "
+        f"validation RMSE {f(hist['best_val_rmse'])} N.", "",
+        "## Held-out test metrics (test split, OnnxBackend, seed "
+        f"{args.seed}, {args.n_samples} samples)", "",
+    ]
+    if test:
+        lines += [
+            "| metric | value |", "|---|---|",
+            f"| RMSE (all corners) | {f(test['rmse'])} N |",
+            f"| RMSE per corner FL/FR/RL/RR | {' / '.join(f(x) for x in test['rmse_corner'])} N |",
+            f"| MaxError (mean over segments of the max) | {f(test['max_error'])} N |",
+            f"| physics-only RMSE, same rows | {f(test['rmse_phys'])} N |",
+            f"| 95 % coverage | {test['coverage']:.3f} |",
+            f"| mean sigma | {f(test['mean_sigma'])} N |",
+            f"| Gaussian NLL | {test['nll']:.2f} nats |",
+            f"| rows / segments | {test['rows']} / {test['segments']} |", "",
+            "Full comparison with the baselines: docs/results.md (`python -m tools.bench.accuracy`).",
+        ]
+    else:
+        lines.append("(no labelled test segments)")
+    lines += ["", "## Hashes", "",
+              f"* vehicle file `{vehicle.path}`: `{vehicle.file_hash}`",
+              f"* lookup table `{lut.path}`: lut_hash `{lut_hash(lut)}` (vehicle stamp {lut.vehicle_hash})",
+              f"* training data: `{dhash}`", "",
+              "The runtime refuses the model (ModelError) if the vehicle or table hash or the feature order differ.",
+              "", "## Limits", "",
+              "* Trained on simulated data only; a real car needs transducer data for at least one test day "
+              "(use --labelled-fraction with the season's ordinary logs as unlabelled collocation data).",
+              "* Outside the training envelope the residual is not guaranteed small; sigma grows with the "
+              "epistemic spread but is not a guarantee.", ""]
+    card.write_text("\n".join(lines))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
