@@ -64,6 +64,11 @@ def _run_run(a: argparse.Namespace) -> int:
     from .service import EstimatorService, ServiceConfig, make_bus_factory
 
     _setup_logging(a.verbose)
+    import can
+
+    if a.interface not in can.VALID_INTERFACES:
+        raise UserError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
+                        f"{', '.join(sorted(can.VALID_INTERFACES))}")
     if a.rate is not None and not a.rate > 0:
         raise UserError(f"--rate: expected a positive rate in Hz, got {a.rate}")
     est = _estimator(a)

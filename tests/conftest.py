@@ -1,0 +1,50 @@
+"""Shared fixtures of the runtime tests (estimator, service, replay, demo, faults, soak).
+
+Names are prefixed ``rt_`` so they never shadow a module's own fixtures.
+"""
+
+from __future__ import annotations
+
+import socket
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+FS_CAR = REPO / "models" / "fs_car" / "vehicle.toml"
+
+
+@pytest.fixture(scope="session")
+def rt_db():
+    from fsae_wheelload.canio.database import load_database
+
+    return load_database()
+
+
+@pytest.fixture(scope="session")
+def rt_estimator():
+    """Physics-only estimator of the FS car (the model, if any, is not loaded: deterministic)."""
+    from fsae_wheelload.estimator import build_estimator
+
+    return build_estimator(FS_CAR, physics_only=True)
+
+
+@pytest.fixture(scope="session")
+def rt_messages(rt_estimator, rt_db):
+    """4 s of synthetic FS-car traffic (sensors + transducer), timestamps from 0."""
+    from fsae_wheelload.demo import synthetic_messages
+
+    return synthetic_messages(rt_estimator, duration=4.0, seed=3, db=rt_db)
+
+
+@pytest.fixture(scope="session")
+def rt_log(rt_messages, tmp_path_factory) -> Path:
+    from fsae_wheelload.demo import write_log
+
+    return write_log(rt_messages, tmp_path_factory.mktemp("rt_logs") / "synthetic.blf")
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
