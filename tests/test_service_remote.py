@@ -1,0 +1,121 @@
+"""Cross-process: service, feeder and reader in separate processes over python-can-remote on 127.0.0.1."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import FS_CAR, REPO, free_port
+
+can_remote = pytest.importorskip("can_remote", reason="python-can-remote is not installed (dev extra)")
+import can  # noqa: E402
+
+CLI = [sys.executable, "-c", "import sys; from fsae_wheelload.cli import main; sys.exit(main())"]
+FEEDER = r"""
+import sys, time, can
+url, path, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+bus = can.Bus(interface="remote", channel=url)
+t0 = time.monotonic(); first = None
+for i, m in enumerate(can.LogReader(path)):
+    if i >= n:
+        break
+    first = m.timestamp if first is None else first
+    due = t0 + (m.timestamp - first) / 4.0  # 4x real time
+    d = due - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+    bus.send(can.Message(arbitration_id=m.arbitration_id, is_extended_id=False, dlc=m.dlc, data=m.data))
+time.sleep(0.5)
+bus.shutdown()
+"""
+
+
+def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(f"can_remote server exited: {proc.stderr.read()}")
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.1)
+    raise AssertionError("can_remote server did not start listening")
+
+
+def _crc8(data: bytes) -> int:
+    crc = 0xFF
+    for b in data:
+        crc ^= b
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+    return crc ^ 0xFF
+
+
+def test_service_over_can_remote(rt_log, rt_db):
+    port = free_port()
+    chan = f"remote-{os.getpid()}"
+    url = f"ws://127.0.0.1:{port}/"
+    procs: list[subprocess.Popen] = []
+    reader = None
+    try:
+        server = subprocess.Popen([sys.executable, "-m", "can_remote", "-i", "virtual", "-c", chan,
+                                   "-H", "127.0.0.1", "-p", str(port), "-v"], cwd=REPO,
+                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        procs.append(server)
+        _wait_port(port, server)
+        svc = subprocess.Popen(CLI + ["run", "--interface", "remote", "--channel", url, "--vehicle", str(FS_CAR),
+                                      "--physics-only", "--duration", "40", "--deadline-ms", "50"],
+                               cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(svc)
+        buf = ""
+        deadline = time.monotonic() + 30
+        while "listening on" not in buf and time.monotonic() < deadline:
+            line = svc.stderr.readline()
+            if not line:
+                break
+            buf += line
+        assert "listening on" in buf, buf
+        reader = can.Bus(interface="remote", channel=url)
+        n_frames = 2500  # ~0.5 s of traffic, ~500 triggers
+        feeder = subprocess.Popen([sys.executable, "-c", FEEDER, url, str(rt_log), str(n_frames)], cwd=REPO,
+                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(feeder)
+        status = []
+        sensor = 0
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            m = reader.recv(timeout=0.5)
+            if m is None:
+                if feeder.poll() is not None and status:
+                    break
+                continue
+            if m.arbitration_id == 770:
+                status.append(bytes(m.data))
+            elif m.arbitration_id < 0x300:
+                sensor += 1
+        assert feeder.wait(30) == 0, feeder.stderr.read()
+        assert sensor == n_frames  # the reader saw the same traffic as the service
+        assert len(status) > 100
+        for d in status:
+            assert _crc8(d[:7]) == d[7]
+        alive = [d[0] >> 4 for d in status]
+        gaps = sum(1 for a, b in zip(alive, alive[1:]) if b != (a + 1) % 16)
+        assert gaps == 0
+        last = rt_db.decode_message(770, status[-1], decode_choices=False)
+        assert last["Mode"] in (1, 2)
+    finally:
+        if reader is not None:
+            reader.shutdown()
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
