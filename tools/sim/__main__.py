@@ -1,0 +1,69 @@
+"""CLI: python -m tools.sim {generate,dataset,demo-log,plots} ... (see docs/simulator.md)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .scenarios import SCENARIOS, STYLES
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.sim", description="fsae-wheelload vehicle simulator")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    g = sub.add_parser("generate", help="simulate one segment: CAN log + truth.npz + manifest.json")
+    g.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
+    g.add_argument("--scenario", default="skidpad", choices=SCENARIOS)
+    g.add_argument("--style", default="aggressive", choices=STYLES)
+    g.add_argument("--duration", type=float, default=20.0)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--out", required=True)
+    g.add_argument("--format", default="blf", choices=("blf", "asc", "log"))
+    g.add_argument("--clean", action="store_true", help="no sensor noise/bias/lag (DBC quantisation only)")
+    g.add_argument("--no-wft", action="store_true", help="leave out the WheelForceTransducer frames (unlabelled)")
+    g.add_argument("--rate", type=float, default=1000.0, help="internal rate [Hz] (>= 1000)")
+    d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
+    d.add_argument("--preset", default="default", choices=("default", "small"))
+    d.add_argument("--out", default="data/sim")
+    d.add_argument("--jobs", type=int, default=2)
+    d.add_argument("--vehicles", default=None, help="comma-separated model names, e.g. fs_car")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--format", default="blf", choices=("blf", "asc", "log"))
+    d.add_argument("--rate", type=float, default=1000.0)
+    dm = sub.add_parser("demo-log", help="write models/fs_car/demo/autocross_demo.blf (+ manifest)")
+    dm.add_argument("--out", default=None)
+    pl = sub.add_parser("plots", help="one plot per scenario type -> docs/img/sim_<scenario>.png")
+    pl.add_argument("--out", default="docs/img")
+    pl.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
+    a = ap.parse_args(argv)
+
+    from . import generate as gen
+
+    if a.cmd == "generate":
+        if a.rate < 1000:
+            ap.error("--rate must be >= 1000 Hz")
+        seg = gen.Segment(a.vehicle, a.scenario, a.style, a.seed, a.duration)
+        t0 = time.time()
+        sim, tr = gen.simulate([seg], a.rate)
+        man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, clean=a.clean, include_wft=not a.no_wft)
+        print(f"{a.out}: {man['frames']} frames, {a.duration:g} s, fz {man['stats']['fz_min']:.0f}.."
+              f"{man['stats']['fz_max']:.0f} N ({time.time() - t0:.1f} s)")
+    elif a.cmd == "dataset":
+        veh = a.vehicles.split(",") if a.vehicles else None
+        idx = gen.build_dataset(a.preset, Path(a.out), a.jobs, veh, a.seed, a.format, a.rate)
+        print(f"{a.out}: {len(idx['segments'])} segments {idx['splits']} in {idx['build_seconds']} s")
+    elif a.cmd == "demo-log":
+        man = gen.demo_log(Path(a.out) if a.out else gen.DEMO_DIR)
+        print(f"demo log: {man['frames']} frames, {man['duration_s']} s")
+    elif a.cmd == "plots":
+        from .plots import make_plots
+
+        for p in make_plots(Path(a.out), a.vehicle):
+            print(p)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

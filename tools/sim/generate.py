@@ -1,0 +1,245 @@
+"""Segments -> files: simulate batches, write CAN log + truth.npz + manifest.json; datasets; demo log."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from fsae_wheelload.physics.vehicle import load_vehicle
+
+from .model import SimConfig, Simulator
+from .scenarios import SCENARIOS, STYLES, driver_inputs, programme
+from .sensors import MESSAGES, T0_UNIX, SensorConfig, frames, save_npz, sensor_signals, write_json, write_log
+
+REPO = Path(__file__).resolve().parents[2]
+PRE_ROLL = 1.0
+TRUTH_KEYS = ("x_d", "v_d", "x_a", "fz", "fx", "fy", "accel", "gyro", "speed", "wheel_speed", "upright_accel_z",
+              "roll", "pitch", "heave", "pos", "vel", "slip_angle", "slip_ratio", "f_axis", "road", "steer",
+              "drive_torque", "brake_torque", "in_range")
+
+CORE_KEYS = ("x_d", "v_d", "x_a", "fz", "fx", "fy", "accel", "gyro", "speed", "wheel_speed", "upright_accel_z",
+             "roll", "pitch", "slip_angle", "in_range")
+_SIMS: dict[tuple, Simulator] = {}
+
+
+@dataclass
+class Segment:
+    vehicle: str  # path to vehicle.toml (as given, relative to the repo root where possible)
+    scenario: str
+    style: str
+    seed: int
+    duration: float = 20.0
+    name: str = ""
+    split: str = "unassigned"
+
+    def key(self) -> str:
+        return self.name or f"{Path(self.vehicle).parent.name}_{self.scenario}_{self.style}_s{self.seed}"
+
+
+def code_version() -> str:
+    try:
+        r = subprocess.run(["git", "describe", "--always", "--tags"], cwd=REPO, capture_output=True, text=True,
+                           timeout=5)
+        if r.returncode == 0 and r.stdout.strip():
+            return r.stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    from importlib.metadata import version
+
+    try:
+        return version("fsae-wheelload")
+    except Exception:  # noqa: BLE001
+        return "unknown"
+
+
+def _vpath(p: str) -> Path:
+    q = Path(p)
+    return q if q.is_absolute() or q.exists() else REPO / q
+
+
+def simulator(vehicle_path: str, rate_hz: float = 1000.0) -> Simulator:
+    key = (str(vehicle_path), rate_hz)
+    if key not in _SIMS:
+        _SIMS[key] = Simulator(load_vehicle(_vpath(vehicle_path)), SimConfig(rate_hz=rate_hz))
+    return _SIMS[key]
+
+
+def simulate(segments: list[Segment], rate_hz: float = 1000.0) -> tuple[Simulator, list[dict[str, np.ndarray]]]:
+    """Simulate segments of ONE vehicle (and one duration) as a batch; truth dict per segment."""
+    assert len({s.vehicle for s in segments}) == 1 and len({s.duration for s in segments}) == 1
+    sim = simulator(segments[0].vehicle, rate_hz)
+    dur = segments[0].duration
+    progs = [programme(sim, s.scenario, s.style, s.seed, dur, PRE_ROLL) for s in segments]
+    drv = driver_inputs(sim, progs, [s.seed for s in segments], [s.style for s in segments], dur, PRE_ROLL)
+    out = sim.run(drv, dur, pre_roll=PRE_ROLL)
+    return sim, [{k: out[k][:, b] for k in TRUTH_KEYS} for b in range(len(segments))]
+
+
+def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, np.ndarray], fmt: str = "blf",
+                  clean: bool = False, sensors: SensorConfig | None = None, include_wft: bool = True,
+                  log_name: str | None = None, version: str | None = None, write_truth: bool = True) -> dict:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    rate = sim.cfg.rate_hz
+    cfg = sensors or SensorConfig(clean=clean)
+    sig = sensor_signals(truth, rate, sim.v.rack_per_steer, seg.seed, cfg)
+    t, ids, data = frames(sig, include_wft=include_wft)
+    log = out_dir / (log_name or f"can.{fmt}")
+    write_log(log, t, ids, data)
+    n = truth["fz"].shape[0]
+    arrays = {"t": (np.arange(n) / rate).astype(np.float64), "rate_hz": np.array(rate)}
+    dec = max(1, int(round(rate / 100.0)))  # diagnostics at 100 Hz, the truth at the internal rate
+    arrays.update({k: v for k, v in truth.items() if k in CORE_KEYS})
+    arrays["t_diag"] = arrays["t"][::dec]
+    arrays.update({f"diag_{k}": v[::dec] for k, v in truth.items() if k not in CORE_KEYS})
+    if write_truth:
+        save_npz(out_dir / "truth.npz", arrays)
+    counts = {m: int(sig[m][0].size) for m in MESSAGES if include_wft or m != "WheelForceTransducer"}
+    fz = truth["fz"]
+    man = {
+        "segment": seg.key(),
+        "vehicle": sim.v.name,
+        "vehicle_file": str(seg.vehicle),
+        "vehicle_hash": sim.v.file_hash,
+        "vehicle_file_sha256": hashlib.sha256(_vpath(seg.vehicle).read_bytes()).hexdigest(),
+        "scenario": seg.scenario,
+        "style": seg.style,
+        "seed": seg.seed,
+        "duration_s": seg.duration,
+        "internal_rate_hz": rate,
+        "split": seg.split,
+        "code_version": version or code_version(),
+        "log": log.name,
+        "log_format": log.suffix[1:],
+        "t0_unix": T0_UNIX,
+        "clean": bool(cfg.clean),
+        "labelled": bool(include_wft),
+        "frames": int(t.size),
+        "message_counts": counts,
+        "truth_samples": int(n),
+        "stats": {"fz_min": float(fz.min()), "fz_max": float(fz.max()), "speed_mean": float(truth["speed"].mean()),
+                  "ay_max": float(np.abs(truth["accel"][:, 1]).max()), "lift_off_fraction": float((fz <= 0).mean())},
+    }
+    write_json(out_dir / "manifest.json", man)
+    return man
+
+
+# ----------------------------------------------------------------------------- datasets
+
+def vehicle_files(filter_names: list[str] | None = None) -> list[str]:
+    out = []
+    for p in sorted((REPO / "models").glob("*/vehicle.toml")):
+        if filter_names and p.parent.name not in filter_names:
+            continue
+        try:
+            load_vehicle(p)
+        except Exception as e:  # noqa: BLE001 - a colleague's file may be mid-edit: skip it, say so
+            print(f"skipping {p}: {e}")
+            continue
+        out.append(str(p.relative_to(REPO)))
+    return out
+
+
+PRESETS = {
+    # segments per vehicle x scenario x style (fs_car gets more: the shipped model trains on it)
+    "default": {"per_style": 3, "per_style_fs": 4, "duration": 20.0, "scenarios": SCENARIOS},
+    "small": {"per_style": 1, "per_style_fs": 1, "duration": 4.0, "scenarios": ("skidpad", "slalom", "rough_road")},
+}
+
+
+def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
+    """All segments of a preset, with splits by segment: per vehicle x scenario one test and one
+    validation segment (more for larger groups, ~15 % each), the rest train; deterministic."""
+    pr = PRESETS[preset]
+    segs = []
+    for vi, vp in enumerate(vehicles):
+        fs = Path(vp).parent.name == "fs_car"
+        k = pr["per_style_fs"] if fs else pr["per_style"]
+        for si, sc in enumerate(pr["scenarios"]):
+            group = []
+            for sti, st in enumerate(STYLES):
+                for j in range(k):
+                    sd = seed * 1_000_003 + vi * 10007 + si * 101 + sti * 11 + j
+                    group.append(Segment(vp, sc, st, sd, pr["duration"]))
+            rng = np.random.default_rng([seed, vi, si])
+            order = rng.permutation(len(group))
+            n = len(group)
+            n_test = max(1, int(round(0.15 * n))) if n >= 2 else 0
+            n_val = max(1, int(round(0.15 * n))) if n >= 3 else 0
+            for rank, gi in enumerate(order):
+                group[gi].split = "test" if rank < n_test else "val" if rank < n_test + n_val else "train"
+            segs += group
+    for s in segs:
+        s.name = f"{Path(s.vehicle).parent.name}/{s.scenario}/{s.style}_{s.seed}"
+    return segs
+
+
+def _job(args):
+    segs, out_root, fmt, rate, version = args
+    t0 = time.time()
+    sim, truths = simulate(segs, rate)
+    mans = []
+    for s, tr in zip(segs, truths):
+        mans.append(write_segment(Path(out_root) / s.name, s, sim, tr, fmt, version=version))
+    return mans, time.time() - t0
+
+
+def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | None = None, seed: int = 0,
+                  fmt: str = "blf", rate: float = 1000.0, batch: int = 20, progress: bool = True) -> dict:
+    from multiprocessing import get_context
+
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    vfiles = vehicle_files(vehicles)
+    segs = plan(preset, vfiles, seed)
+    version = code_version()
+    chunks = []
+    for vp in vfiles:
+        vs = [s for s in segs if s.vehicle == vp]
+        for i in range(0, len(vs), batch):
+            chunks.append((vs[i:i + batch], str(out), fmt, rate, version))
+    t0 = time.time()
+    mans = []
+    bar = tqdm(total=len(segs), desc=f"dataset {preset}", unit="seg", disable=not progress)
+    if jobs <= 1:
+        it = map(_job, chunks)
+    else:
+        pool = get_context("fork" if os.name == "posix" else "spawn").Pool(jobs)
+        it = pool.imap_unordered(_job, chunks)
+    for m, _ in it:
+        mans += m
+        bar.update(len(m))
+    bar.close()
+    if jobs > 1:
+        pool.close()
+        pool.join()
+    mans.sort(key=lambda m: m["segment"])
+    index = {
+        "preset": preset, "seed": seed, "code_version": version, "internal_rate_hz": rate,
+        "build_seconds": round(time.time() - t0, 1), "jobs": jobs,
+        "splits": {sp: sum(m["split"] == sp for m in mans) for sp in ("train", "val", "test")},
+        "segments": [{"path": m["segment"], "vehicle": m["vehicle"], "scenario": m["scenario"], "style": m["style"],
+                      "seed": m["seed"], "split": m["split"], "log": f"{m['segment']}/{m['log']}",
+                      "truth": f"{m['segment']}/truth.npz", "duration_s": m["duration_s"]} for m in mans],
+    }
+    (out / "index.json").write_text(json.dumps(index, indent=2) + "\n")
+    return index
+
+
+DEMO_DIR = REPO / "models" / "fs_car" / "demo"
+
+
+def demo_log(out_dir: Path = DEMO_DIR, seed: int = 7, duration: float = 30.0) -> dict:
+    seg = Segment("models/fs_car/vehicle.toml", "autocross", "aggressive", seed, duration, name="autocross_demo",
+                  split="demo")
+    sim, truths = simulate([seg])
+    return write_segment(out_dir, seg, sim, truths[0], "blf", log_name="autocross_demo.blf", write_truth=False)
