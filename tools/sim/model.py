@@ -179,7 +179,7 @@ class Simulator:
         # Rack -> road-wheel angle slope (front mean) at the design ride height, for the driver.
         g1, _ = self.tab.interpolate(np.zeros((1, 4)), np.array([1e-3]))
         g0, _ = self.tab.interpolate(np.zeros((1, 4)), np.array([-1e-3]))
-        st = lambda g: g[0, :2, SF["steer"]].mean()  # noqa: E731
+        st = lambda g: g[0, :2, SF["steer"]].mean()
         self.steer_per_rack = float((st(g1) - st(g0)) / 2e-3)
         self.rack_max = 0.97 * v.rack_travel
         self.delta_max = abs(self.steer_per_rack) * self.rack_max

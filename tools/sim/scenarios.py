@@ -229,7 +229,7 @@ def programme(sim: Simulator, scenario: str, style: str, seed: int, duration: fl
             amp = min(amp, 0.95 * sim.delta_max)
             ramp = 0.12 if agg else 0.4
             prof = np.clip(t / ramp, 0, 1) * (t < 9) + 0.0
-            step = lambda t0: np.clip((t - t0) / ramp, 0, 1)  # noqa: E731
+            step = lambda t0: np.clip((t - t0) / ramp, 0, 1)
             prof = step(1.0) - step(8.0) - step(11.0) + step(18.0)
             steer_ol = amp * prof * rng.choice([-1.0, 1.0])
         else:
