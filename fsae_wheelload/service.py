@@ -176,6 +176,11 @@ class EstimatorService:
             return time.time()
         return self._last_ts + (time.monotonic() - self._last_mono)
 
+    def _mark_time(self) -> float:
+        """When a bus problem happened, on the frames' clock: the latest frame's stamp (so the
+        next trigger's status, evaluated at its own stamp, never sees the mark in its future)."""
+        return self._last_ts if self._last_ts is not None else time.time()
+
     @staticmethod
     def _lateness(ts: float) -> float:
         d = time.time() - ts
@@ -219,7 +224,9 @@ class EstimatorService:
         c = self.decoder.counters
         if getattr(msg, "is_error_frame", False):
             self.stats.bus_errors += 1
-            self.tracker.mark_bus_error(self.now())
+            ts = getattr(msg, "timestamp", None)
+            ok = isinstance(ts, float) and math.isfinite(ts) and (self._last_ts is None or abs(ts - self._last_ts) < 1.0)
+            self.tracker.mark_bus_error(ts if ok else self._mark_time())
             reason = "error frame"
         elif getattr(msg, "is_remote_frame", False):
             reason = "remote frame"
@@ -263,13 +270,13 @@ class EstimatorService:
                 self.stats.sent += 1
             except Exception as e:  # noqa: BLE001 - CanError, OSError, a bus half torn down
                 self.stats.send_errors += 1
-                self.tracker.mark_bus_error(self.now())
+                self.tracker.mark_bus_error(self._mark_time())
                 self.rlog("send", f"send failed ({type(e).__name__}: {e}); send errors {self.stats.send_errors}")
 
     def bus_failed(self, exc: Exception) -> None:
         """Notifier `on_error`: count, flag BUS_ERROR, ask the supervisor to reconnect."""
         self.stats.bus_errors += 1
-        self.tracker.mark_bus_error(self.now())  # never raises: a float store
+        self.tracker.mark_bus_error(self._mark_time())  # never raises: a float store
         self.rlog("bus", f"bus error ({type(exc).__name__}: {exc}); reconnecting")
         self._failed.set()
         time.sleep(0.01)  # the Notifier retries recv() at once: do not spin until the supervisor acts

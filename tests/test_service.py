@@ -12,14 +12,13 @@ import time
 import can
 import numpy as np
 import pytest
+from conftest import FS_CAR, REPO
 
 from fsae_wheelload.canio.decode import FrameDecoder
 from fsae_wheelload.canio.encode import OutputEncoder
 from fsae_wheelload.canio.validity import StaleBits, ValidityTracker
 from fsae_wheelload.live import WindowAssembler
 from fsae_wheelload.service import EstimatorService, ServiceConfig, make_bus_factory
-
-from conftest import FS_CAR, REPO
 
 OUT_IDS = {768, 769, 770}
 CLI = [sys.executable, "-c", "import sys; from fsae_wheelload.cli import main; sys.exit(main())"]

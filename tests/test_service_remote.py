@@ -9,11 +9,12 @@ import sys
 import time
 
 import pytest
-
 from conftest import FS_CAR, REPO, free_port
 
 can_remote = pytest.importorskip("can_remote", reason="python-can-remote is not installed (dev extra)")
-import can  # noqa: E402
+import itertools
+
+import can
 
 CLI = [sys.executable, "-c", "import sys; from fsae_wheelload.cli import main; sys.exit(main())"]
 FEEDER = r"""
@@ -105,7 +106,7 @@ def test_service_over_can_remote(rt_log, rt_db):
         for d in status:
             assert _crc8(d[:7]) == d[7]
         alive = [d[0] >> 4 for d in status]
-        gaps = sum(1 for a, b in zip(alive, alive[1:]) if b != (a + 1) % 16)
+        gaps = sum(1 for a, b in itertools.pairwise(alive) if b != (a + 1) % 16)
         assert gaps == 0
         last = rt_db.decode_message(770, status[-1], decode_choices=False)
         assert last["Mode"] in (1, 2)
