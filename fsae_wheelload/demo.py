@@ -257,8 +257,12 @@ def _table(r: DemoResult, elapsed: float, total: float, service: EstimatorServic
 
 def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float = 1.0, duration: float | None = None,
              plot: Path | None = None, out=sys.stdout, refresh_s: float = 0.25, channel: str | None = None,
-             quiet: bool = False) -> tuple[DemoResult, EstimatorService]:
-    """Play ``messages`` onto a virtual bus, serve them live, collect and show the answers."""
+             quiet: bool = False, deadline_s: float = 0.05) -> tuple[DemoResult, EstimatorService]:
+    """Play ``messages`` onto a virtual bus, serve them live, collect and show the answers.
+
+    ``deadline_s`` is looser than the service default (4 ms): feeder, service and reader
+    share one interpreter (one GIL) here, which a logger running only the service does not.
+    """
     db = load_database()
     chan = channel or f"fsae-demo-{os.getpid()}-{time.monotonic_ns()}"
     if duration is not None and messages:
@@ -266,7 +270,7 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
         messages = [m for m in messages if m.timestamp <= t_end]
     # rx queues unbounded (python-can default): a slow reader must not block the feeder
     service = EstimatorService(estimator, make_bus_factory("virtual", chan), db=db,
-                               config=ServiceConfig(stats_interval_s=0))
+                               config=ServiceConfig(stats_interval_s=0, deadline_s=deadline_s))
     reader_bus = can.Bus(interface="virtual", channel=chan)
     reader = _Reader(db)
     notifier = can.Notifier(reader_bus, [reader], timeout=0.1)
