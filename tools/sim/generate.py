@@ -149,7 +149,7 @@ def vehicle_files(filter_names: list[str] | None = None) -> list[str]:
 
 PRESETS = {
     # segments per vehicle x scenario x style (fs_car gets more: the shipped model trains on it)
-    "default": {"per_style": 3, "per_style_fs": 4, "duration": 20.0, "scenarios": SCENARIOS},
+    "default": {"per_style": 2, "per_style_fs": 4, "duration": 20.0, "scenarios": SCENARIOS},
     "small": {"per_style": 1, "per_style_fs": 1, "duration": 4.0, "scenarios": ("skidpad", "slalom", "rough_road")},
 }
 
@@ -192,7 +192,7 @@ def _job(args):
 
 
 def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | None = None, seed: int = 0,
-                  fmt: str = "blf", rate: float = 1000.0, batch: int = 20, progress: bool = True) -> dict:
+                  fmt: str = "blf", rate: float = 1000.0, batch: int = 40, progress: bool = True) -> dict:
     from multiprocessing import get_context
 
     from tqdm import tqdm

@@ -248,6 +248,7 @@ class Simulator:
         a_l = np.zeros((B, 4))  # relaxed slip angle
         k_l = np.zeros((B, 4))  # relaxed slip ratio
         fy_prev = np.zeros((B, 4))
+        wdot = np.zeros((B, 4))
         s_trav = np.full(B, 20.0)  # distance along the road profile (20 m run-in)
         cache: dict[float, tuple] = {}
         for b in range(B):
@@ -411,8 +412,9 @@ class Simulator:
             gbx, gby = G * th, -G * phi
 
             # ================= suspension force elements
-            f_static = axis_model(xd, zeros4)
-            f_damp = axis_model(xd, vd) - f_static
+            f2 = axis_model(np.stack([xd, xd]), np.stack([zeros4, vd]))  # one call: (static, total)
+            f_static = f2[0]
+            f_damp = f2[1] - f_static
             f_lag = f_lag + (f_damp - f_lag) * lag_a
             f_axis = (f_static + f_lag + fric * np.tanh(vd / veps)
                       + ktop * (np.maximum(xd - xd_stop_hi, 0.0) - np.maximum(xd_stop - xd, 0.0)))
@@ -470,7 +472,8 @@ class Simulator:
             mzz = (rcx * fby - rcy * fbx + rwx * uy - rwy * ux + mz).sum(1)
             # gyroscopic: - w x I w
             rhs[:, 3, 0] = mx - (q * Izz * r - r * Iyy * q)
-            rhs[:, 4, 0] = my - (r * Ixx * p - p * Izz * r)
+            # wheel-spin reaction: the body supplies -d(I_w omega)/dt about y (previous step's omega')
+            rhs[:, 4, 0] = my - (r * Ixx * p - p * Izz * r) - (Iw * wdot).sum(1)
             rhs[:, 5, 0] = mzz - (p * Iyy * q - q * Ixx * p)
             rhs[:, 6:, 0] = Qg + (mlx * (gbx[:, None] - cenx) + mly * (gby[:, None] - ceny)
                                   + mlz * (-G - cenz))
@@ -514,7 +517,8 @@ class Simulator:
             vd = vd + dt * qdd
             # wheel spin: brake as friction torque (tanh), rolling resistance as a moment
             m_rr = rr * fz * R * np.tanh(vx_h / forces.V_RR)
-            omega = omega + dt * (t_drive - t_brake * np.tanh(omega / 0.5) - fxw * R - m_rr) / Iw
+            wdot = (t_drive - t_brake * np.tanh(omega / 0.5) - fxw * R - m_rr) / Iw
+            omega = omega + dt * wdot
             # ================= update positions
             cpsi, spsi = np.cos(psi), np.sin(psi)
             X = X + dt * (cpsi * u - spsi * vy)

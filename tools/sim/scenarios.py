@@ -338,3 +338,26 @@ def driver_inputs(sim: Simulator, progs: list[Programme], seeds: list[int], styl
         v0=np.array([pg.v0 for pg in progs]),
         road_left=rl, road_right=rrd, road_ds=ROAD_DS,
     )
+
+
+def manual_inputs(sim: Simulator, v_ref_t: np.ndarray, steer_ol: np.ndarray | None = None,
+                  radius: float | None = None, closed_loop: bool = True, road: tuple | None = None,
+                  style: str = "smooth", length: float = 3000.0) -> DriverInputs:
+    """One segment with a hand-made programme (tests): straight path or a circle of `radius`
+    (left turn), speed target in time, optional open-loop steering; flat road unless given."""
+    n = int(length / PATH_DS)
+    if radius is None:
+        path = np.stack([np.arange(n) * PATH_DS, np.zeros(n)], -1)
+    else:
+        path = path_from_curvature(np.full(n, 1.0 / radius))
+    nt = v_ref_t.size
+    st = STYLE[style]
+    n_road = int(length / ROAD_DS) + 2
+    rl, rr = (np.zeros(n_road), np.zeros(n_road)) if road is None else road
+    return DriverInputs(
+        path_xy=path[None], path_ds=PATH_DS, v_ref_s=np.full((1, n), float(v_ref_t[0])),
+        v_ref_t=v_ref_t[None], steer_ol=(np.zeros(nt) if steer_ol is None else steer_ol)[None],
+        steer_noise=np.zeros((1, nt)), closed_loop=np.array([closed_loop]), speed_by_time=np.array([True]),
+        lookahead_s=np.array([st.lookahead]), steer_tau=np.array([st.steer_tau]), speed_kp=np.array([st.kp]),
+        brake_max_g=np.array([st.brake_max]), drive_max_g=np.array([st.drive_max]), start_index=np.array([0]),
+        v0=np.array([float(v_ref_t[0])]), road_left=rl[None], road_right=rr[None], road_ds=ROAD_DS)

@@ -1,0 +1,79 @@
+"""Simulator output: CAN log decodes back to the sensor channels; same seed -> identical files;
+the scenario catalog runs without NaN or negative Fz; ISO 8608 road PSD."""
+
+import numpy as np
+import pytest
+
+from fsae_wheelload.canio.decode import decode_bulk, read_log
+from tools.sim import generate as gen
+from tools.sim.road import ISO8608, psd_slope, road_pair
+from tools.sim.scenarios import SCENARIOS, STYLES
+from tools.sim.sensors import MESSAGES, SensorConfig, sensor_signals
+
+FS = "models/fs_car/vehicle.toml"
+LSB = {"Dampers": 1e-5, "Steering": 1e-5, "ImuAccel": 1e-3, "ImuGyro": np.deg2rad(0.01), "WheelSpeeds": 0.01,
+       "VehicleSpeed": 0.01, "UprightAccel": 0.01, "WheelForceTransducer": 0.5}
+
+
+@pytest.fixture(scope="module")
+def segment(tmp_path_factory):
+    seg = gen.Segment(FS, "slalom", "aggressive", 5, 3.0)
+    sim, tr = gen.simulate([seg])
+    return seg, sim, tr[0], tmp_path_factory.mktemp("sim")
+
+
+@pytest.mark.parametrize("fmt", ["blf", "asc", "log"])
+def test_can_log_decodes_to_sensor_channels(segment, fmt):
+    seg, sim, truth, tmp = segment
+    out = tmp / fmt
+    gen.write_segment(out, seg, sim, truth, fmt)
+    la = read_log(out / f"can.{fmt}")
+    dec = decode_bulk(la.t, la.ids, la.data, la.dlc, flags=la.flags)
+    ref = sensor_signals(truth, sim.cfg.rate_hz, sim.v.rack_per_steer, seg.seed, SensorConfig())
+    for msg in MESSAGES:
+        t_ref, vals = ref[msg]
+        t_dec, ch = dec[msg]
+        assert len(t_dec) == len(t_ref)
+        np.testing.assert_allclose(t_dec - t_dec[0], t_ref - t_ref[0], atol=2e-6)
+        for name, v in vals.items():
+            lsb = LSB[msg] if name != "steer_wheel" else np.deg2rad(0.1)
+            assert np.max(np.abs(ch[name] - v)) <= 0.5 * lsb + 1e-9, (msg, name)
+
+
+def test_same_seed_bit_identical(tmp_path):
+    seg = gen.Segment(FS, "autocross", "smooth", 11, 2.0)
+    for d in ("a", "b"):
+        sim, tr = gen.simulate([seg])
+        gen.write_segment(tmp_path / d, seg, sim, tr[0], "blf")
+        gen.write_segment(tmp_path / d, seg, sim, tr[0], "asc", log_name="can.asc")
+    for f in ("can.blf", "can.asc", "truth.npz", "manifest.json"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes(), f
+
+
+def test_fs_catalog_runs_clean():
+    segs = [gen.Segment(FS, sc, st, i, 3.0) for i, sc in enumerate(SCENARIOS) for st in STYLES]
+    _, trs = gen.simulate(segs)
+    for s, tr in zip(segs, trs):
+        assert all(np.isfinite(v).all() for v in tr.values() if v.dtype.kind == "f"), s.key()
+        assert tr["fz"].min() >= 0.0 and tr["fz"].max() < 20 * 700, s.key()
+        assert tr["in_range"].mean() > 0.99, s.key()
+
+
+@pytest.mark.slow
+def test_whole_catalog_runs_clean():
+    for vp in gen.vehicle_files():
+        segs = [gen.Segment(vp, sc, st, i, 6.0) for i, sc in enumerate(SCENARIOS) for st in STYLES]
+        _, trs = gen.simulate(segs)
+        for s, tr in zip(segs, trs):
+            assert all(np.isfinite(v).all() for v in tr.values() if v.dtype.kind == "f"), s.key()
+            assert tr["fz"].min() >= 0.0, s.key()
+            assert tr["speed"].min() > 0.5, s.key()  # nobody spun to a stop
+
+
+@pytest.mark.parametrize("cls", "ABCD")
+def test_iso8608_psd(cls):
+    zl, zr = road_pair(np.random.default_rng(1), 4000.0, 0.05, cls, 1.5, run_in=0.0)
+    for z in (zl, zr):
+        k, gd0 = psd_slope(z, 0.05)
+        assert abs(k + 2.0) < 0.1
+        assert abs(gd0 / ISO8608[cls] - 1) < 0.15
