@@ -25,5 +25,5 @@ def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
 def test_demo_cli_no_arguments_style(tmp_path, capsys):
     assert main(["demo", "--speed", "2", "--duration", "2", "--plot", str(tmp_path / "d.png")]) == 0
     out = capsys.readouterr().out
-    assert "estimates received" in out and "physics only" in out or "ONNX model" in out
+    assert "estimates received" in out and ("physics only" in out or "ONNX model" in out)
     assert (tmp_path / "d.png").is_file()
