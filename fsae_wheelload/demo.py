@@ -269,7 +269,9 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
         t_end = messages[0].timestamp + duration
         messages = [m for m in messages if m.timestamp <= t_end]
     # rx queues unbounded (python-can default): a slow reader must not block the feeder
-    service = EstimatorService(estimator, make_bus_factory("virtual", chan), db=db,
+    # preserve_timestamps: each output frame carries its trigger's (Dampers frame's) time, so the
+    # truth comparison below is not smeared by the service's queueing delay
+    service = EstimatorService(estimator, make_bus_factory("virtual", chan, preserve_timestamps=True), db=db,
                                config=ServiceConfig(stats_interval_s=0, deadline_s=deadline_s))
     reader_bus = can.Bus(interface="virtual", channel=chan)
     reader = _Reader(db)

@@ -71,7 +71,7 @@ def test_service_over_can_remote(rt_log, rt_db):
         procs.append(server)
         _wait_port(port, server)
         svc = subprocess.Popen(CLI + ["run", "--interface", "remote", "--channel", url, "--vehicle", str(FS_CAR),
-                                      "--physics-only", "--duration", "40", "--deadline-ms", "50"],
+                                      "--physics-only", "--duration", "90", "--deadline-ms", "1e6"],
                                cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(svc)
         buf = ""
@@ -89,12 +89,11 @@ def test_service_over_can_remote(rt_log, rt_db):
         procs.append(feeder)
         status = []
         sensor = 0
-        deadline = time.monotonic() + 60
-        while time.monotonic() < deadline:
+        n_trig = sum(1 for i, m in enumerate(can.LogReader(str(rt_log))) if i < n_frames and m.arbitration_id == 256)
+        deadline = time.monotonic() + 75  # generous: a loaded CI box; no shedding (--deadline-ms 1e6)
+        while time.monotonic() < deadline and not (len(status) >= n_trig and sensor >= n_frames):
             m = reader.recv(timeout=0.5)
             if m is None:
-                if feeder.poll() is not None and status:
-                    break
                 continue
             if m.arbitration_id == 770:
                 status.append(bytes(m.data))
@@ -102,7 +101,7 @@ def test_service_over_can_remote(rt_log, rt_db):
                 sensor += 1
         assert feeder.wait(30) == 0, feeder.stderr.read()
         assert sensor == n_frames  # the reader saw the same traffic as the service
-        assert len(status) > 100
+        assert len(status) == n_trig  # one answer per Dampers frame, across three processes
         for d in status:
             assert _crc8(d[:7]) == d[7]
         alive = [d[0] >> 4 for d in status]

@@ -76,7 +76,8 @@ def _check(svc, sent, ticks, growth, bound):
 
 
 def test_soak_five_simulated_minutes(rt_estimator, rt_db, rt_messages):
-    svc, sent, ticks, growth = soak(rt_estimator, rt_db, rt_messages, 300.0)
+    # untraced first half (fast), tracemalloc over the second half: growth over 150 simulated s
+    svc, sent, ticks, growth = soak(rt_estimator, rt_db, rt_messages, 300.0, warmup_s=150.0)
     assert sent > 600_000
     _check(svc, sent, ticks, growth, 256 * 1024)
 

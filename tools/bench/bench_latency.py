@@ -15,6 +15,8 @@ GIL with the service here; on the logger the service runs alone.
 from __future__ import annotations
 
 import argparse
+import logging
+import os
 import sys
 import threading
 import time
@@ -25,7 +27,7 @@ import numpy as np
 from tools.bench.bench_replay import machine
 
 
-def run_one(est, rate: float, background: float, seconds: float, chan: str) -> dict:
+def run_one(est, rate: float, background: float, seconds: float, chan: str, deadline_s: float = 0.004) -> dict:
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.demo import synthetic_messages
     from fsae_wheelload.service import EstimatorService, ServiceConfig, make_bus_factory
@@ -44,7 +46,7 @@ def run_one(est, rate: float, background: float, seconds: float, chan: str) -> d
         cpu["t1"] = t
 
     svc = EstimatorService(est, make_bus_factory("virtual", chan, preserve_timestamps=True), db=db,
-                           config=ServiceConfig(stats_interval_s=0, deadline_s=0.05), on_estimate=on_est)
+                           config=ServiceConfig(stats_interval_s=0, deadline_s=deadline_s), on_estimate=on_est)
     th = threading.Thread(target=svc.run, daemon=True)
     th.start()
     while svc.bus is None:
@@ -106,13 +108,15 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--rates", type=float, nargs="+", default=[500.0, 1000.0])
     ap.add_argument("--background", type=float, default=4000.0)
+    ap.add_argument("--deadline-ms", type=float, default=4.0, help="service deadline (default: the service's 4 ms)")
     ap.add_argument("--switch-interval", type=float, default=0.0005,
                     help="sys.setswitchinterval for this process (3 busy threads share the GIL)")
     a = ap.parse_args()
     from fsae_wheelload.estimator import build_estimator
 
     sys.setswitchinterval(a.switch_interval)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
+    logging.getLogger("fsae_wheelload.service").setLevel(logging.ERROR)
     configs = [("physics", build_estimator("models/fs_car/vehicle.toml", physics_only=True))]
     model = build_estimator("models/fs_car/vehicle.toml")
     if model.model is not None:
@@ -121,7 +125,7 @@ def main() -> None:
         print(f"(no ONNX model run: {model.model_unavailable_reason})")
     for name, est in configs:
         for rate in a.rates:
-            r = run_one(est, rate, a.background, a.seconds, f"bench-{name}-{rate}")
+            r = run_one(est, rate, a.background, a.seconds, f"bench-{name}-{rate}", a.deadline_ms / 1e3)
             lat = r["lat"] * 1e6
             st = r["stats"]
             c = r["cpu"]
@@ -130,7 +134,7 @@ def main() -> None:
                   f"p50 {np.percentile(lat, 50):7.0f} us  p99 {np.percentile(lat, 99):7.0f} us  "
                   f"max {lat.max():7.0f} us  | estimate (inference) last {st.inference_us_last} us, "
                   f"service CPU/estimate {cpu_us:.0f} us | triggers {st.triggers} dropped {st.dropped} "
-                  f"frames in {st.frames_in}")
+                  f"frames in {st.frames_in}; load average {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":
