@@ -103,20 +103,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--log", type=Path, default=Path("out/bench/replay_1M.blf"))
+    ap.add_argument("--model", action="store_true", help="use the ONNX model if present (default: physics only)")
     ap.add_argument("--naive-frames", type=int, help="limit the naive loop to the first N frames (extrapolated)")
     a = ap.parse_args()
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.estimator import build_estimator
     from fsae_wheelload.replay import replay_logs, write_csv
 
-    est = build_estimator("models/fs_car/vehicle.toml")
+    est = build_estimator("models/fs_car/vehicle.toml", physics_only=not a.model)
     db = load_database()
     a.log.parent.mkdir(parents=True, exist_ok=True)
     if not a.log.is_file():
         t0 = time.perf_counter()
         make_log(est, a.log, a.frames)
         print(f"generated {a.log} in {time.perf_counter() - t0:.1f} s")
-    print(f"machine: {machine()}")
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
     print(f"backend: {est.backend_name}")
     t0 = time.perf_counter()
     r = replay_logs([a.log], est)
