@@ -10,15 +10,15 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from fsae_wheelload import features as feat  # noqa: E402
-from fsae_wheelload.features import ModelInputs  # noqa: E402
-from fsae_wheelload.model import ModelError, OnnxBackend, lut_hash, read_metadata  # noqa: E402
-from fsae_wheelload.physics.lut import load_lut  # noqa: E402
-from fsae_wheelload.physics.vehicle import load_vehicle  # noqa: E402
-from fsae_wheelload.window import DPC_DIM  # noqa: E402
-from tools.train.export import export_onnx, torch_predict  # noqa: E402
-from tools.train.losses import PhysicsWeights, elbo_terms  # noqa: E402
-from tools.train.model import DPC, BayesLinear, DamperBPINN, ModelConfig, Normalisation, ns_multiplier  # noqa: E402
+from fsae_wheelload import features as feat
+from fsae_wheelload.features import ModelInputs
+from fsae_wheelload.model import ModelError, OnnxBackend, lut_hash, read_metadata
+from fsae_wheelload.physics.lut import load_lut
+from fsae_wheelload.physics.vehicle import load_vehicle
+from fsae_wheelload.window import DPC_DIM
+from tools.train.export import export_onnx, torch_predict
+from tools.train.losses import PhysicsWeights, elbo_terms
+from tools.train.model import DPC, BayesLinear, DamperBPINN, ModelConfig, Normalisation, ns_multiplier
 
 ROOT = Path(__file__).resolve().parents[1]
 VEH = ROOT / "models" / "fs_car" / "vehicle.toml"

@@ -7,9 +7,9 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from fsae_wheelload import features as feat  # noqa: E402
-from fsae_wheelload.window import DPC_DIM  # noqa: E402
-from tools.train.train import TrainConfig, default_config, fit, predict  # noqa: E402
+from fsae_wheelload import features as feat
+from fsae_wheelload.window import DPC_DIM
+from tools.train.train import TrainConfig, default_config, fit, predict
 
 
 def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:

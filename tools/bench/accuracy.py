@@ -338,7 +338,7 @@ def write_results(args, cmd, res, ours, te, y, ok, test_segs, total):
     score = {r.name: {c: sc(r, sel) for c, sel in cols.items()} for r in res}
     phys = score["Physics-only linkage"]["all"][0]
     det = score["Deterministic PINN"]["all"][0]
-    f = lambda x: "–" if not np.isfinite(x) else f"{x:.1f}"  # noqa: E731
+    f = lambda x: "–" if not np.isfinite(x) else f"{x:.1f}"
     lines = [
         "# Wheel-load accuracy on held-out simulated segments", "",
         f"Command: `{cmd}`", "",
@@ -375,7 +375,7 @@ def write_results(args, cmd, res, ours, te, y, ok, test_segs, total):
                   for c in cols}
     cov = float(np.nanmean(metrics.coverage_95(ours.mean[ok], ours.sigma[ok], y[ok])))
     frac = score.get("Damper-B-PINN, 10 % labelled", {}).get("all", (np.nan,))[0]
-    yes = lambda b: "**met**" if b else "**missed**"  # noqa: E731
+    yes = lambda b: "**met**" if b else "**missed**"
     lines += ["", "## Targets (issue 5)", "", "| Target | Value | |", "|---|---|---|"]
     for c in cols:
         lines.append(f"| lowest RMSE, column {c} (best baseline {f(best_other[c])}) | {f(o[c][0])} | "

@@ -77,7 +77,7 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
 def torch_predict(net: DamperBPINN, inputs: dict, noise: np.ndarray, wnoise: np.ndarray) -> tuple[np.ndarray, ...]:
     """Reference torch evaluation of the exported graph (for the parity test)."""
     head = PredictiveHead(net).eval()
-    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
     with torch.no_grad():
         out = head(t(inputs["features"]), t(inputs["dpc_now"]), t(inputs["dpc_prev"]), t(inputs["fz_phys"]),
                    t(noise), t(wnoise))

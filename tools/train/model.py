@@ -153,7 +153,7 @@ class DamperBPINN(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.norm = norm
-        f = lambda v: torch.tensor(v, dtype=torch.float32)  # noqa: E731
+        f = lambda v: torch.tensor(v, dtype=torch.float32)
         mask = torch.ones(cfg.n_features) if cfg.feature_mask is None else f([float(m) for m in cfg.feature_mask])
         self.register_buffer("feat_mean", f(norm.feat_mean))
         self.register_buffer("feat_istd", mask / f(norm.feat_std))  # masked features read as 0

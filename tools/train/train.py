@@ -80,7 +80,7 @@ def physics_weights(tr: dict, base: str, weight: float) -> PhysicsWeights:
 
 
 def to_tensors(d: dict, base: str) -> dict[str, torch.Tensor]:
-    f = lambda a: torch.as_tensor(np.asarray(a, np.float32))  # noqa: E731
+    f = lambda a: torch.as_tensor(np.asarray(a, np.float32))
     return {"features": f(d["features"]), "dpc_now": f(d["dpc_now"]), "dpc_prev": f(d["dpc_prev"]),
             "fz_phys": f(base_fz(d, base)), "fz_link": f(base_fz(d, base)), "f_vert": f(d["f_vert"]),
             "fz_true": f(np.nan_to_num(d["fz_true"])), "labelled": torch.as_tensor(d["labelled"].astype(bool))}
