@@ -203,27 +203,33 @@ class Estimator:
         nan_bit = int(StaleBits.NAN_INPUT)
         rng_bit = int(StaleBits.OUT_OF_RANGE)
 
-        def usable(name: str, values: np.ndarray) -> np.ndarray:
+        def usable(names: tuple[str, ...], values: np.ndarray) -> np.ndarray:
+            """Finite and not flagged by the validity tracker, per column of ``values``."""
             ok = np.isfinite(values)
-            bad = invalid.get(name)
-            return ok if bad is None else ok & ~bad
+            for i, name in enumerate(names):
+                bad = invalid.get(name)
+                if bad is not None:
+                    ok[:, i] &= ~bad
+            return ok
 
         lut = self.lut
         x_d = window.x_d
-        damper_ok = np.stack([usable(c, x_d[:, i]) for i, c in enumerate(DAMPER_CHANNELS)], -1)
-        nan_seen = ~np.isfinite(x_d).all(1)
+        x_a = window.x_a[:, None]
+        damper_fin = np.isfinite(x_d)
         with np.errstate(invalid="ignore"):
             xd_in = (x_d >= lut.xd_min) & (x_d <= lut.xd_max)
-            xa_in = (window.x_a >= lut.xa_min[0]) & (window.x_a <= lut.xa_max[0])
-        rng_bad = (np.isfinite(x_d) & ~xd_in).any(1) | (np.isfinite(window.x_a) & ~xa_in)
-        damper_ok &= xd_in
-        rack_ok = usable("rack", window.x_a) & xa_in
-        nan_seen |= ~np.isfinite(window.x_a)
-        accel_ok = np.stack([usable(c, window.accel[:, i]) for i, c in enumerate(ACCEL_CHANNELS)], -1).all(1)
-        gyro_ok = np.stack([usable(c, window.gyro[:, i]) for i, c in enumerate(GYRO_CHANNELS)], -1).all(1)
-        speed_ok = usable("speed", window.speed)
-        nan_seen |= ~np.isfinite(window.accel).all(1) | ~np.isfinite(window.gyro).all(1)
-        corner_ok = damper_ok & np.stack([rack_ok, rack_ok, np.ones(n, bool), np.ones(n, bool)], -1)
+            xa_in = ((x_a >= lut.xa_min[0]) & (x_a <= lut.xa_max[0]))[:, 0]
+        damper_ok = usable(DAMPER_CHANNELS, x_d) & xd_in
+        rack_fin = np.isfinite(window.x_a)
+        rack_ok = usable(("rack",), x_a)[:, 0] & xa_in
+        rng_bad = (damper_fin & ~xd_in).any(1) | (rack_fin & ~xa_in)
+        accel_fin, gyro_fin = np.isfinite(window.accel), np.isfinite(window.gyro)
+        accel_ok = usable(ACCEL_CHANNELS, window.accel).all(1)
+        gyro_ok = usable(GYRO_CHANNELS, window.gyro).all(1)
+        speed_ok = usable(("speed",), window.speed[:, None])[:, 0]
+        nan_seen = ~(damper_fin.all(1) & rack_fin & accel_fin.all(1) & gyro_fin.all(1))
+        corner_ok = damper_ok.copy()
+        corner_ok[:, :2] &= rack_ok[:, None]
         all_ok = corner_ok.all(1)
 
         # physics (never sees NaN: features.sensor_state substitutes them)

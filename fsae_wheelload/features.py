@@ -38,14 +38,23 @@ class ModelInputs:
     valid: np.ndarray  # (N,) every input finite
 
 
+_REST_ACCEL = np.array([0.0, 0.0, 9.80665])
+
+
+def _finite(x: np.ndarray, fill: float | np.ndarray = 0.0) -> np.ndarray:
+    """x with non-finite entries replaced; returns x itself when all are finite (the live
+    case: np.nan_to_num costs ~25 us a call on a logger-class CPU)."""
+    ok = np.isfinite(x)
+    return x if ok.all() else np.where(ok, x, fill)
+
+
 def sensor_state(w: SensorWindow) -> SensorState:
     """The physics' view of a window; NaNs replaced so the physics never sees them
     (rows with NaN inputs are flagged invalid by `model_inputs`)."""
-    accel = np.where(np.isfinite(w.accel), w.accel, [0.0, 0.0, 9.80665])
+    upright = w.upright_accel if np.isfinite(w.upright_accel).any() else None
     return SensorState(
-        x_d=np.nan_to_num(w.x_d), v_d=np.nan_to_num(w.v_d), x_a=np.nan_to_num(w.x_a), accel=accel,
-        yaw_rate=np.nan_to_num(w.gyro[:, 2]), speed=np.nan_to_num(w.speed),
-        upright_accel_z=w.upright_accel if np.isfinite(w.upright_accel).any() else None)
+        x_d=_finite(w.x_d), v_d=_finite(w.v_d), x_a=_finite(w.x_a), accel=_finite(w.accel, _REST_ACCEL),
+        yaw_rate=_finite(w.gyro[:, 2]), speed=_finite(w.speed), upright_accel_z=upright)
 
 
 def model_inputs(model: LinkageModel, w: SensorWindow) -> ModelInputs:

@@ -76,6 +76,12 @@ def damper_rate(x_hist: np.ndarray, t_hist: np.ndarray) -> np.ndarray:
     samples the rate is 0 (the damper force then falls back to its static part).
     """
     t = t_hist - t_hist[:, -1:]
+    if np.isfinite(t).all() and np.isfinite(x_hist).all():
+        # Every sample present (the normal case): the plain least-squares slope.
+        tc = t - t.mean(1, keepdims=True)
+        stt = (tc * tc).sum(1)[:, None]
+        slope = (tc[..., None] * x_hist).sum(1) / np.where(stt > 1e-12, stt, 1.0)
+        return np.where(stt > 1e-12, slope, 0.0)
     ok = np.isfinite(t)[..., None] & np.isfinite(x_hist)
     w = ok.astype(float)
     n = w.sum(1)

@@ -302,28 +302,25 @@ class LinkageModel:
         """(c_x, c_y) = (Fx/Fz, Fy/Fz) per wheel: axle totals split by the Magic Formula at Fz."""
         v = self.vehicle
         fy_axle, fx_tot, braking, _ = totals
-        fz = np.maximum(fz, 1.0)
-        fz_ax = fz.reshape(-1, 2, 2)
-        fz_axle = fz_ax.sum(-1, keepdims=True)
+        fz_ax = np.maximum(fz, 1.0).reshape(-1, 2, 2)
+        fz_axle = fz_ax.sum(-1)
         # Both wheels of an axle share the slip angle (same x; Ackermann neglected): a
-        # linearised reference slip, then Fy_i proportional to Fy0(alpha_ref, Fz_i).
-        c_alpha = forces.lateral_stiffness(v.tyre, fz_ax).sum(-1)
-        alpha = np.clip(fy_axle / np.maximum(c_alpha, 1.0), -self.alpha_peak, self.alpha_peak)
-        w = forces.lateral_force(v.tyre, alpha[..., None], fz_ax)
-        wsum = w.sum(-1, keepdims=True)
-        ok = np.abs(wsum) > 1e-6
-        share = np.where(ok, w / np.where(ok, wsum, 1.0), fz_ax / fz_axle)
-        fy = (fy_axle[..., None] * share).reshape(-1, 4)
-        # Longitudinal: braking by the bias, driving on the driven axles; within an axle by load.
+        # linearised reference slip, then Fy_i proportional to Fy0(alpha_ref, Fz_i). The
+        # weights vanish only where Fy_axle does, and then so does every share.
+        w = forces.axle_lateral_weights(v.tyre, fy_axle, fz_ax, self.alpha_peak)
+        wsum = w.sum(-1)
+        c_y = (fy_axle / np.where(wsum == 0.0, 1.0, wsum))[..., None] * w / fz_ax
+        # Longitudinal: braking by the bias, driving on the driven axles; within an axle by
+        # load, so both wheels of an axle carry the same Fx/Fz.
         if v.front.driven and v.rear.driven:
-            drive_front = fz_axle[:, 0, 0] / fz_axle.sum((1, 2))
+            drive_front = fz_axle[:, 0] / fz_axle.sum(-1)
         else:
             drive_front = 1.0 if v.front.driven else 0.0
         front_share = np.where(braking, v.brake_bias_front, drive_front)
-        fx_ax = np.stack([fx_tot * front_share, fx_tot * (1 - front_share)], -1)
-        fx = (fx_ax[..., None] * fz_ax / fz_axle).reshape(-1, 4)
+        c_x = np.stack([fx_tot * front_share, fx_tot * (1 - front_share)], -1) / fz_axle
         # A near-lifted wheel would get an absurd force/load ratio; no tyre exceeds mu ~ 3.
-        return np.clip(fx / fz, -3.0, 3.0), np.clip(fy / fz, -3.0, 3.0)
+        c_x = np.minimum(np.maximum(np.repeat(c_x, 2, axis=1), -3.0), 3.0)
+        return c_x, np.minimum(np.maximum(c_y.reshape(-1, 4), -3.0), 3.0)
 
     def unsprung_specific_force(self, s: "SensorState") -> np.ndarray:
         """a_u - g for each upright (N,4,3): the upright accelerometer's z where fitted,

@@ -226,6 +226,24 @@ def lateral_force(tyre: Tyre, alpha: np.ndarray, fz: np.ndarray) -> np.ndarray:
     return np.where(lifted, 0.0, _mf(by, cy, dy, ey, alpha))
 
 
+def axle_lateral_weights(tyre: Tyre, fy_axle: np.ndarray, fz: np.ndarray, alpha_peak: float) -> np.ndarray:
+    """Fy0(alpha_ref, Fz_i) for the two wheels of each axle, at the axle's reference slip.
+
+    alpha_ref = Fy_axle / sum_i Ky(Fz_i), clipped to the peak slip: the linearised slip both
+    wheels of an axle share. fy_axle (N,2), fz (N,2,2) > 0. The same formulas as
+    `lateral_stiffness` and `lateral_force` (sin 2 atan u = 2u / (1 + u^2)), fused into a
+    few numpy calls because the live loop evaluates this twice per trigger.
+    """
+    u = fz * (1.0 / (tyre.pky2 * tyre.fz0))
+    inv = 1.0 / (1.0 + u * u)
+    ky = (2.0 * tyre.pky1 * tyre.fz0) * (u * inv)
+    alpha = np.minimum(np.maximum(fy_axle / np.maximum(ky.sum(-1), 1.0), -alpha_peak), alpha_peak)
+    mu = np.maximum(tyre.pdy1 + tyre.pdy2 * (fz * (1.0 / tyre.fz0) - 1.0), _EPS)
+    c, e = tyre.pcy1, min(tyre.pey1, 1.0)
+    bx = ((2.0 * tyre.pky1 / (tyre.pky2 * c)) * inv / mu) * alpha[..., None]
+    return mu * fz * np.sin(c * np.arctan(bx - e * (bx - np.arctan(bx))))
+
+
 def lateral_stiffness(tyre: Tyre, fz: ArrayLike) -> np.ndarray:
     """Cornering stiffness Ky = dFy/dalpha at alpha = 0, kappa = 0 [N/rad]; 0 when lifted.
 
