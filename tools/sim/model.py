@@ -219,7 +219,6 @@ class Simulator:
         kt, ct = self.kt, self.ct
         m = self.m
         tyre = v.tyre
-        left = np.array([True, False, True, False])
 
         # ---- state
         X = np.zeros(B)
@@ -299,27 +298,84 @@ class Simulator:
         if record_fields is not None:
             out = {k: a for k, a in out.items() if k in record_fields}
 
+        # ---- constants of the step, hoisted out of the loop. Every expression below keeps the
+        # operation order of the reference formulas (docs/simulator.md), so results are bit-identical
+        # to the straightforward per-component code; the speed comes from fewer, larger numpy calls
+        # (x/y/z stacked on a leading axis), preallocated buffers and inlined package helpers.
         A = np.zeros((B, 10, 10))
         A[:, 0:3, 0:3] = m * np.eye(3)
-        eye4 = np.arange(4)
+        Af = A.reshape(B, 100)
+        diag_c = (6 + np.arange(4)) * 11  # flat indices of the corner diagonal
         rhs = np.zeros((B, 10, 1))
+        rhs_v = rhs[:, :, 0]
         lag_a = 1.0 - np.exp(-dt / cfg.damper_lag_s)
-        axis_model = lm._axis_force
-        arb_k = lm.arb * cfg.arb_compliance
+        am = lm._axis_force
+        a_pre, a_rate, a_gap, a_bs, a_bs3 = am.preload, am.rate, am.gap, am.bs_rate, am.bs_rate3
+        b_knot, b_dk, r_knot, r_dk = am.bump_knot, am.bump_dk, am.reb_knot, am.reb_dk
+        neg_arb = -(lm.arb * cfg.arb_compliance)
         csign = lm.k.carrier_sign
         fric = self.friction
         veps = cfg.friction_v_eps
         ktop = cfg.topout_rate_n_per_m
         xd_stop = self.xd_lo + cfg.topout_margin_m
         xd_stop_hi = self.xd_hi - cfg.topout_margin_m
+        xd_lo, xd_hi = self.xd_lo, self.xd_hi
         rr = tyre.rolling_resistance
-        cgx, cgy, cgz = cg
+        cgx = cg[0]
+        cg3 = cg[:, None, None]
         Ixx, Iyy, Izz = np.diag(Is)
         copx, copy_, copz = self.cop
-        zeros4 = np.zeros((B, 4))
-        ones = np.ones(B)
         opp = [1, 0, 3, 2]
-        xd_rng = (self.xd_lo, self.xd_hi)
+        R1, R2 = [1, 2, 0], [2, 0, 1]  # cyclic component shifts: (a x b)_i = a_R1 b_R2 - a_R2 b_R1
+        M6a, M6b = [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]  # second moments xx yy zz xy xz yz
+        ms, df_coef, drag_coef, cla_pitch = self.ms, self.df_coef, self.drag_coef, self.cla_pitch
+        cs_steer, sig_lat, sig_long = self.cs, self.sig_lat, self.sig_long
+        x_rear_cg = self.x_rear - cgx
+        L, rack_max, steer_per_rack = self.L, self.rack_max, self.steer_per_rack
+        mu_peak_g, power, n_driven, driven = self.mu_peak * G, self.power, self.n_driven, self.driven
+        brake_split, drive_inboard, brakes_inboard = self.brake_split, self.drive_inboard, self.brakes_inboard
+        kp_ = self.kappa_peak
+        drv_rate = cfg.driver_rate_hz
+        dt_tau = dt / drv.steer_tau
+        V_MIN, V_RR, EPS = forces.V_MIN, forces.V_RR, forces._EPS
+        solve = np.linalg._umath_linalg.solve
+        # tyre (package magic_formula, inlined with the same arithmetic)
+        fz0 = tyre.fz0
+        pdx1, pdx2, pdy1, pdy2 = tyre.pdx1, tyre.pdx2, tyre.pdy1, tyre.pdy2
+        pcx1, pcy1, pkx1, pky2 = tyre.pcx1, tyre.pcy1, tyre.pkx1, tyre.pky2
+        two_pky1 = 2.0 * tyre.pky1
+        pky2_fz0 = tyre.pky2 * tyre.fz0
+        c2 = np.array([pcx1, pcy1])[:, None, None]
+        e2 = np.array([min(tyre.pex1, 1.0), min(tyre.pey1, 1.0)])[:, None, None]
+        rb2 = np.array([tyre.rbx1, tyre.rby1])[:, None, None]
+        trail0, qbz1 = tyre.trail0, tyre.qbz1
+        SK = np.empty((2, B, 4))  # (kappa, alpha): MF inputs
+        SA = np.empty((2, B, 4))  # (alpha, kappa): combined-slip weights
+        MFb = np.empty((2, B, 4))
+        MFd = np.empty((2, B, 4))
+        # geometry lookup (package LookupTable.interpolate, inlined: same arithmetic, no chunking,
+        # states are finite by construction)
+        t_lo, t_scale, t_hi = tab._lo, tab._scale, tab._hi_idx
+        t_hi_eps = tab._hi_idx + 1e-9
+        t_hi_i = tab._hi_idx.astype(np.intp) - 1
+        t_off, t_nbr, t_na, t_flat = tab._corner_offset, tab._nbr, tab.shape[1], tab._flat
+        t_unsteered = ~tab._steered
+        fbuf = np.empty((B, 4, 2))
+        wts = np.empty((B, 4, 4))
+        wts4 = wts[..., None, :]
+        # road under the contact points: both tracks in one table, row per (segment, side)
+        assert drv.road_left.shape == drv.road_right.shape
+        NR = drv.road_left.shape[1]
+        road_flat = np.stack([drv.road_left, drv.road_right], 1).reshape(-1)
+        road_base = (2 * bi[:, None] + np.array([0, 1, 0, 1])) * NR
+        road_ds = drv.road_ds
+        road_top = NR - 1.000001
+        # body-frame external force / moment buffers
+        Fb = np.empty((3, B, 4))
+        Gc = np.empty((3, B, 4))
+        gvec = np.empty((3, B, 1))
+        gvec[2] = -G
+        bcol = bi[:, None]
 
         for step in range(n_tot):
             # ================= driver (zero-order hold at the driver rate)
@@ -329,68 +385,94 @@ class Simulator:
                 spd = np.maximum(u, 0.5)
                 cpsi, spsi = np.cos(psi), np.sin(psi)
                 # rear-axle reference point for pure pursuit
-                xr = X + cpsi * (self.x_rear - cgx)
-                yr = Y + spsi * (self.x_rear - cgx)
-                cand = np.clip(idx[:, None] + win, 0, NP - 1)
-                ex_all = pts[bi[:, None], cand, 0] - xr[:, None]
-                ey_all = pts[bi[:, None], cand, 1] - yr[:, None]
+                xr = X + cpsi * x_rear_cg
+                yr = Y + spsi * x_rear_cg
+                cand = np.minimum(np.maximum(idx[:, None] + win, 0), NP - 1)
+                pc = pts[bcol, cand]
+                ex_all = pc[..., 0] - xr[:, None]
+                ey_all = pc[..., 1] - yr[:, None]
                 j = np.argmin(ex_all * ex_all + ey_all * ey_all, 1)
                 idx = cand[bi, j]
-                look = np.maximum(drv.lookahead_s * spd, 2.5 * self.L)
-                it = np.clip(idx + (look / drv.path_ds).astype(np.intp), 0, NP - 1)
-                tx, ty = pts[bi, it, 0] - xr, pts[bi, it, 1] - yr
+                look = np.maximum(drv.lookahead_s * spd, 2.5 * L)
+                it = np.minimum(np.maximum(idx + (look / drv.path_ds).astype(np.intp), 0), NP - 1)
+                pt = pts[bi, it]
+                tx, ty = pt[:, 0] - xr, pt[:, 1] - yr
                 lx = cpsi * tx + spsi * ty
                 ly = -spsi * tx + cpsi * ty
                 ld2 = np.maximum(lx * lx + ly * ly, 1e-6)
-                d_pp = np.arctan(2.0 * self.L * ly / ld2)
+                d_pp = np.arctan(2.0 * L * ly / ld2)
                 # lateral error at the rear axle (left +) for the integral (understeer) term
                 ex, ey = ex_all[bi, j], ey_all[bi, j]
                 e_lat = spsi * ex - cpsi * ey
-                e_int = np.clip(e_int + e_lat / cfg.driver_rate_hz, -2.0, 2.0)
+                e_int = np.minimum(np.maximum(e_int + e_lat / drv_rate, -2.0), 2.0)
                 d_cl = d_pp - 0.03 * e_int
                 delta = np.where(drv.closed_loop, d_cl, drv.steer_ol[:, kk]) + drv.steer_noise[:, kk]
-                x_a_cmd = np.clip(delta / self.steer_per_rack, -self.rack_max, self.rack_max)
+                x_a_cmd = np.minimum(np.maximum(delta / steer_per_rack, -rack_max), rack_max)
                 # speed: PI on a previewed target + drag feed-forward
-                ipv = np.clip(idx + (0.6 * spd / drv.path_ds).astype(np.intp), 0, NP - 1)
+                ipv = np.minimum(np.maximum(idx + (0.6 * spd / drv.path_ds).astype(np.intp), 0), NP - 1)
                 v_ref = np.where(drv.speed_by_time, drv.v_ref_t[:, kk], drv.v_ref_s[bi, ipv])
                 ev = v_ref - u
-                v_int = np.clip(v_int + ev / cfg.driver_rate_hz, -3.0, 3.0)
-                f_cmd = m * drv.speed_kp * (ev + 0.3 * v_int) + self.drag_coef * u * u
+                v_int = np.minimum(np.maximum(v_int + ev / drv_rate, -3.0), 3.0)
+                f_cmd = m * drv.speed_kp * (ev + 0.3 * v_int) + drag_coef * u * u
                 # friction-circle driver: less throttle/brake the more lateral grip is in use
-                use = np.abs(u * r) / (self.mu_peak * G)
+                use = np.abs(u * r) / mu_peak_g
                 circ = np.maximum(1.0 - (use / 0.8) ** 2, 0.0) + 0.02
-                f_cmd = np.clip(f_cmd, -drv.brake_max_g * m * G * circ,
-                                np.minimum(drv.drive_max_g * m * G * circ, self.power / spd))
+                f_cmd = np.minimum(np.maximum(f_cmd, -drv.brake_max_g * m * G * circ),
+                                   np.minimum(drv.drive_max_g * m * G * circ, power / spd))
                 # traction control / ABS: cut the wheel torque beyond 1.3x the peak slip ratio
-                kp_ = self.kappa_peak
-                tc = np.clip(1.0 - 3.0 * (k_l - kp_) / kp_, 0.0, 1.0)
-                abs_ = np.clip(1.0 - 3.0 * (-k_l - 1.3 * kp_) / kp_, 0.0, 1.0)
-                t_drive = (np.maximum(f_cmd, 0.0) / self.n_driven)[:, None] * self.driven * R * tc
-                t_brake = np.maximum(-f_cmd, 0.0)[:, None] * self.brake_split * R * abs_
-                t_inb_d = t_drive * self.drive_inboard
-                t_inb_b = t_brake * self.brakes_inboard
+                tc = np.minimum(np.maximum(1.0 - 3.0 * (k_l - kp_) / kp_, 0.0), 1.0)
+                abs_ = np.minimum(np.maximum(1.0 - 3.0 * (-k_l - 1.3 * kp_) / kp_, 0.0), 1.0)
+                t_drive = (np.maximum(f_cmd, 0.0) / n_driven)[:, None] * driven * R * tc
+                t_brake = np.maximum(-f_cmd, 0.0)[:, None] * brake_split * R * abs_
+                t_inb_d = t_drive * drive_inboard
+                t_inb_b = t_brake * brakes_inboard
             # steering actuator: first-order lag
-            x_a = x_a + (x_a_cmd - x_a) * (dt / drv.steer_tau)
+            x_a = x_a + (x_a_cmd - x_a) * dt_tau
 
-            # ================= geometry (package table, reduced fields)
-            geo, in_range = tab.interpolate(xd, x_a)
-            wcx, wcy, wcz = geo[..., 0], geo[..., 1], geo[..., 2]
-            cpx, cpy, cpz = geo[..., 3], geo[..., 4], geo[..., 5]
-            steer = geo[..., 6] + self.cs * fy_prev
-            lfx, lfy, lfz = geo[..., 8], geo[..., 9], geo[..., 10]
-            jx, jy, jz = geo[..., 16], geo[..., 17], geo[..., 18]
-            rwx, rwy, rwz = wcx - cgx, wcy - cgy, wcz - cgz
-            rcx, rcy, rcz = cpx - cgx, cpy - cgy, cpz - cgz
+            # ================= geometry (package table, reduced fields): bilinear in (x_d, x_a)
+            fbuf[..., 0] = xd
+            fbuf[..., 1] = x_a[:, None]
+            fbuf -= t_lo
+            fbuf *= t_scale
+            inside = (fbuf >= -1e-9) & (fbuf <= t_hi_eps)
+            np.maximum(fbuf, 0.0, out=fbuf)
+            np.minimum(fbuf, t_hi, out=fbuf)
+            ii = np.minimum(fbuf.astype(np.intp), t_hi_i)
+            w = fbuf - ii
+            omw = 1 - w
+            wi, wj, oi, oj = w[..., 0], w[..., 1], omw[..., 0], omw[..., 1]
+            np.multiply(oi, oj, out=wts[..., 0])
+            np.multiply(wi, oj, out=wts[..., 1])
+            np.multiply(oi, wj, out=wts[..., 2])
+            np.multiply(wi, wj, out=wts[..., 3])
+            gidx = (t_off + ii[..., 0] * t_na + ii[..., 1])[..., None] + t_nbr
+            geo = np.matmul(wts4, t_flat[gidx])[..., 0, :]
+            gT = geo.transpose(2, 0, 1).copy()  # (F, B, 4): one contiguous row per field
+            rw = gT[0:3] - cg3  # wheel centre - CG
+            rc = gT[3:6] - cg3  # contact point - CG
+            rwx, rwy, rwz = rw
+            rcx, rcy = rc[0], rc[1]
+            cpx, cpz = gT[3], gT[5]
+            steer = gT[6] + cs_steer * fy_prev
+            lf = gT[8:11]
+            J = gT[16:19]
+            jx, jy, jz = J
             P, Qr, Rr = p[:, None], q[:, None], r[:, None]
 
             # ================= tyre vertical: road under the contact point
-            s_w = s_trav[:, None] + cpx
-            zl, gl = _interp_rows(drv.road_left, drv.road_ds, s_w)
-            zr, gr = _interp_rows(drv.road_right, drv.road_ds, s_w)
-            z_road = np.where(left, zl, zr)
-            dz_road = np.where(left, gl, gr) * u[:, None]
-            h_cp = zc[:, None] + cpz + phi[:, None] * rcy - th[:, None] * rcx
-            hd_cp = zd[:, None] + P * rcy - Qr * rcx + geo[..., 19] * vd
+            fr_ = (s_trav[:, None] + cpx) / road_ds
+            np.maximum(fr_, 0.0, out=fr_)
+            np.minimum(fr_, road_top, out=fr_)
+            ir = fr_.astype(np.intp)
+            wr = fr_ - ir
+            ir += road_base
+            ra = road_flat[ir]
+            rd = road_flat[ir + 1] - ra
+            z_road = ra + rd * wr
+            dz_road = rd / road_ds * u[:, None]
+            PH, TH = phi[:, None], th[:, None]
+            h_cp = zc[:, None] + cpz + PH * rcy - TH * rcx
+            hd_cp = zd[:, None] + P * rcy - Qr * rcx + gT[19] * vd
             defl = z_road - h_cp
             fz = np.where(defl > 0.0, np.maximum(kt * defl + ct * (dz_road - hd_cp), 0.0), 0.0)
 
@@ -399,85 +481,117 @@ class Simulator:
             vyw = vy[:, None] + Rr * rwx - P * rwz + jy * vd
             cs, sn = np.cos(steer), np.sin(steer)
             vx_h = cs * vxw + sn * vyw  # along the wheel heading
-            veff = np.maximum(np.abs(vx_h), forces.V_MIN)
-            alpha_k = forces.slip_angle(steer, vxw, vyw)
-            fxw, fyw, mz = forces.magic_formula(tyre, k_l, a_l, fz)
+            veff = np.maximum(np.abs(vx_h), V_MIN)
+            alpha_k = steer - np.arctan2(vyw, np.maximum(np.abs(vxw), V_MIN))
+            # Magic Formula (forces.magic_formula), longitudinal and lateral stacked on axis 0
+            lifted = fz <= 0.0
+            fzs = np.where(lifted, 1.0, fz)
+            dfz = (fzs - fz0) / fz0
+            mux = np.maximum(pdx1 + pdx2 * dfz, EPS)
+            muy = np.maximum(pdy1 + pdy2 * dfz, EPS)
+            np.multiply(mux, fzs, out=MFd[0])
+            np.multiply(muy, fzs, out=MFd[1])
+            np.divide(pkx1, pcx1 * mux, out=MFb[0])
+            uu = fzs / pky2_fz0
+            np.divide(two_pky1, pky2 * (1.0 + uu * uu) * pcy1 * muy, out=MFb[1])
+            SK[0] = k_l
+            SK[1] = a_l
+            SA[0] = a_l
+            SA[1] = k_l
+            bxs = MFb * SK
+            f2 = np.cos(np.arctan(rb2 * SA)) * (MFd * np.sin(c2 * np.arctan(bxs - e2 * (bxs - np.arctan(bxs)))))
+            trail = trail0 * np.sqrt(fzs / fz0) * np.cos(np.arctan(qbz1 * a_l))
+            mz = -trail * f2[1]
+            fxw = np.where(lifted, 0.0, f2[0])
+            fyw = np.where(lifted, 0.0, f2[1])
+            mz = np.where(lifted, 0.0, mz)
             fx_h = cs * fxw - sn * fyw
             fy_h = sn * fxw + cs * fyw
             fy_prev = fyw
-            TH, PH = th[:, None], phi[:, None]
-            fbx = fx_h + TH * fz  # body frame: F_b = F_h - att x F_h, att = (phi, theta, 0)
-            fby = fy_h - PH * fz
-            fbz = fz - TH * fx_h + PH * fy_h
+            # body frame: F_b = F_h - att x F_h, att = (phi, theta, 0)
+            np.add(fx_h, TH * fz, out=Fb[0])
+            np.subtract(fy_h, PH * fz, out=Fb[1])
+            np.add(fz - TH * fx_h, PH * fy_h, out=Fb[2])
+            fbx, fby, fbz = Fb
             gbx, gby = G * th, -G * phi
 
-            # ================= suspension force elements
-            f2 = axis_model(np.stack([xd, xd]), np.stack([zeros4, vd]))  # one call: (static, total)
-            f_static = f2[0]
-            f_damp = f2[1] - f_static
+            # ================= suspension force elements (AxisForceModel, inlined)
+            sv = np.abs(vd)[..., None]
+            fb_ = (np.maximum(sv - b_knot, 0.0) * b_dk).sum(-1)
+            frb = (np.maximum(sv - r_knot, 0.0) * r_dk).sum(-1)
+            damper = np.where(vd >= 0.0, fb_, -frb)
+            f_spr = np.maximum(a_pre + a_rate * xd, 0.0)
+            dgap = np.maximum(xd - a_gap, 0.0)
+            f_bs = dgap * (a_bs + a_bs3 * dgap * dgap)
+            f_static = f_spr + f_bs  # = the axis force at v = 0 (damper exactly 0 there)
+            f_damp = (f_spr + damper + f_bs) - f_static
             f_lag = f_lag + (f_damp - f_lag) * lag_a
             f_axis = (f_static + f_lag + fric * np.tanh(vd / veps)
                       + ktop * (np.maximum(xd - xd_stop_hi, 0.0) - np.maximum(xd_stop - xd, 0.0)))
-            phi_c = geo[..., 7] * csign
-            m_arb = -arb_k * (phi_c - phi_c[:, opp]) * csign
-            lxc, lxw = geo[..., 13], geo[..., 14]
-            t_inb = t_inb_d - t_inb_b * np.tanh(omega / 0.5)
-            Qg = (fbz + lxc * fbx - (lxc - lxw) * t_inb / R + geo[..., 15] * fby
-                  - geo[..., 11] * f_axis - geo[..., 12] * m_arb)
+            phi_c = gT[7] * csign
+            m_arb = neg_arb * (phi_c - phi_c[:, opp]) * csign
+            lxc, lxw = gT[13], gT[14]
+            th_om = np.tanh(omega / 0.5)
+            t_inb = t_inb_d - t_inb_b * th_om
+            Qg = (fbz + lxc * fbx - (lxc - lxw) * t_inb / R + gT[15] * fby
+                  - gT[11] * f_axis - gT[12] * m_arb)
 
             # ================= coupled body + corner accelerations: (B,10,10) solve
             # centripetal acceleration of each wheel centre: w x (w x r)
             wrx = Qr * rwz - Rr * rwy
             wry = Rr * rwx - P * rwz
             wrz = P * rwy - Qr * rwx
-            cenx = Qr * wrz - Rr * wry
-            ceny = Rr * wrx - P * wrz
-            cenz = P * wry - Qr * wrx
-            mrx, mry, mrz = mu * rwx, mu * rwy, mu * rwz
-            sx, sy, sz = mrx.sum(1), mry.sum(1), mrz.sum(1)
+            np.subtract(gbx[:, None], Qr * wrz - Rr * wry, out=Gc[0])  # g_body - centripetal
+            np.subtract(gby[:, None], Rr * wrx - P * wrz, out=Gc[1])
+            np.subtract(-G, P * wry - Qr * wrx, out=Gc[2])
+            mr = mu * rw
+            s3 = mr.sum(-1)
+            sx, sy, sz = s3
             # rows 0-2: m a + sum mu (alpha x r) + sum mu J q'' ; alpha x r = -[r]x alpha
             A[:, 0, 4], A[:, 0, 5] = -sz, sy
             A[:, 1, 3], A[:, 1, 5] = sz, -sx
             A[:, 2, 3], A[:, 2, 4] = -sy, sx
             A[:, 3:6, 0:3] = -A[:, 0:3, 3:6]
             # rows 3-5: I_s alpha + sum mu r x (a + alpha x r + J q'')
-            sxx, syy, szz = (mrx * rwx).sum(1), (mry * rwy).sum(1), (mrz * rwz).sum(1)
-            sxy, sxz, syz = (mrx * rwy).sum(1), (mrx * rwz).sum(1), (mry * rwz).sum(1)
+            sxx, syy, szz, sxy, sxz, syz = (mr[M6a] * rw[M6b]).sum(-1)
             A[:, 3, 3], A[:, 4, 4], A[:, 5, 5] = Ixx + syy + szz, Iyy + sxx + szz, Izz + sxx + syy
             A[:, 3, 4] = A[:, 4, 3] = -sxy
             A[:, 3, 5] = A[:, 5, 3] = -sxz
             A[:, 4, 5] = A[:, 5, 4] = -syz
-            A[:, 0, 6:], A[:, 1, 6:], A[:, 2, 6:] = mu * jx, mu * jy, mu * jz
-            A[:, 3, 6:] = mry * jz - mrz * jy
-            A[:, 4, 6:] = mrz * jx - mrx * jz
-            A[:, 5, 6:] = mrx * jy - mry * jx
+            A[:, 0:3, 6:] = (mu * J).transpose(1, 0, 2)
+            A[:, 3:6, 6:] = (mr[R1] * J[R2] - mr[R2] * J[R1]).transpose(1, 0, 2)
             # rows 6-9: corner equations (estimator statics as equations of motion)
-            mlx, mly, mlz = mu * lfx, mu * lfy, mu * lfz
-            A[:, 6:, 0], A[:, 6:, 1], A[:, 6:, 2] = mlx, mly, mlz
-            A[:, 6:, 3] = rwy * mlz - rwz * mly
-            A[:, 6:, 4] = rwz * mlx - rwx * mlz
-            A[:, 6:, 5] = rwx * mly - rwy * mlx
-            A[:, 6 + eye4, 6 + eye4] = mu * (lfx * jx + lfy * jy + lfz * jz)
+            ml = mu * lf
+            A[:, 6:, 0:3] = ml.transpose(1, 2, 0)
+            A[:, 6:, 3:6] = (rw[R1] * ml[R2] - rw[R2] * ml[R1]).transpose(1, 2, 0)
+            lj = lf * J
+            Af[:, diag_c] = mu * (lj[0] + lj[1] + lj[2])
             # aero (body frame): downforce with pitch sensitivity, drag
             q_dyn = u * u
-            df = self.df_coef * q_dyn * np.maximum(1.0 + self.cla_pitch * th, 0.0)
-            drag = self.drag_coef * q_dyn
+            df = df_coef * q_dyn * np.maximum(1.0 + cla_pitch * th, 0.0)
+            drag = drag_coef * q_dyn
             # external forces on the body (+ corner reactions): rhs
-            ux, uy, uz = mu * (gbx[:, None] - cenx), mu * (gby[:, None] - ceny), mu * (-G - cenz)
-            rhs[:, 0, 0] = fbx.sum(1) + ux.sum(1) + self.ms * gbx - drag
-            rhs[:, 1, 0] = fby.sum(1) + uy.sum(1) + self.ms * gby
-            rhs[:, 2, 0] = fbz.sum(1) + uz.sum(1) - self.ms * G - df
-            mx = (rcy * fbz - rcz * fby + rwy * uz - rwz * uy).sum(1) + copy_ * (-df)
-            my = (rcz * fbx - rcx * fbz + rwz * ux - rwx * uz).sum(1) + copz * (-drag) - copx * (-df)
-            mzz = (rcx * fby - rcy * fbx + rwx * uy - rwy * ux + mz).sum(1)
+            U = mu * Gc
+            fs3 = Fb.sum(-1)
+            us3 = U.sum(-1)
+            rhs_v[:, 0] = fs3[0] + us3[0] + ms * gbx - drag
+            rhs_v[:, 1] = fs3[1] + us3[1] + ms * gby
+            rhs_v[:, 2] = fs3[2] + us3[2] - ms * G - df
+            mom = rc[R1] * Fb[R2] - rc[R2] * Fb[R1]
+            mom += rw[R1] * U[R2]
+            mom -= rw[R2] * U[R1]
+            mom[2] += mz
+            mx, my, mzz = mom.sum(-1)
+            mx = mx + copy_ * (-df)
+            my = my + copz * (-drag) - copx * (-df)
             # gyroscopic: - w x I w
-            rhs[:, 3, 0] = mx - (q * Izz * r - r * Iyy * q)
+            rhs_v[:, 3] = mx - (q * Izz * r - r * Iyy * q)
             # wheel-spin reaction: the body supplies -d(I_w omega)/dt about y (previous step's omega')
-            rhs[:, 4, 0] = my - (r * Ixx * p - p * Izz * r) - (Iw * wdot).sum(1)
-            rhs[:, 5, 0] = mzz - (p * Iyy * q - q * Ixx * p)
-            rhs[:, 6:, 0] = Qg + (mlx * (gbx[:, None] - cenx) + mly * (gby[:, None] - ceny)
-                                  + mlz * (-G - cenz))
-            acc = np.linalg.solve(A, rhs)[..., 0]
+            rhs_v[:, 4] = my - (r * Ixx * p - p * Izz * r) - (Iw * wdot).sum(1)
+            rhs_v[:, 5] = mzz - (p * Iyy * q - q * Ixx * p)
+            mg = ml * Gc
+            rhs_v[:, 6:] = Qg + (mg[0] + mg[1] + mg[2])
+            acc = solve(A, rhs, signature="dd->d")[..., 0]
             ax, ay, az = acc[:, 0], acc[:, 1], acc[:, 2]
             qdd = acc[:, 6:]
 
@@ -485,16 +599,21 @@ class Simulator:
             if step >= n_pre and (step - n_pre) % rec_every == 0:
                 k = (step - n_pre) // rec_every
                 if k < n_out:
+                    in_range = inside[..., 0] & (inside[..., 1] | t_unsteered)
                     vals = {
                         "x_d": xd, "v_d": vd, "x_a": x_a, "fz": fz, "fx": fx_h, "fy": fy_h,
-                        "speed": np.hypot(u, vy), "wheel_speed": omega,
+                        "wheel_speed": omega,
                         "roll": phi, "pitch": th, "heave": zc, "slip_angle": a_l, "slip_ratio": k_l,
                         "f_axis": f_axis, "road": z_road, "steer": steer,
-                        "drive_torque": t_drive, "brake_torque": t_brake, "in_range": in_range.all(-1),
+                        "drive_torque": t_drive, "brake_torque": t_brake,
                     }
                     for kname, arr in out.items():
                         if kname in vals:
                             arr[k] = vals[kname]
+                        elif kname == "speed":
+                            arr[k] = np.hypot(u, vy)
+                        elif kname == "in_range":
+                            arr[k] = in_range.all(-1)
                         elif kname == "accel":
                             arr[k, :, 0], arr[k, :, 1], arr[k, :, 2] = ax - gbx, ay - gby, az + G
                         elif kname == "gyro":
@@ -505,7 +624,7 @@ class Simulator:
                             arr[k, :, 0], arr[k, :, 1] = u, vy
                         elif kname == "upright_accel_z":
                             al0, al1 = acc[:, 3:4], acc[:, 4:5]
-                            arr[k] = az[:, None] + al0 * rwy - al1 * rwx + cenz + jz * qdd + G
+                            arr[k] = az[:, None] + al0 * rwy - al1 * rwx + (P * wry - Qr * wrx) + jz * qdd + G
 
             # ================= update velocities (symplectic Euler)
             u = u + dt * (ax + th * az + vy * r)
@@ -516,8 +635,8 @@ class Simulator:
             r = r + dt * acc[:, 5]
             vd = vd + dt * qdd
             # wheel spin: brake as friction torque (tanh), rolling resistance as a moment
-            m_rr = rr * fz * R * np.tanh(vx_h / forces.V_RR)
-            wdot = (t_drive - t_brake * np.tanh(omega / 0.5) - fxw * R - m_rr) / Iw
+            m_rr = rr * fz * R * np.tanh(vx_h / V_RR)
+            wdot = (t_drive - t_brake * th_om - fxw * R - m_rr) / Iw
             omega = omega + dt * wdot
             # ================= update positions
             cpsi, spsi = np.cos(psi), np.sin(psi)
@@ -527,12 +646,13 @@ class Simulator:
             zc = zc + dt * zd
             phi = phi + dt * p
             th = th + dt * q
-            xd = np.clip(xd + dt * vd, *xd_rng)
+            xd = np.minimum(np.maximum(xd + dt * vd, xd_lo), xd_hi)
             s_trav = s_trav + dt * u
             # ================= tyre relaxation (exact exponential step), with the new wheel spin
             kappa_k = (omega * R - vx_h) / veff
-            ea = np.exp(-veff * dt / self.sig_lat)
-            ek = np.exp(-veff * dt / self.sig_long)
+            vdt = -veff * dt
+            ea = np.exp(vdt / sig_lat)
+            ek = np.exp(vdt / sig_long)
             a_l = alpha_k + (a_l - alpha_k) * ea
             k_l = kappa_k + (k_l - kappa_k) * ek
         return out
