@@ -122,6 +122,19 @@ def evaluate_test(path, vehicle, lut, test_segs, seed) -> dict:
             "nll": float(np.mean(metrics.gaussian_nll(m, s, y))), "rows": len(y), "segments": len(segs)}
 
 
+def _provenance(data: str) -> list[str]:
+    """One card line naming the simulator preset that built `data` (from its index.json), if any."""
+    idx = Path(data) / "index.json"
+    try:
+        m = json.loads(idx.read_text())
+    except (OSError, ValueError):
+        return []
+    return [f"* Dataset: `{idx}` says preset `{m.get('preset', '?')}`, seed {m.get('seed', '?')}, simulator code "
+            f"{m.get('code_version', '?')}, {len(m.get('segments', []))} segments of all vehicles "
+            f"(splits {m.get('splits', {})}); built by `python -m tools.sim dataset --preset "
+            f"{m.get('preset', '?')} --out {data}`."]
+
+
 def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, seconds) -> None:
     cmd = "python -m tools.train " + " ".join(sys.argv[1:]) if sys.argv[0].endswith(("tools/train", "__main__.py")) \
         else f"python -m tools.train --data {args.data} --vehicle {args.vehicle} --out {args.out}"
@@ -164,6 +177,7 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         f"* Source: `{args.data}` ({len(segs)} segments of vehicle `{vehicle.name}`"
         f"{'' if not args.all_vehicles else ', all vehicles'}), read with read_log -> decode_bulk -> "
         "windows_from_streams -> model_inputs.",
+        *_provenance(args.data),
         "* Splits (from the manifests): " + "; ".join(f"{k}: {len(v)} segments {styles.get(k, {})}" for k, v in by.items()),
         f"* Labelled-fraction option: {args.labelled_fraction if args.labelled_fraction is not None else 'all labelled'}; "
         f"training rows {len(tr['t'])} (stride {args.stride}), {int(tr['labelled'].sum())} labelled.",
