@@ -77,3 +77,29 @@ def test_iso8608_psd(cls):
         k, gd0 = psd_slope(z, 0.05)
         assert abs(k + 2.0) < 0.1
         assert abs(gd0 / ISO8608[cls] - 1) < 0.15
+
+
+def test_fast_blf_writer_matches_python_can_message_path(segment, tmp_path):
+    from tools.sim.sensors import frames, write_log
+    seg, sim, truth, _ = segment
+    sig = sensor_signals(truth, sim.cfg.rate_hz, sim.v.rack_per_steer, seg.seed, SensorConfig())
+    t, ids, data = frames(sig)
+    write_log(tmp_path / "slow.blf", t, ids, data, fast=False)
+    write_log(tmp_path / "fast.blf", t, ids, data)
+    assert (tmp_path / "slow.blf").read_bytes() == (tmp_path / "fast.blf").read_bytes()
+
+
+def test_sub_batch_with_group_padding_is_bit_identical():
+    """The dataset splits a padding group into sub-batches for load balance: same results."""
+    from tools.sim.scenarios import pad_spec
+    segs = [gen.Segment(FS, sc, st, 40 + i, 1.0) for i, (sc, st) in
+            enumerate([("skidpad", "smooth"), ("acceleration", "aggressive"), ("rough_road", "smooth"),
+                       ("autocross", "aggressive")])]
+    sim = gen.simulator(FS)
+    pad = pad_spec([gen.programme(sim, s.scenario, s.style, s.seed, s.duration, gen.PRE_ROLL) for s in segs])
+    _, whole = gen.simulate(segs)
+    _, part = gen.simulate(segs[1:3], pad=pad)
+    for a, b in zip(whole[1:3], part):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+

@@ -15,7 +15,7 @@ import numpy as np
 from fsae_wheelload.physics.vehicle import load_vehicle
 
 from .model import SimConfig, Simulator
-from .scenarios import SCENARIOS, STYLES, driver_inputs, programme
+from .scenarios import SCENARIOS, STYLES, driver_inputs, pad_spec, programme
 from .sensors import MESSAGES, T0_UNIX, SensorConfig, frames, save_npz, sensor_signals, write_json, write_log
 
 REPO = Path(__file__).resolve().parents[2]
@@ -71,13 +71,17 @@ def simulator(vehicle_path: str, rate_hz: float = 1000.0) -> Simulator:
     return _SIMS[key]
 
 
-def simulate(segments: list[Segment], rate_hz: float = 1000.0) -> tuple[Simulator, list[dict[str, np.ndarray]]]:
-    """Simulate segments of ONE vehicle (and one duration) as a batch; truth dict per segment."""
+def simulate(segments: list[Segment], rate_hz: float = 1000.0,
+             pad: tuple[int, int, float] | None = None) -> tuple[Simulator, list[dict[str, np.ndarray]]]:
+    """Simulate segments of ONE vehicle (and one duration) as a batch; truth dict per segment.
+
+    A segment's result depends only on itself and the batch padding (`scenarios.pad_spec`):
+    pass the pad spec of a larger group to get exactly that group's results for a subset."""
     assert len({s.vehicle for s in segments}) == 1 and len({s.duration for s in segments}) == 1
     sim = simulator(segments[0].vehicle, rate_hz)
     dur = segments[0].duration
     progs = [programme(sim, s.scenario, s.style, s.seed, dur, PRE_ROLL) for s in segments]
-    drv = driver_inputs(sim, progs, [s.seed for s in segments], [s.style for s in segments], dur, PRE_ROLL)
+    drv = driver_inputs(sim, progs, [s.seed for s in segments], [s.style for s in segments], dur, PRE_ROLL, pad)
     out = sim.run(drv, dur, pre_roll=PRE_ROLL)
     return sim, [{k: out[k][:, b] for k in TRUTH_KEYS} for b in range(len(segments))]
 
@@ -182,13 +186,64 @@ def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
 
 
 def _job(args):
-    segs, out_root, fmt, rate, version = args
+    segs, out_root, fmt, rate, version, pad = args
     t0 = time.time()
-    sim, truths = simulate(segs, rate)
+    sim, truths = simulate(segs, rate, pad)
     mans = []
     for s, tr in zip(segs, truths):
         mans.append(write_segment(Path(out_root) / s.name, s, sim, tr, fmt, version=version))
     return mans, time.time() - t0
+
+
+TASK_FIXED_SEGMENTS = 14.0  # per-task fixed cost (per-step numpy overhead) in segment-equivalents
+
+
+def _lpt_makespan(costs: list[float], jobs: int) -> float:
+    load = [0.0] * max(1, jobs)
+    for c in sorted(costs, reverse=True):
+        load[load.index(min(load))] += c
+    return max(load)
+
+
+def balanced_tasks(segs: list[Segment], vfiles: list[str], batch: int, jobs: int,
+                   rate: float = 1000.0) -> list[tuple[str, list[Segment], tuple[int, int, float]]]:
+    """Work units for the pool, longest first: (vehicle, segments, pad spec).
+
+    Segments are padded in groups of `batch` per vehicle (this fixes every segment's road, so the
+    data do not depend on `jobs`); a group is then split into sub-batches, simulated separately
+    with the group's pad spec (identical results), as long as that shortens the longest-first
+    schedule on `jobs` workers. Cost model: segments + TASK_FIXED_SEGMENTS per task."""
+    groups = []
+    for vp in vfiles:
+        vs = [s for s in segs if s.vehicle == vp]
+        for i in range(0, len(vs), batch):
+            g = vs[i:i + batch]
+            sim = simulator(vp, rate)
+            pad = pad_spec([programme(sim, s.scenario, s.style, s.seed, s.duration, PRE_ROLL) for s in g])
+            groups.append([vp, g, pad, 1])  # last: number of parts
+
+    def parts(g):
+        k, n = g[3], len(g[1])
+        b = -(-n // k)
+        return [g[1][i:i + b] for i in range(0, n, b)]
+
+    def costs():
+        return [len(p) + TASK_FIXED_SEGMENTS for g in groups for p in parts(g)]
+
+    best = _lpt_makespan(costs(), jobs)
+    while jobs > 1:
+        g = max(groups, key=lambda g: len(g[1]) / g[3])
+        if len(g[1]) // (g[3] + 1) < 4:
+            break
+        g[3] += 1
+        span = _lpt_makespan(costs(), jobs)
+        if span >= best:
+            g[3] -= 1
+            break
+        best = span
+    tasks = [(g[0], p, g[2]) for g in groups for p in parts(g)]
+    tasks.sort(key=lambda t: -len(t[1]))
+    return tasks
 
 
 def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | None = None, seed: int = 0,
@@ -203,10 +258,8 @@ def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | N
     segs = plan(preset, vfiles, seed)
     version = code_version()
     chunks = []
-    for vp in vfiles:
-        vs = [s for s in segs if s.vehicle == vp]
-        for i in range(0, len(vs), batch):
-            chunks.append((vs[i:i + batch], str(out), fmt, rate, version))
+    for vp, part, pad in balanced_tasks(segs, vfiles, batch, jobs, rate):
+        chunks.append((part, str(out), fmt, rate, version, pad))
     t0 = time.time()
     mans = []
     bar = tqdm(total=len(segs), desc=f"dataset {preset}", unit="seg", disable=not progress)

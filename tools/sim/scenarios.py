@@ -285,12 +285,21 @@ def programme(sim: Simulator, scenario: str, style: str, seed: int, duration: fl
                      cap)
 
 
+def pad_spec(progs: list[Programme]) -> tuple[int, int, float]:
+    """What `driver_inputs` pads a batch to: (path points, driver-rate samples, top target speed).
+
+    The road length follows the top speed, and a road profile depends on its length, so a
+    segment's road (and so its data) depends on the batch it was padded with. Simulating a
+    sub-batch with the pad spec of its whole group gives exactly the group's results."""
+    return (max(len(pg.path) for pg in progs), max(len(pg.v_ref_t) for pg in progs),
+            max(float(np.max(pg.v_ref_s)) for pg in progs))
+
+
 def driver_inputs(sim: Simulator, progs: list[Programme], seeds: list[int], styles: list[str],
-                  duration: float, pre_roll: float = 1.0) -> DriverInputs:
-    """Pad the segment programmes into one batch."""
+                  duration: float, pre_roll: float = 1.0, pad: tuple[int, int, float] | None = None) -> DriverInputs:
+    """Pad the segment programmes into one batch (to `pad`, see `pad_spec`, if given)."""
     B = len(progs)
-    npth = max(len(pg.path) for pg in progs)
-    nt = max(len(pg.v_ref_t) for pg in progs)
+    npth, nt, vmax = pad if pad is not None else pad_spec(progs)
     path = np.zeros((B, npth, 2))
     vrs = np.zeros((B, npth))
     for b, pg in enumerate(progs):
@@ -306,8 +315,6 @@ def driver_inputs(sim: Simulator, progs: list[Programme], seeds: list[int], styl
 
     rate = sim.cfg.driver_rate_hz
     noise = np.zeros((B, nt))
-    road_len = max(pg.v0 for pg in progs)
-    vmax = max(float(np.max(pg.v_ref_s)) for pg in progs)
     length = 25.0 + min(vmax, 45.0) * (duration + pre_roll + 2.0) + 50.0
     n_road = int(np.ceil(length / ROAD_DS)) + 2
     n_road += n_road % 2
@@ -320,7 +327,6 @@ def driver_inputs(sim: Simulator, progs: list[Programme], seeds: list[int], styl
         zl, zr = road_pair(rng, length, ROAD_DS, pg.road_class, track, pg.road_scale, pg.kerbs, pg.bumps)
         rl[b, :len(zl)] = zl[:n_road]
         rrd[b, :len(zr)] = zr[:n_road]
-    del road_len
     st = [STYLE[s] for s in styles]
     return DriverInputs(
         path_xy=path, path_ds=PATH_DS, v_ref_s=vrs,
