@@ -29,7 +29,7 @@ def test_can_log_decodes_to_sensor_channels(segment, fmt):
     gen.write_segment(out, seg, sim, truth, fmt)
     la = read_log(out / f"can.{fmt}")
     dec = decode_bulk(la.t, la.ids, la.data, la.dlc, flags=la.flags)
-    ref = sensor_signals(truth, sim.cfg.rate_hz, sim.v.rack_per_steer, seg.seed, SensorConfig())
+    ref = sensor_signals(truth, sim.cfg.rate_hz, sim.rack_per_steer_signed, seg.seed, SensorConfig())
     for msg in MESSAGES:
         t_ref, vals = ref[msg]
         t_dec, ch = dec[msg]
@@ -82,7 +82,7 @@ def test_iso8608_psd(cls):
 def test_fast_blf_writer_matches_python_can_message_path(segment, tmp_path):
     from tools.sim.sensors import frames, write_log
     seg, sim, truth, _ = segment
-    sig = sensor_signals(truth, sim.cfg.rate_hz, sim.v.rack_per_steer, seg.seed, SensorConfig())
+    sig = sensor_signals(truth, sim.cfg.rate_hz, sim.rack_per_steer_signed, seg.seed, SensorConfig())
     t, ids, data = frames(sig)
     write_log(tmp_path / "slow.blf", t, ids, data, fast=False)
     write_log(tmp_path / "fast.blf", t, ids, data)
@@ -103,3 +103,19 @@ def test_sub_batch_with_group_padding_is_bit_identical():
         for k in a:
             np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
+
+def test_steering_wheel_angle_is_iso8855_left_positive(tmp_path):
+    """A left turn (yaw rate > 0) logs a positive SteerWheelAngle on every car."""
+    for vp in gen.vehicle_files():
+        seg = gen.Segment(vp, "skidpad", "smooth", 1, 2.0)
+        sim, tr = gen.simulate([seg])
+        sig = sensor_signals(tr[0], sim.cfg.rate_hz, sim.rack_per_steer_signed, 1, SensorConfig(clean=True))
+        sw = sig["Steering"][1]["steer_wheel"]
+        r = tr[0]["gyro"][::5, 2][: sw.size]
+        turning = np.abs(r) > 0.1
+        assert turning.mean() > 0.5, vp
+        assert np.mean(np.sign(sw[: r.size][turning]) == np.sign(r[turning])) > 0.95, vp
+        # and the road wheels agree: + steer (toe left) for a left turn
+        st, rr = tr[0]["steer"][:, 0], tr[0]["gyro"][:, 2]
+        ok = (np.abs(st) > 0.01) & (np.abs(rr) > 0.1)
+        assert np.mean(np.sign(st[ok]) == np.sign(rr[ok])) > 0.95, vp

@@ -93,7 +93,7 @@ def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, 
     out_dir.mkdir(parents=True, exist_ok=True)
     rate = sim.cfg.rate_hz
     cfg = sensors or SensorConfig(clean=clean)
-    sig = sensor_signals(truth, rate, sim.v.rack_per_steer, seg.seed, cfg)
+    sig = sensor_signals(truth, rate, sim.rack_per_steer_signed, seg.seed, cfg)
     t, ids, data = frames(sig, include_wft=include_wft)
     log = out_dir / (log_name or f"can.{fmt}")
     write_log(log, t, ids, data)

@@ -181,6 +181,10 @@ class Simulator:
         g0, _ = self.tab.interpolate(np.zeros((1, 4)), np.array([-1e-3]))
         st = lambda g: g[0, :2, SF["steer"]].mean()
         self.steer_per_rack = float((st(g1) - st(g0)) / 2e-3)
+        # Steering-wheel sign (ISO 8855: + = left turn) from d(road-wheel angle FL)/d(x_a): on the
+        # catalog cars a positive rack (moving left) steers right, so SteerWheelAngle = -x_a / ratio.
+        self.steer_sign = 1.0 if float(g1[0, 0, SF["steer"]] - g0[0, 0, SF["steer"]]) >= 0 else -1.0
+        self.rack_per_steer_signed = self.steer_sign * v.rack_per_steer  # x_a / this = steering-wheel angle
         self.rack_max = 0.97 * v.rack_travel
         self.delta_max = abs(self.steer_per_rack) * self.rack_max
         self.df_coef = 0.5 * v.aero.air_density * v.aero.cla

@@ -77,7 +77,10 @@ class SensorConfig:
 
 def sensor_signals(truth: dict[str, np.ndarray], rate: float, rack_per_steer: float, seed: int,
                    cfg: SensorConfig) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:
-    """{message: (t [s from segment start], {channel: SI values before quantisation})}."""
+    """{message: (t [s from segment start], {channel: SI values before quantisation})}.
+
+    rack_per_steer is signed (`Simulator.rack_per_steer_signed` = sign(d steer_FL / d x_a) x the
+    vehicle's ratio), so SteerWheelAngle = x_a / rack_per_steer is positive for a left turn."""
     rng = np.random.default_rng([seed, 4242])
     n = truth["fz"].shape[0]
     names, cols, nzs = [], [], []
@@ -85,7 +88,7 @@ def sensor_signals(truth: dict[str, np.ndarray], rate: float, rack_per_steer: fl
         for ch, (key, idx, scale) in chans.items():
             x = truth[key].astype(np.float64)
             x = x if idx is None else x[:, idx]
-            if np.isnan(scale):  # steering-wheel angle = rack / rack_per_steer
+            if np.isnan(scale):  # steering-wheel angle = rack / (signed) rack_per_steer, ISO 8855 + = left
                 x = x / rack_per_steer
             nz = ChannelNoise(noise=cfg.wft_noise) if ch.startswith("fz_true") else cfg.channels.get(ch, ChannelNoise())
             if not cfg.clean and nz.bias > 0:
