@@ -36,72 +36,48 @@ def test_sum_at_speed_includes_downforce(sim):
     assert df.mean() > 0.15 * sim.m * G  # the FS car's downforce is really there
 
 
-def _axle_roll_props(sim):
-    """Roll stiffness per axle (springs + compliant ARB in series with the tyres) and the
-    jacking coefficient l_y, from the package's statics at the static ride height."""
-    xd0, fz0 = sim.lm.static_state(0.0)
-    t = np.array([sim.v.front.track, sim.v.rear.track])
-    h = 2e-4
-    k_roll, ly = [], []
-    for ax, (iL, iR) in enumerate(((0, 1), (2, 3))):
-        def fz_of(dx):
-            xd = xd0.copy()
-            xd[iL] += dx
-            xd[iR] -= dx
-            geo, _ = sim.tab.interpolate(xd[None], np.zeros(1))
-            g = geo[0]
-            fa = sim.lm._axis_force(xd[None], np.zeros((1, 4)))[0]
-            phic = g[:, 7] * sim.lm.k.carrier_sign
-            marb = -sim.lm.arb * 0.85 * (phic - phic[[1, 0, 3, 2]]) * sim.lm.k.carrier_sign
-            return g[:, 11] * fa + g[:, 12] * marb, g
-        f1, g1 = fz_of(h)
-        f0, g0 = fz_of(-h)
-        dfz = (f1[iL] - f0[iL]) / (2 * h)  # N per m of damper travel, left compressed / right extended
-        dz = g0[iL, 19]  # contact-point travel per damper travel
-        k_w = dfz / dz  # wheel rate in roll (incl. ARB)
-        k_s = k_w * t[ax] ** 2 / 2
-        k_t = sim.kt * t[ax] ** 2 / 2
-        k_roll.append(k_s * k_t / (k_s + k_t))
-        ly.append(abs(g0[iL, 15]))
-    return np.array(k_roll), np.array(ly), t
+def _linkage_steady_state(sim, speed, accel_y, x_a):
+    """The package's quasi-static whole-car equilibrium (`LinkageModel.steady_state`: real linkage,
+    whole-car force and moment balance, downforce/drag) at the simulator's ARB compliance and, unlike
+    the package (x_a = 0), at the simulator's rack position: steering jacking (caster / kingpin
+    inclination) moves load diagonally, ~23 N per corner on the FS skidpad, and the simple
+    roll-centre / roll-stiffness formula leaves it out."""
+    import copy
+    lm = copy.copy(sim.lm)
+    lm.arb = sim.lm.arb * sim.cfg.arb_compliance
+    lm.geometry = lambda xd, _xa, _t=sim.lm.table: _t.interpolate(xd, np.full(xd.shape[0], x_a))
+    return lm.steady_state(speed=speed, accel_y=accel_y)
 
 
-@pytest.mark.xfail(reason="open: front axle LLT within 0.1 %, rear ~13 % above the simple roll-centre/roll-stiffness "
-                   "estimate (body rolls ~1.4x the analytic angle); analytic model or sim to be reconciled",
-                   strict=False)
+@pytest.mark.xfail(reason="simulator bugs (docs/simulator.md, Known issues): the tyre forces are rotated into the "
+                   "body frame with the transposed attitude (gravity with the right one) and the unsprung-mass "
+                   "coupling block of the mass matrix has the wrong sign (alpha x r taken as r x alpha): a "
+                   "spurious roll moment 2 sum(m_u r_z) a_y. Now: front LLT 18 % above the linkage steady state "
+                   "at the same rack, rear 2 %; with both fixed: 8 % / 5 %, total 0.7 %", strict=False)
 def test_steady_skidpad_lateral_load_transfer(sim):
-    radius, v = 15.0, 7.5  # ~0.38 g, FS car, flat road
+    radius, v = 15.0, 7.5  # ~0.38 g, FS car, flat road, left turn
     out = sim.run(manual_inputs(sim, np.full(1600, v), radius=radius), 6.0, pre_roll=2.0)
     sl = slice(-2000, None)
     fz = out["fz"][sl, 0].astype(float).mean(0)
+    u = float(out["speed"][sl, 0].mean())
     ay = float((out["speed"][sl, 0] * out["gyro"][sl, 0, 2]).mean())
-    fy = out["fy"][sl, 0].astype(float).mean(0)
-    k_roll, ly, t = _axle_roll_props(sim)
-    v_ = sim.v
-    a, b = sim.cg[0] - v_.front.left.points["wheel_centre"][0], sim.cg[0] - v_.rear.left.points["wheel_centre"][0]
-    L = a - b
-    ms_f, ms_r = sim.ms * (-b) / L, sim.ms * a / L
-    h_rc = ly * t / 2  # roll-centre heights from the linkage statics (jacking coefficient)
-    h_ra = h_rc[0] + (h_rc[1] - h_rc[0]) * a / L
-    roll_moment = sim.ms * ay * (sim.cg[2] - h_ra)
-    phi = roll_moment / k_roll.sum()
-    wc_h = np.array([v_.front.left.points["wheel_centre"][2], v_.rear.left.points["wheel_centre"][2]])
-    mu = np.array([v_.front.unsprung_mass, v_.rear.unsprung_mass]) * 2
-    fy_ax = np.array([fy[0] + fy[1], fy[2] + fy[3]])
-    geo_part = ly * fy_ax / 2
-    expect = k_roll * phi / t + geo_part + mu * ay * wc_h / t
-    _ = ms_f, ms_r
-    measured = np.array([(fz[1] - fz[0]) / 2, (fz[3] - fz[2]) / 2]) * -1
-    if ay < 0:
-        expect = -expect
+    x_a = float(out["x_a"][sl, 0].mean())
     assert ay > 0.3 * G
-    total_err = abs(measured.sum() - expect.sum()) / abs(expect.sum())
+    _, fz_ref = _linkage_steady_state(sim, u, ay, x_a)
+    # lateral load transfer per axle, (right - left) / 2: positive for a left turn
+    measured = np.array([fz[1] - fz[0], fz[3] - fz[2]]) / 2
+    expect = np.array([fz_ref[1] - fz_ref[0], fz_ref[3] - fz_ref[2]]) / 2
+    assert measured.min() > 0 and expect.min() > 0
+    total_err = abs(measured.sum() - expect.sum()) / expect.sum()
     assert total_err < 0.03, (measured, expect)
-    assert np.all(np.abs(measured - expect) / np.abs(expect) < 0.03), (measured, expect)
+    assert np.all(np.abs(measured - expect) / expect < 0.03), (measured, expect)
 
 
-@pytest.mark.xfail(reason="open: sim front-axle transfer 304 N vs 288 N whole-car moment balance (5.5 %); "
-                   "suspected pitch-induced CG shift / rolling-resistance moment bookkeeping", strict=False)
+@pytest.mark.xfail(reason="simulator bug (docs/simulator.md, Known issues): the unsprung-mass coupling block of "
+                   "the mass matrix has the wrong sign, a spurious nose-down moment 2 sum(m_u r_z) a_x = 36 N m at "
+                   "0.5 g (sim 304 N vs 288 N). With it fixed the sim's pitch moments balance to 0.4 N m and this "
+                   "reference (whole-car moment balance with wheel-spin inertia and pitch-sensitive downforce) "
+                   "passes", strict=False)
 def test_straight_line_braking_transfer(sim):
     v0, decel = 20.0, 0.5 * G
     t = np.arange(1600) / 200.0 - 1.0
