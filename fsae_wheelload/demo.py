@@ -63,7 +63,9 @@ def _manoeuvre(t: np.ndarray, seed: int) -> dict[str, np.ndarray]:
     return {"speed": speed, "accel_x": ax, "accel_y": ay, "accel_z": az, "yaw_rate": yaw,
             "roll_rate": 0.02 * np.gradient(ay, t) if t.size > 1 else 0 * t,
             "pitch_rate": -0.01 * np.gradient(ax, t) if t.size > 1 else 0 * t,
-            "rack": np.clip(0.0016 * ay, -0.025, 0.025), "steer_wheel": np.clip(0.0016 * ay, -0.025, 0.025) / 0.0159}
+            # rack + (left) steers the wheels right on the FS car (arms behind the axle), so a
+            # left turn (a_y > 0) is a negative rack; the steering-wheel angle is ISO (+ left)
+            "rack": np.clip(-0.0016 * ay, -0.025, 0.025), "steer_wheel": np.clip(0.0016 * ay, -0.025, 0.025) / 0.0159}
 
 
 def _solve_dampers(linkage: LinkageModel, target: np.ndarray, man: dict[str, np.ndarray], iters: int = 5
