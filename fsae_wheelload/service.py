@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import logging
 import math
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -64,6 +65,11 @@ class ServiceConfig:
     log_interval_s: float = 5.0  # rate limit per kind of complaint
     stats_interval_s: float = 30.0  # periodic one-line health log (0: never)
     poll_s: float = 0.05  # supervisor wake-up
+    # The interpreter hands the GIL between threads every 5 ms by default: a trigger that
+    # arrives while another thread (the bus reader, a logger) runs Python can wait that
+    # long. 0.5 ms keeps the estimator's wait below its own cost (p99 3.2 -> 1.9 ms in
+    # tools/bench/bench_latency at 500 Hz). Process-wide; None leaves it alone.
+    gil_switch_interval_s: float | None = 0.0005
 
 
 @dataclass
@@ -331,6 +337,8 @@ class EstimatorService:
     def run(self, duration: float | None = None) -> ServiceStats:
         """Serve until `stop()` or ``duration`` seconds; reconnects with backoff on bus failure."""
         cfg = self.config
+        if cfg.gil_switch_interval_s is not None:
+            sys.setswitchinterval(cfg.gil_switch_interval_s)
         end = None if duration is None else time.monotonic() + duration
         backoff = cfg.reconnect_min_s
         period = 1.0 / cfg.rate_hz if self._fixed else None
