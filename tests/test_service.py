@@ -12,7 +12,7 @@ import time
 import can
 import numpy as np
 import pytest
-from conftest import FS_CAR, REPO
+from conftest import FS_CAR, REPO, crc8_j1850
 
 from fsae_wheelload.canio.decode import FrameDecoder
 from fsae_wheelload.canio.encode import OutputEncoder
@@ -24,14 +24,6 @@ OUT_IDS = {768, 769, 770}
 CLI = [sys.executable, "-c", "import sys; from fsae_wheelload.cli import main; sys.exit(main())"]
 
 
-def crc8_j1850(data: bytes) -> int:
-    """Independent bitwise CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF)."""
-    crc = 0xFF
-    for b in data:
-        crc ^= b
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
 
 
 def test_crc_reference():

@@ -9,7 +9,7 @@ import sys
 import time
 
 import pytest
-from conftest import FS_CAR, REPO, free_port
+from conftest import FS_CAR, REPO, crc8_j1850, free_port
 
 can_remote = pytest.importorskip("can_remote", reason="python-can-remote is not installed (dev extra)")
 import itertools
@@ -49,13 +49,6 @@ def _wait_port(port: int, proc: subprocess.Popen, timeout: float = 20.0) -> None
     raise AssertionError("can_remote server did not start listening")
 
 
-def _crc8(data: bytes) -> int:
-    crc = 0xFF
-    for b in data:
-        crc ^= b
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1D) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
-    return crc ^ 0xFF
 
 
 def test_service_over_can_remote(rt_log, rt_db):
@@ -103,7 +96,7 @@ def test_service_over_can_remote(rt_log, rt_db):
         assert sensor == n_frames  # the reader saw the same traffic as the service
         assert len(status) == n_trig  # one answer per Dampers frame, across three processes
         for d in status:
-            assert _crc8(d[:7]) == d[7]
+            assert crc8_j1850(d[:7]) == d[7]
         alive = [d[0] >> 4 for d in status]
         gaps = sum(1 for a, b in itertools.pairwise(alive) if b != (a + 1) % 16)
         assert gaps == 0
