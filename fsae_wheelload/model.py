@@ -56,7 +56,7 @@ def _session(path: Path, threads: int):
     opts.log_severity_level = 3
     try:
         sess = ort.InferenceSession(str(path), sess_options=opts, providers=["CPUExecutionProvider"])
-    except Exception as e:  # onnxruntime raises its own exception types for a corrupt protobuf
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises its own exception types for a corrupt protobuf
         raise ModelError(f"{path}: not a readable ONNX model ({type(e).__name__}: {str(e)[:200]})") from None
     return sess, sess.get_modelmeta().custom_metadata_map
 

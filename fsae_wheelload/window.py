@@ -51,7 +51,7 @@ class SensorWindow:
     def n(self) -> int:
         return int(self.t.shape[0])
 
-    def rows(self, sl: slice | np.ndarray) -> "SensorWindow":
+    def rows(self, sl: slice | np.ndarray) -> SensorWindow:
         """A sub-window (batching, splitting by segment)."""
         out = {}
         for f in fields(self):

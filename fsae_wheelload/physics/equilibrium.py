@@ -60,7 +60,7 @@ class CornerConstants:
     driven: np.ndarray  # bool (4,)
 
     @classmethod
-    def from_vehicle(cls, v: Vehicle, lut: LookupTable) -> "CornerConstants":
+    def from_vehicle(cls, v: Vehicle, lut: LookupTable) -> CornerConstants:
         cs = v.corners
         axles = [v.front, v.front, v.rear, v.rear]
         ang = lut.table[:, :, lut.shape[1] // 2, -4]  # carrier_angle along x_d at centred rack
@@ -283,7 +283,7 @@ class LinkageModel:
         return -self.arb * twist * self.k.carrier_sign
 
     # -- tyre force shares (Fx, Fy tied to Fz) ------------------------------------------
-    def axle_forces(self, s: "SensorState") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def axle_forces(self, s: SensorState) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Tyre force totals the measured accelerations demand (independent of Fz):
         (Fy per axle (N,2), Fx total (N,), front share of Fx (N,) or None, Fx-at-contact mask (N,4))."""
         v, m = self.vehicle, self.vehicle.total_mass
@@ -322,7 +322,7 @@ class LinkageModel:
         c_x = np.minimum(np.maximum(np.repeat(c_x, 2, axis=1), -3.0), 3.0)
         return c_x, np.minimum(np.maximum(c_y.reshape(-1, 4), -3.0), 3.0)
 
-    def unsprung_specific_force(self, s: "SensorState") -> np.ndarray:
+    def unsprung_specific_force(self, s: SensorState) -> np.ndarray:
         """a_u - g for each upright (N,4,3): the upright accelerometer's z where fitted,
         else the chassis IMU's (the wheel's own bounce is then left out: the learned model's job)."""
         f = np.repeat(s.accel[:, None, :], 4, axis=1)
@@ -331,11 +331,11 @@ class LinkageModel:
         return f
 
     # -- the estimate ------------------------------------------------------------------
-    def fz(self, s: "SensorState", geo: np.ndarray | None = None) -> np.ndarray:
+    def fz(self, s: SensorState, geo: np.ndarray | None = None) -> np.ndarray:
         """Physics-only Fz (N,4) >= 0 by the influence coefficients (the fast path)."""
         return self.fz_details(s, geo)["fz"]
 
-    def fz_details(self, s: "SensorState", geo: np.ndarray | None = None,
+    def fz_details(self, s: SensorState, geo: np.ndarray | None = None,
                    clamp: bool = True) -> dict[str, np.ndarray]:
         """Fz and the intermediate physics (damper force, geometry) the learned model also uses.
 
@@ -359,7 +359,7 @@ class LinkageModel:
             fz = np.maximum(num / np.where(np.abs(den) < 1e-3, 1e-3, den), lo)
         return {"fz": fz, "f_axis": f_axis, "arb_torque": arb, "fz_vertical": num, "geo": geo}
 
-    def solve(self, s: "SensorState") -> CornerLoads:
+    def solve(self, s: SensorState) -> CornerLoads:
         """Every link force by the full 8x8 solve, at the tyre shares of the fast path's Fz."""
         geo, _ = self.geometry(s.x_d, s.x_a)
         fz = self.fz(s, geo)

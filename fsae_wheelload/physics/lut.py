@@ -174,7 +174,7 @@ def load_lut(path: str | Path, vehicle: Vehicle | None = None) -> LookupTable:
                               str(z["vehicle_hash"]), path)
     except LutError:
         raise
-    except Exception as e:  # zip/npz corruption surfaces as many exception types
+    except Exception as e:  # noqa: BLE001 - zip/npz corruption surfaces as many exception types
         raise LutError(f"{path}: not a readable lookup table ({type(e).__name__}: {e})") from None
     if lut.table.ndim != 4 or lut.table.shape[0] != len(CORNERS) or lut.table.shape[3] != N_FIELDS:
         raise LutError(f"{path}: table shape {lut.table.shape}, expected (4, n_xd, n_xa, {N_FIELDS})")

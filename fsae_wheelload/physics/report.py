@@ -96,9 +96,9 @@ def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = 
 
 def format_report(rep: dict) -> str:
     lines = [f"vehicle {rep['vehicle']} ({rep['kind']})  {rep['file']}  hash {rep['file_hash']}",
-             f"  mass {rep['total_mass_kg']:.1f} kg (sprung {rep['sprung_mass_kg']:.1f} kg), "
-             f"wheelbase {rep['wheelbase_mm']:.0f} mm, tracks {rep['track_front_mm']:.0f} / "
-             f"{rep['track_rear_mm']:.0f} mm, front weight {100 * rep['front_weight_fraction']:.1f} %",
+             (f"  mass {rep['total_mass_kg']:.1f} kg (sprung {rep['sprung_mass_kg']:.1f} kg), "
+              f"wheelbase {rep['wheelbase_mm']:.0f} mm, tracks {rep['track_front_mm']:.0f} / "
+              f"{rep['track_rear_mm']:.0f} mm, front weight {100 * rep['front_weight_fraction']:.1f} %"),
              "  corner   static Fz [N]  sag x_d [mm]  motion ratio  roll centre [mm]  anti [%]"]
     for c in CORNERS:
         g = rep["corners"][c]

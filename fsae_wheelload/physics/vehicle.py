@@ -189,7 +189,7 @@ class _Reader:
     def has(self, k: str) -> bool:
         return k in self.data
 
-    def table(self, k: str, required: bool = True) -> "_Reader | None":
+    def table(self, k: str, required: bool = True) -> _Reader | None:
         if k not in self.data:
             if required:
                 raise self.fail(k, "a table [...]", "nothing (missing)")
