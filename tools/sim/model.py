@@ -513,9 +513,10 @@ class Simulator:
             fy_h = sn * fxw + cs * fyw
             fy_prev = fyw
             # body frame: F_b = F_h - att x F_h, att = (phi, theta, 0)
-            np.add(fx_h, TH * fz, out=Fb[0])
-            np.subtract(fy_h, PH * fz, out=Fb[1])
-            np.add(fz - TH * fx_h, PH * fy_h, out=Fb[2])
+            # att x F_h = (theta fz, -phi fz, phi fy - theta fx): same rotation as gravity below
+            np.subtract(fx_h, TH * fz, out=Fb[0])
+            np.add(fy_h, PH * fz, out=Fb[1])
+            np.subtract(fz + TH * fx_h, PH * fy_h, out=Fb[2])
             fbx, fby, fbz = Fb
             gbx, gby = G * th, -G * phi
 
@@ -551,10 +552,11 @@ class Simulator:
             mr = mu * rw
             s3 = mr.sum(-1)
             sx, sy, sz = s3
-            # rows 0-2: m a + sum mu (alpha x r) + sum mu J q'' ; alpha x r = -[r]x alpha
-            A[:, 0, 4], A[:, 0, 5] = -sz, sy
-            A[:, 1, 3], A[:, 1, 5] = sz, -sx
-            A[:, 2, 3], A[:, 2, 4] = -sy, sx
+            # rows 0-2: m a + sum mu (alpha x r) + sum mu J q'' ; alpha x r = -[r]x alpha = [s]x^T alpha
+            A[:, 0, 4], A[:, 0, 5] = sz, -sy
+            A[:, 1, 3], A[:, 1, 5] = -sz, sx
+            A[:, 2, 3], A[:, 2, 4] = sy, -sx
+            # rows 3-5, cols 0-2: sum r x mu a = [s]x a = -(block above) (antisymmetric: A symmetric)
             A[:, 3:6, 0:3] = -A[:, 0:3, 3:6]
             # rows 3-5: I_s alpha + sum mu r x (a + alpha x r + J q'')
             sxx, syy, szz, sxy, sxz, syz = (mr[M6a] * rw[M6b]).sum(-1)
