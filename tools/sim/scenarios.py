@@ -264,7 +264,9 @@ def programme(sim: Simulator, scenario: str, style: str, seed: int, duration: fl
             v_ref_t = np.where((tau >= 0) & (tau < 7), np.maximum(vset - drop + rec, 0.4 * vset).clip(None, vset),
                                v_ref_t)
     elif scenario == "rough_road":
-        vset = (14.0 if fs else 22.0) * (1.0 if not agg else 1.25) * rng.uniform(0.9, 1.1)
+        # aggressive passenger cars: 1.1x (not 1.25x, ~100 km/h on an ISO class D road, where the SUV lost
+        # control and rolled over once the body equations' sign errors were fixed)
+        vset = (14.0 if fs else 22.0) * (1.0 if not agg else (1.25 if fs else 1.1)) * rng.uniform(0.9, 1.1)
         kap = np.zeros(int(need(vset) / PATH_DS))
         s = np.arange(kap.size) * PATH_DS
         kap += 0.25 / (60 * scale) * np.sin(2 * np.pi * s / (150 * scale) + rng.uniform(0, 6.3))
