@@ -27,3 +27,16 @@ def test_demo_cli_no_arguments_style(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "estimates received" in out and ("physics only" in out or "ONNX model" in out)
     assert (tmp_path / "d.png").is_file()
+
+
+def test_python_dash_m_cli_has_the_plugin_commands():
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-m", "fsae_wheelload.cli", "--help"], capture_output=True, text=True,
+                       env=env, cwd=root, timeout=60)
+    assert r.returncode == 0 and "demo" in r.stdout and "replay" in r.stdout, r.stdout + r.stderr

@@ -52,7 +52,7 @@ def _linkage_steady_state(sim, speed, accel_y, x_a):
 @pytest.mark.xfail(reason="reference incomplete, not a simulator bug (both sign errors fixed, docs/simulator.md): "
                    "the sim's heading-frame force balance closes (sum F_y = m a_y within 0.1 %) and the total "
                    "lateral transfer is within 0.7 % of the linkage steady state at the same rack, but per axle it "
-                   "is +8 % front / -5 % rear (121/130 N vs 111/138 N): the steady state splits F_y by the "
+                   "is +8 % front / -5 % rear (120/130 N vs 111/138 N): the steady state splits F_y by the "
                    "estimator's MF shares and ignores M_z and the front tyres' induced drag", strict=False)
 def test_steady_skidpad_lateral_load_transfer(sim):
     radius, v = 15.0, 7.5  # ~0.38 g, FS car, flat road, left turn
