@@ -134,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    # `python -m fsae_wheelload.cli`: this file runs as __main__, but the plugin commands (demo, replay,
-    # serve, ...) register in the imported package module's COMMANDS, so call that module's main
-    from fsae_wheelload.cli import main as _package_main
+    # `python -m fsae_wheelload.cli`: this file runs as __main__, but the plugin commands (run, replay,
+    # demo, ...) register in the imported package module's COMMANDS, so call that module's main
+    from fsae_wheelload.cli import main as _package_main  # noqa: PLW0406 - on purpose, see above
 
     sys.exit(_package_main())

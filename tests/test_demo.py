@@ -37,6 +37,6 @@ def test_python_dash_m_cli_has_the_plugin_commands():
 
     root = str(Path(__file__).resolve().parents[1])
     env = dict(os.environ, PYTHONPATH=root + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    r = subprocess.run([sys.executable, "-m", "fsae_wheelload.cli", "--help"], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "fsae_wheelload.cli", "--help"], capture_output=True, text=True, check=False,
                        env=env, cwd=root, timeout=60)
     assert r.returncode == 0 and "demo" in r.stdout and "replay" in r.stdout, r.stdout + r.stderr
