@@ -170,8 +170,7 @@ class CornerKinematics:
             except np.linalg.LinAlgError:
                 # A singular closure (e.g. a damper point on its wishbone's hinge axis): no
                 # answer at all rather than a numpy error; the caller reports it as TravelError.
-                step = np.linalg.lstsq(J.reshape(-1, self.n_q), r.reshape(-1), rcond=None)[0] \
-                    if J.shape[0] == 1 else np.full_like(q, np.nan)
+                step = np.full_like(q, np.nan)
             step = np.clip(step, -0.2, 0.2)  # rad: keep Newton on the assembly branch
             q = q - step
         return q, self.residual(q, x_d, x_a)

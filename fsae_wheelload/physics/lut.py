@@ -187,9 +187,6 @@ def default_lut_path(vehicle: Vehicle) -> Path:
     return vehicle.path.parent / "hardpoints_lut.npz"
 
 
-def lut_for(vehicle: Vehicle, path: str | Path | None = None, build_if_missing: bool = False) -> LookupTable:
+def lut_for(vehicle: Vehicle, path: str | Path | None = None) -> LookupTable:
     """The vehicle's table from `path` (default: beside vehicle.toml), checked against its hash."""
-    path = Path(path) if path is not None else default_lut_path(vehicle)
-    if build_if_missing and not path.is_file():
-        return build_lut(vehicle).save(path) and load_lut(path, vehicle)
-    return load_lut(path, vehicle)
+    return load_lut(Path(path) if path is not None else default_lut_path(vehicle), vehicle)
