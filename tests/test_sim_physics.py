@@ -36,26 +36,25 @@ def test_sum_at_speed_includes_downforce(sim):
     assert df.mean() > 0.15 * sim.m * G  # the FS car's downforce is really there
 
 
-def _linkage_steady_state(sim, speed, accel_y, x_a):
-    """The package's quasi-static whole-car equilibrium (`LinkageModel.steady_state`: real linkage,
-    whole-car force and moment balance, downforce/drag) at the simulator's ARB compliance and, unlike
-    the package (x_a = 0), at the simulator's rack position: steering jacking (caster / kingpin
-    inclination) moves load diagonally, ~23 N per corner on the FS skidpad, and the simple
-    roll-centre / roll-stiffness formula leaves it out."""
+def _with_sim_arb(sim):
+    """The package's LinkageModel at the simulator's effective (compliant) ARB rate."""
     import copy
     lm = copy.copy(sim.lm)
     lm.arb = sim.lm.arb * sim.cfg.arb_compliance
-    lm.geometry = lambda xd, _xa, _t=sim.lm.table: _t.interpolate(xd, np.full(xd.shape[0], x_a))
-    return lm.steady_state(speed=speed, accel_y=accel_y)
+    return lm
 
 
-@pytest.mark.xfail(reason="reference incomplete, not a simulator bug (both sign errors fixed, docs/simulator.md): "
-                   "the sim's heading-frame force balance closes (sum F_y = m a_y within 0.1 %) and the total "
-                   "lateral transfer is within 0.7 % of the linkage steady state at the same rack, but per axle it "
-                   "is +8 % front / -5 % rear (120/130 N vs 111/138 N): the steady state splits F_y by the "
-                   "estimator's MF shares and ignores M_z and the front tyres' induced drag", strict=False)
-def test_steady_skidpad_lateral_load_transfer(sim):
-    radius, v = 15.0, 7.5  # ~0.38 g, FS car, flat road, left turn
+def _half_diff(fz):
+    """Per axle (Fz_right - Fz_left) / 2: positive for a left turn."""
+    return np.array([fz[1] - fz[0], fz[3] - fz[2]]) / 2
+
+
+@pytest.mark.parametrize("radius, v", [(15.0, 7.5), (9.125, 8.0)])  # 0.38 g; 0.71 g on the FS skidpad radius
+def test_steady_skidpad_lateral_load_transfer(sim, radius, v):
+    from fsae_wheelload.physics.load_transfer import lateral_load_transfer
+    from fsae_wheelload.physics.report import corner_geometry_figures
+
+    # FS car, flat road, left turn, steady
     out = sim.run(manual_inputs(sim, np.full(1600, v), radius=radius), 6.0, pre_roll=2.0)
     sl = slice(-2000, None)
     fz = out["fz"][sl, 0].astype(float).mean(0)
@@ -63,14 +62,23 @@ def test_steady_skidpad_lateral_load_transfer(sim):
     ay = float((out["speed"][sl, 0] * out["gyro"][sl, 0, 2]).mean())
     x_a = float(out["x_a"][sl, 0].mean())
     assert ay > 0.3 * G
-    _, fz_ref = _linkage_steady_state(sim, u, ay, x_a)
-    # lateral load transfer per axle, (right - left) / 2: positive for a left turn
-    measured = np.array([fz[1] - fz[0], fz[3] - fz[2]]) / 2
-    expect = np.array([fz_ref[1] - fz_ref[0], fz_ref[3] - fz_ref[2]]) / 2
+    measured = _half_diff(fz)
+    lm = _with_sim_arb(sim)
+    # Analytical: the textbook formula (CG height, tracks, roll stiffness split with the tyres in
+    # series, kinematic roll-centre heights, unsprung masses; fsae_wheelload.physics.load_transfer) ...
+    geo = corner_geometry_figures(sim.v)
+    h_rc = np.array([geo["fl"]["roll_centre_height_mm"], geo["rl"]["roll_centre_height_mm"]]) / 1e3
+    lt = lateral_load_transfer(lm, ay, h_rc, tyre_stiffness=sim.kt)
+    # ... plus what it has no term for and is not lateral load transfer: the car's own left/right
+    # asymmetry (driver offset) and the steering jacking at this rack (caster / kingpin inclination
+    # move load diagonally, ~10 N per corner here), both from the linkage at a_y = 0.
+    _, fz_base = lm.steady_state(speed=u, rack=x_a, tyre_stiffness=sim.kt)
+    expect = lt.transfer + _half_diff(fz_base)
     assert measured.min() > 0 and expect.min() > 0
-    total_err = abs(measured.sum() - expect.sum()) / expect.sum()
-    assert total_err < 0.03, (measured, expect)
     assert np.all(np.abs(measured - expect) / expect < 0.03), (measured, expect)
+    # The whole-car linkage steady state at the same rack and tyre stiffness agrees too.
+    _, fz_ref = lm.steady_state(speed=u, accel_y=ay, rack=x_a, tyre_stiffness=sim.kt)
+    assert np.all(np.abs(measured - _half_diff(fz_ref)) / _half_diff(fz_ref) < 0.03), (measured, fz_ref)
 
 
 def test_straight_line_braking_transfer(sim):

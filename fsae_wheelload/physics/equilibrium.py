@@ -376,13 +376,18 @@ class LinkageModel:
         return self.steady_state(speed=speed, iters=iters)
 
     def steady_state(self, speed: float = 0.0, accel_x: float = 0.0, accel_y: float = 0.0,
-                     iters: int = 40) -> tuple[np.ndarray, np.ndarray]:
+                     iters: int = 40, rack: float = 0.0,
+                     tyre_stiffness: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Quasi-static x_d and Fz under steady accelerations on flat ground (no dampers moving).
 
         Unknowns: the four x_d. Equations: the whole car's vertical force and its pitch and
         roll moment balances about the ground (d'Alembert forces -m a at the CG, downforce at
         the centre of pressure, drag at its height), plus coplanarity of the four contact
         points (the body is rigid). Each corner's Fz comes from its own linkage statics.
+        `rack` holds the steering at x_a (caster / kingpin jacking moves load diagonally).
+        `tyre_stiffness` [N/m]: the road under each wheel is its contact point pressed down by
+        Fz / k_t, so the tyres take their share of the roll (None: rigid tyres, the estimator's
+        own convention, which only ever sees damper travel).
         """
         v = self.vehicle
         m, h = v.total_mass, float(v.cg[2])
@@ -392,18 +397,20 @@ class LinkageModel:
 
         def state(xd: np.ndarray) -> SensorState:
             n = xd.shape[0]
-            return SensorState(xd, np.zeros_like(xd), np.zeros(n), np.tile([accel_x, accel_y, G], (n, 1)),
+            return SensorState(xd, np.zeros_like(xd), np.full(n, rack), np.tile([accel_x, accel_y, G], (n, 1)),
                                np.zeros(n), np.full(n, speed))
 
         def residual(xd: np.ndarray) -> np.ndarray:
-            geo, _ = self.geometry(xd, np.zeros(xd.shape[0]))
-            fz = self.fz_details(state(xd), geo, clamp=False)["fz"]
+            s = state(xd)
+            geo, _ = self.geometry(xd, s.x_a)
+            fz = self.fz_details(s, geo, clamp=False)["fz"]
             cp = self.lut.field(geo, "contact")
+            road = cp[..., 2] + (0.0 if tyre_stiffness is None else fz / tyre_stiffness)
             r0 = fz.sum(-1) - m * G - df
             r1 = (fz * cp[..., 0]).sum(-1) - (m * G * v.cg[0] + df * v.aero.cop_x - m * accel_x * h
                                                - drag * v.aero.cop_z)
             r2 = (fz * cp[..., 1]).sum(-1) - (m * G * v.cg[1] - m * accel_y * h)
-            pts = np.concatenate([cp, np.ones(cp.shape[:-1] + (1,))], -1)
+            pts = np.stack([cp[..., 0], cp[..., 1], road, np.ones_like(road)], -1)
             r3 = np.linalg.det(pts) / 1e-2  # coplanarity volume, scaled to ~N
             return np.stack([r0, r1 * 10, r2 * 10, r3 * 1e3], -1)
 

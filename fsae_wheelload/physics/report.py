@@ -6,6 +6,7 @@ import numpy as np
 
 from .equilibrium import LinkageModel, SensorState, corner_system, influence_coefficients
 from .kinematics import CornerKinematics
+from .load_transfer import lateral_load_transfer
 from .lut import FIELDS, POINT_FIELDS, LookupTable, build_lut, pose_features
 from .vehicle import CORNERS, G, Vehicle
 
@@ -72,6 +73,21 @@ def lut_accuracy(v: Vehicle, lut: LookupTable, n: int = 400, seed: int = 0) -> d
             "fz_mean_n": float(fz_b.mean())}
 
 
+def roll_figures(model: LinkageModel, geo: dict[str, dict[str, float]]) -> dict[str, float]:
+    """Roll stiffness, roll gradient and front share of the lateral load transfer at 1 g."""
+    h_rc = np.array([geo["fl"]["roll_centre_height_mm"], geo["rl"]["roll_centre_height_mm"]]) / 1e3
+    k_t = model.vehicle.tyre.vertical_stiffness
+    susp = lateral_load_transfer(model, G, h_rc)
+    full = lateral_load_transfer(model, G, h_rc, tyre_stiffness=k_t)
+    per_deg = np.pi / 180
+    return {"roll_stiffness_front_nm_per_deg": float(susp.roll_stiffness[0] * per_deg),
+            "roll_stiffness_rear_nm_per_deg": float(susp.roll_stiffness[1] * per_deg),
+            "roll_gradient_deg_per_g": float(np.rad2deg(full.roll_angle)),
+            "lateral_transfer_front_share": full.front_share,
+            "lateral_transfer_front_n_per_g": float(full.transfer[0]),
+            "lateral_transfer_rear_n_per_g": float(full.transfer[1])}
+
+
 def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = True) -> dict:
     table = lut if lut is not None else build_lut(v)
     model = LinkageModel(v, table)
@@ -87,6 +103,7 @@ def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = 
         "front_weight_fraction": float(fz[:2].sum() / fz.sum()),
         "static_damper_travel_mm": {c: float(x * 1e3) for c, x in zip(CORNERS, x_d)},
         "corners": geo,
+        "roll": roll_figures(model, geo),
         "lookup_table": None if lut is None else {"path": str(lut.path), "shape": list(lut.table.shape)},
     }
     if lut is not None and accuracy:
@@ -106,6 +123,11 @@ def format_report(rep: dict) -> str:
         lines.append(f"  {c.upper():6} {rep['static_fz_n'][c]:14.1f} {rep['static_damper_travel_mm'][c]:13.2f}"
                      f" {g['motion_ratio']:13.3f} {g['roll_centre_height_mm']:17.1f} {anti:9.1f}")
     lines.append(f"  sum Fz / m g = {rep['static_fz_sum_over_mg']:.6f}")
+    r = rep["roll"]
+    lines.append(f"  roll stiffness {r['roll_stiffness_front_nm_per_deg']:.0f} / {r['roll_stiffness_rear_nm_per_deg']:.0f}"
+                 f" N m/deg (suspension), roll gradient {r['roll_gradient_deg_per_g']:.2f} deg/g (tyres in series),"
+                 f" lateral load transfer at 1 g {r['lateral_transfer_front_n_per_g']:.0f} / "
+                 f"{r['lateral_transfer_rear_n_per_g']:.0f} N (front share {100 * r['lateral_transfer_front_share']:.1f} %)")
     lt = rep.get("lookup_table")
     if lt is None:
         lines.append("  lookup table: none found (build with `fsae-wheelload lut build`)")
