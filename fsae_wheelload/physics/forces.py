@@ -352,10 +352,15 @@ class AxisForceModel:
         self.bs_rate = np.array([sd.bumpstop_rate for sd in corner_springs])
         self.bs_rate3 = np.array([sd.bumpstop_rate3 for sd in corner_springs])
 
-    def __call__(self, x_d: np.ndarray, v: np.ndarray) -> np.ndarray:
+    def parts(self, x_d: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(spring, damper, bump stop) forces (N,4): the simulator lags the damper part alone."""
         s = np.abs(v)[..., None]
         fb = (np.maximum(s - self.bump_knot, 0.0) * self.bump_dk).sum(-1)
         fr = (np.maximum(s - self.reb_knot, 0.0) * self.reb_dk).sum(-1)
         damper = np.where(v >= 0.0, fb, -fr)
         d = np.maximum(x_d - self.gap, 0.0)
-        return np.maximum(self.preload + self.rate * x_d, 0.0) + damper + d * (self.bs_rate + self.bs_rate3 * d * d)
+        return np.maximum(self.preload + self.rate * x_d, 0.0), damper, d * (self.bs_rate + self.bs_rate3 * d * d)
+
+    def __call__(self, x_d: np.ndarray, v: np.ndarray) -> np.ndarray:
+        spring, damper, bumpstop = self.parts(x_d, v)
+        return spring + damper + bumpstop

@@ -214,10 +214,10 @@ class Simulator:
         cfg, v = self.cfg, self.v
         dt = cfg.dt
         B = drv.v0.shape[0]
-        n_pre = int(round(pre_roll * cfg.rate_hz))
-        n_rec = int(round(duration * cfg.rate_hz))
+        n_pre = round(pre_roll * cfg.rate_hz)
+        n_rec = round(duration * cfg.rate_hz)
         n_tot = n_pre + n_rec
-        n_drv = max(1, int(round(cfg.rate_hz / cfg.driver_rate_hz)))
+        n_drv = max(1, round(cfg.rate_hz / cfg.driver_rate_hz))
         tab, lm = self.tab, self.lm
         mu, cg, Is, R, Iw = self.mu, self.cg, self.Is, self.R, self.Iw
         kt, ct = self.kt, self.ct
@@ -228,7 +228,6 @@ class Simulator:
         X = np.zeros(B)
         Y = np.zeros(B)
         psi = np.zeros(B)
-        s0 = drv.start_index.astype(float) * drv.path_ds
         pts = drv.path_xy
         bi = np.arange(B)
         i0 = drv.start_index
@@ -258,7 +257,7 @@ class Simulator:
             key = round(float(drv.v0[b]), 3)
             if key not in cache:
                 cache[key] = self.initial_state(key)
-            xd0, fz0, (z0, ph0, t0) = cache[key]
+            xd0, _, (z0, ph0, t0) = cache[key]
             xd[b] = xd0
             zc[b], phi[b], th[b] = z0, ph0, t0
         # Path start: CG on the path point, heading along it (roads are flat over the run-in).
@@ -282,7 +281,7 @@ class Simulator:
         win = np.arange(-4, 40)
 
         # ---- recording
-        rec_every = 1 if cfg.record_rate_hz is None else max(1, int(round(cfg.rate_hz / cfg.record_rate_hz)))
+        rec_every = 1 if cfg.record_rate_hz is None else max(1, round(cfg.rate_hz / cfg.record_rate_hz))
         n_out = n_rec // rec_every
         out = {
             "x_d": np.zeros((n_out, B, 4), np.float32), "v_d": np.zeros((n_out, B, 4), np.float32),
@@ -305,7 +304,8 @@ class Simulator:
         # ---- constants of the step, hoisted out of the loop. Every expression below keeps the
         # operation order of the reference formulas (docs/simulator.md), so results are bit-identical
         # to the straightforward per-component code; the speed comes from fewer, larger numpy calls
-        # (x/y/z stacked on a leading axis), preallocated buffers and inlined package helpers.
+        # (x/y/z stacked on a leading axis) and preallocated buffers; the table lookup, damper-axis force and
+        # Magic Formula are the package's own functions.
         A = np.zeros((B, 10, 10))
         A[:, 0:3, 0:3] = m * np.eye(3)
         Af = A.reshape(B, 100)
@@ -313,9 +313,7 @@ class Simulator:
         rhs = np.zeros((B, 10, 1))
         rhs_v = rhs[:, :, 0]
         lag_a = 1.0 - np.exp(-dt / cfg.damper_lag_s)
-        am = lm._axis_force
-        a_pre, a_rate, a_gap, a_bs, a_bs3 = am.preload, am.rate, am.gap, am.bs_rate, am.bs_rate3
-        b_knot, b_dk, r_knot, r_dk = am.bump_knot, am.bump_dk, am.reb_knot, am.reb_dk
+        axis_parts = lm._axis_force.parts
         neg_arb = -(lm.arb * cfg.arb_compliance)
         csign = lm.k.carrier_sign
         fric = self.friction
@@ -341,32 +339,9 @@ class Simulator:
         kp_ = self.kappa_peak
         drv_rate = cfg.driver_rate_hz
         dt_tau = dt / drv.steer_tau
-        V_MIN, V_RR, EPS = forces.V_MIN, forces.V_RR, forces._EPS
+        V_MIN, V_RR = forces.V_MIN, forces.V_RR
         solve = np.linalg._umath_linalg.solve
-        # tyre (package magic_formula, inlined with the same arithmetic)
-        fz0 = tyre.fz0
-        pdx1, pdx2, pdy1, pdy2 = tyre.pdx1, tyre.pdx2, tyre.pdy1, tyre.pdy2
-        pcx1, pcy1, pkx1, pky2 = tyre.pcx1, tyre.pcy1, tyre.pkx1, tyre.pky2
-        two_pky1 = 2.0 * tyre.pky1
-        pky2_fz0 = tyre.pky2 * tyre.fz0
-        c2 = np.array([pcx1, pcy1])[:, None, None]
-        e2 = np.array([min(tyre.pex1, 1.0), min(tyre.pey1, 1.0)])[:, None, None]
-        rb2 = np.array([tyre.rbx1, tyre.rby1])[:, None, None]
-        trail0, qbz1 = tyre.trail0, tyre.qbz1
-        SK = np.empty((2, B, 4))  # (kappa, alpha): MF inputs
-        SA = np.empty((2, B, 4))  # (alpha, kappa): combined-slip weights
-        MFb = np.empty((2, B, 4))
-        MFd = np.empty((2, B, 4))
-        # geometry lookup (package LookupTable.interpolate, inlined: same arithmetic, no chunking,
-        # states are finite by construction)
-        t_lo, t_scale, t_hi = tab._lo, tab._scale, tab._hi_idx
-        t_hi_eps = tab._hi_idx + 1e-9
-        t_hi_i = tab._hi_idx.astype(np.intp) - 1
-        t_off, t_nbr, t_na, t_flat = tab._corner_offset, tab._nbr, tab.shape[1], tab._flat
-        t_unsteered = ~tab._steered
-        fbuf = np.empty((B, 4, 2))
-        wts = np.empty((B, 4, 4))
-        wts4 = wts[..., None, :]
+        magic_formula = forces.magic_formula
         # road under the contact points: both tracks in one table, row per (segment, side)
         assert drv.road_left.shape == drv.road_right.shape
         NR = drv.road_left.shape[1]
@@ -377,8 +352,6 @@ class Simulator:
         # body-frame external force / moment buffers
         Fb = np.empty((3, B, 4))
         Gc = np.empty((3, B, 4))
-        gvec = np.empty((3, B, 1))
-        gvec[2] = -G
         bcol = bi[:, None]
 
         for step in range(n_tot):
@@ -434,23 +407,7 @@ class Simulator:
             x_a = x_a + (x_a_cmd - x_a) * dt_tau
 
             # ================= geometry (package table, reduced fields): bilinear in (x_d, x_a)
-            fbuf[..., 0] = xd
-            fbuf[..., 1] = x_a[:, None]
-            fbuf -= t_lo
-            fbuf *= t_scale
-            inside = (fbuf >= -1e-9) & (fbuf <= t_hi_eps)
-            np.maximum(fbuf, 0.0, out=fbuf)
-            np.minimum(fbuf, t_hi, out=fbuf)
-            ii = np.minimum(fbuf.astype(np.intp), t_hi_i)
-            w = fbuf - ii
-            omw = 1 - w
-            wi, wj, oi, oj = w[..., 0], w[..., 1], omw[..., 0], omw[..., 1]
-            np.multiply(oi, oj, out=wts[..., 0])
-            np.multiply(wi, oj, out=wts[..., 1])
-            np.multiply(oi, wj, out=wts[..., 2])
-            np.multiply(wi, wj, out=wts[..., 3])
-            gidx = (t_off + ii[..., 0] * t_na + ii[..., 1])[..., None] + t_nbr
-            geo = np.matmul(wts4, t_flat[gidx])[..., 0, :]
+            geo, in_range = tab.interpolate(xd, x_a)
             gT = geo.transpose(2, 0, 1).copy()  # (F, B, 4): one contiguous row per field
             rw = gT[0:3] - cg3  # wheel centre - CG
             rc = gT[3:6] - cg3  # contact point - CG
@@ -487,28 +444,7 @@ class Simulator:
             vx_h = cs * vxw + sn * vyw  # along the wheel heading
             veff = np.maximum(np.abs(vx_h), V_MIN)
             alpha_k = steer - np.arctan2(vyw, np.maximum(np.abs(vxw), V_MIN))
-            # Magic Formula (forces.magic_formula), longitudinal and lateral stacked on axis 0
-            lifted = fz <= 0.0
-            fzs = np.where(lifted, 1.0, fz)
-            dfz = (fzs - fz0) / fz0
-            mux = np.maximum(pdx1 + pdx2 * dfz, EPS)
-            muy = np.maximum(pdy1 + pdy2 * dfz, EPS)
-            np.multiply(mux, fzs, out=MFd[0])
-            np.multiply(muy, fzs, out=MFd[1])
-            np.divide(pkx1, pcx1 * mux, out=MFb[0])
-            uu = fzs / pky2_fz0
-            np.divide(two_pky1, pky2 * (1.0 + uu * uu) * pcy1 * muy, out=MFb[1])
-            SK[0] = k_l
-            SK[1] = a_l
-            SA[0] = a_l
-            SA[1] = k_l
-            bxs = MFb * SK
-            f2 = np.cos(np.arctan(rb2 * SA)) * (MFd * np.sin(c2 * np.arctan(bxs - e2 * (bxs - np.arctan(bxs)))))
-            trail = trail0 * np.sqrt(fzs / fz0) * np.cos(np.arctan(qbz1 * a_l))
-            mz = -trail * f2[1]
-            fxw = np.where(lifted, 0.0, f2[0])
-            fyw = np.where(lifted, 0.0, f2[1])
-            mz = np.where(lifted, 0.0, mz)
+            fxw, fyw, mz = magic_formula(tyre, k_l, a_l, fz)
             fx_h = cs * fxw - sn * fyw
             fy_h = sn * fxw + cs * fyw
             fy_prev = fyw
@@ -520,14 +456,8 @@ class Simulator:
             fbx, fby, fbz = Fb
             gbx, gby = G * th, -G * phi
 
-            # ================= suspension force elements (AxisForceModel, inlined)
-            sv = np.abs(vd)[..., None]
-            fb_ = (np.maximum(sv - b_knot, 0.0) * b_dk).sum(-1)
-            frb = (np.maximum(sv - r_knot, 0.0) * r_dk).sum(-1)
-            damper = np.where(vd >= 0.0, fb_, -frb)
-            f_spr = np.maximum(a_pre + a_rate * xd, 0.0)
-            dgap = np.maximum(xd - a_gap, 0.0)
-            f_bs = dgap * (a_bs + a_bs3 * dgap * dgap)
+            # ================= suspension force elements (the package's AxisForceModel)
+            f_spr, damper, f_bs = axis_parts(xd, vd)
             f_static = f_spr + f_bs  # = the axis force at v = 0 (damper exactly 0 there)
             f_damp = (f_spr + damper + f_bs) - f_static
             f_lag = f_lag + (f_damp - f_lag) * lag_a
@@ -605,9 +535,8 @@ class Simulator:
             if step >= n_pre and (step - n_pre) % rec_every == 0:
                 k = (step - n_pre) // rec_every
                 if k < n_out:
-                    in_range = inside[..., 0] & (inside[..., 1] | t_unsteered)
                     vals = {
-                        "x_d": xd, "v_d": vd, "x_a": x_a, "fz": fz, "fx": fx_h, "fy": fy_h,
+                        "x_d": xd, "v_d": vd, "in_range": in_range.all(-1), "x_a": x_a, "fz": fz, "fx": fx_h, "fy": fy_h,
                         "wheel_speed": omega,
                         "roll": phi, "pitch": th, "heave": zc, "slip_angle": a_l, "slip_ratio": k_l,
                         "f_axis": f_axis, "road": z_road, "steer": steer,
@@ -618,8 +547,6 @@ class Simulator:
                             arr[k] = vals[kname]
                         elif kname == "speed":
                             arr[k] = np.hypot(u, vy)
-                        elif kname == "in_range":
-                            arr[k] = in_range.all(-1)
                         elif kname == "accel":
                             arr[k, :, 0], arr[k, :, 1], arr[k, :, 2] = ax - gbx, ay - gby, az + G
                         elif kname == "gyro":
