@@ -119,3 +119,26 @@ def test_steering_wheel_angle_is_iso8855_left_positive(tmp_path):
         st, rr = tr[0]["steer"][:, 0], tr[0]["gyro"][:, 2]
         ok = (np.abs(st) > 0.01) & (np.abs(rr) > 0.1)
         assert np.mean(np.sign(st[ok]) == np.sign(rr[ok])) > 0.95, vp
+
+
+def test_default_plan_splits_70_15_15_by_segment():
+    from collections import Counter
+
+    segs = gen.plan("default", gen.vehicle_files(None))
+    assert len({s.name for s in segs}) == len(segs)  # a segment is in exactly one split
+    n = Counter(s.split for s in segs)
+    assert n["train"] / len(segs) == pytest.approx(0.70, abs=0.01)
+    assert n["val"] / len(segs) == pytest.approx(0.15, abs=0.01)
+    assert n["test"] / len(segs) == pytest.approx(0.15, abs=0.01)
+    for veh in {s.vehicle for s in segs}:
+        own = [s for s in segs if s.vehicle == veh]
+        for sp in ("val", "test"):
+            held = [s for s in own if s.split == sp]
+            assert len(held) == round(0.15 * len(own))
+            styles = Counter(s.style for s in held)
+            assert abs(styles["smooth"] - styles["aggressive"]) <= 1, (veh, sp, styles)
+            assert len({s.scenario for s in held}) == min(len(held), 10)  # spread over the scenarios
+    fs = [s for s in segs if "fs_car" in s.vehicle]
+    for sp in ("val", "test"):  # the FS car holds out every scenario
+        assert {s.scenario for s in fs if s.split == sp} == {s.scenario for s in fs}
+    assert [s.split for s in gen.plan("default", gen.vehicle_files(None))] == [s.split for s in segs]

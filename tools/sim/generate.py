@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import os
 import subprocess
@@ -158,28 +159,56 @@ PRESETS = {
 }
 
 
+SPLIT_FRACTIONS = {"test": 0.15, "val": 0.15}  # the rest trains: 70 / 15 / 15 by segment
+
+
+def assign_splits(segs: list[Segment], offset: int, seed: int) -> None:
+    """70 / 15 / 15 by whole segment over one vehicle's segments, spread over its scenarios.
+
+    Each scenario's segments are ranked by a seeded permutation; the test (then the validation)
+    split takes rank 0 of every scenario in turn (the scenario order rotated by `offset`, so
+    different vehicles hold out different scenarios when there are fewer test slots than
+    scenarios), then rank 1, and so on: with 8 segments per scenario (the FS car) every scenario
+    has a test and a validation segment; with 4 (the passenger cars) the held-out scenarios
+    rotate between the cars. Styles alternate along the ranks, so both are held out about equally.
+    Deterministic; the data never depend on the split."""
+    scenarios = list(dict.fromkeys(s.scenario for s in segs))
+    rank: dict[int, tuple[int, int]] = {}
+    styles = list(dict.fromkeys(s.style for s in segs))
+    for si, sc in enumerate(scenarios):
+        rng = np.random.default_rng([seed, offset, si])
+        per_style = [[i for i, s in enumerate(segs) if s.scenario == sc and s.style == st] for st in styles]
+        per_style = [[m[k] for k in rng.permutation(len(m))] for m in per_style]
+        # styles alternate along the ranks, the first one alternating between scenarios
+        first = (si + offset) % len(styles)
+        per_style = per_style[first:] + per_style[:first]
+        order = [i for group in itertools.zip_longest(*per_style) for i in group if i is not None]
+        for r, i in enumerate(order):
+            rank[i] = (r, (si - offset) % len(scenarios))
+    queue = sorted(range(len(segs)), key=lambda i: rank[i])
+    n_test = int(round(SPLIT_FRACTIONS["test"] * len(segs))) if len(segs) >= 2 else 0
+    n_val = int(round(SPLIT_FRACTIONS["val"] * len(segs))) if len(segs) >= 3 else 0
+    for pos, i in enumerate(queue):
+        segs[i].split = "test" if pos < n_test else "val" if pos < n_test + n_val else "train"
+
+
 def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
-    """All segments of a preset, with splits by segment: per vehicle x scenario one test and one
-    validation segment (more for larger groups, ~15 % each), the rest train; deterministic."""
+    """All segments of a preset (vehicle x scenario x style x k seeds), splits 70 / 15 / 15 by
+    segment within each vehicle (`assign_splits`); deterministic."""
     pr = PRESETS[preset]
     segs = []
     for vi, vp in enumerate(vehicles):
         fs = Path(vp).parent.name == "fs_car"
         k = pr["per_style_fs"] if fs else pr["per_style"]
+        own = []
         for si, sc in enumerate(pr["scenarios"]):
-            group = []
             for sti, st in enumerate(STYLES):
                 for j in range(k):
                     sd = seed * 1_000_003 + vi * 10007 + si * 101 + sti * 11 + j
-                    group.append(Segment(vp, sc, st, sd, pr["duration"]))
-            rng = np.random.default_rng([seed, vi, si])
-            order = rng.permutation(len(group))
-            n = len(group)
-            n_test = max(1, int(round(0.15 * n))) if n >= 2 else 0
-            n_val = max(1, int(round(0.15 * n))) if n >= 3 else 0
-            for rank, gi in enumerate(order):
-                group[gi].split = "test" if rank < n_test else "val" if rank < n_test + n_val else "train"
-            segs += group
+                    own.append(Segment(vp, sc, st, sd, pr["duration"]))
+        n_test = int(round(SPLIT_FRACTIONS["test"] * len(own)))
+        assign_splits(own, vi * max(1, n_test), seed)
+        segs += own
     for s in segs:
         s.name = f"{Path(s.vehicle).parent.name}/{s.scenario}/{s.style}_{s.seed}"
     return segs
