@@ -504,6 +504,7 @@ def write_results(args, cmd, res, ours, fs: Group, pas: Group | None, cars: list
     lines += ["", ("µs/window: offline batched evaluation of the whole test split on this machine (the "
               "Damper-B-PINN row through OnnxBackend, 32 MC samples); single-window latency: "
               "`python -m tools.bench.bench_model` (speed section below)."), ""]
+    lines += per_segment_table(res, fs, f)
     if pas is not None:
         lines += ["## Accuracy, passenger cars (" + ", ".join(g.name for g in cars) + ")", "",
                   "| Method | RMSE all | MaxErr all | RMSE smooth | MaxErr smooth | RMSE aggr. | MaxErr aggr. | note |",
@@ -564,6 +565,29 @@ def write_results(args, cmd, res, ours, fs: Group, pas: Group | None, cars: list
     text = "\n".join(lines).replace(SPEED_MARK, speed)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(text)
+
+
+PER_SEGMENT_METHODS = ("Physics-only linkage", "Ridge, causal window", "Deterministic PINN",
+                       "Deep ensemble (5 det. PINNs)", "**Damper-B-PINN**", "w/o DPC")
+
+
+def per_segment_table(res, fs: Group, f) -> list[str]:
+    """FS-car RMSE per held-out segment: one hard segment can carry a whole column."""
+    rows = [r for r in res if r.name in PER_SEGMENT_METHODS]
+    y, seg = fs.te["fz_true"], fs.te["seg"]
+    out = ["Per FS test segment, RMSE all corners [N] (peak true Fz and lift-off share from the segment's truth):", "",
+           "| segment | peak Fz [N] | lift-off | " + " | ".join(r.name for r in rows) + " |",
+           "|---|---|---|" + "---|" * len(rows)]
+    for i, sg in enumerate(fs.test_segs):
+        sel = seg == i
+        if not sel.any():
+            continue
+        yi = y[sel]
+        vals = [_score(r.mean, y, seg, sel)[0] for r in rows]
+        lift = float(np.mean(yi <= 0.0))
+        out.append(f"| {sg.name.split('/', 1)[-1]} | {np.nanmax(yi):.0f} | {100 * lift:.1f} % | "
+                   + " | ".join(f(v) for v in vals) + " |")
+    return out + [""]
 
 
 SPEED_MARK = "<!-- speed -->"

@@ -119,7 +119,11 @@ def evaluate_test(path, vehicle, lut, test_segs, seed) -> dict:
             "rmse_phys": float(np.sqrt(np.mean(metrics.rmse(d["fz_phys"], y) ** 2))),
             "coverage": float(np.mean(metrics.coverage_95(m, s, y))),
             "mean_sigma": float(np.mean(metrics.mean_sigma(s, y))),
-            "nll": float(np.mean(metrics.gaussian_nll(m, s, y))), "rows": len(y), "segments": len(segs)}
+            "nll": float(np.mean(metrics.gaussian_nll(m, s, y))), "rows": len(y), "segments": len(segs),
+            "per_segment": [(segs[i].name, float(np.sqrt(np.mean((m[d["seg"] == i] - y[d["seg"] == i]) ** 2))),
+                             float(np.sqrt(np.mean((d["fz_phys"][d["seg"] == i] - y[d["seg"] == i]) ** 2))),
+                             float(np.max(y[d["seg"] == i])))
+                            for i in range(len(segs)) if np.any(d["seg"] == i)]}
 
 
 def _provenance(data: str) -> list[str]:
@@ -202,6 +206,9 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"| mean sigma | {f(test['mean_sigma'])} N |",
             f"| Gaussian NLL | {test['nll']:.2f} nats |",
             f"| rows / segments | {test['rows']} / {test['segments']} |", "",
+            "Per test segment (RMSE all corners; one hard segment can carry the whole figure):", "",
+            "| segment | model RMSE [N] | physics-only RMSE [N] | peak true Fz [N] |", "|---|---|---|---|",
+            *(f"| {name} | {f(a)} | {f(b)} | {pk:.0f} |" for name, a, b, pk in test.get("per_segment", [])), "",
             "Full comparison with the baselines: docs/results.md (`python -m tools.bench.accuracy`).",
         ]
     else:
