@@ -142,3 +142,24 @@ def test_default_plan_splits_70_15_15_by_segment():
     for sp in ("val", "test"):  # the FS car holds out every scenario
         assert {s.scenario for s in fs if s.split == sp} == {s.scenario for s in fs}
     assert [s.split for s in gen.plan("default", gen.vehicle_files(None))] == [s.split for s in segs]
+
+
+def test_static_asymmetry_is_seeded_bounded_and_in_the_manifest(tmp_path):
+    from tools.sim.scenarios import ASYMMETRY, static_asymmetry
+
+    fs = gen.simulator("models/fs_car/vehicle.toml")
+    car = gen.simulator("models/sedan/vehicle.toml")
+    seeds = list(range(200))
+    a, b = static_asymmetry(fs, seeds), static_asymmetry(fs, seeds)
+    np.testing.assert_array_equal(a.perch_offset, b.perch_offset)
+    assert np.abs(a.cg_offset_y).max() <= ASYMMETRY["fs"]["cg_y_max"]
+    assert np.abs(a.perch_offset).max() <= ASYMMETRY["fs"]["perch_max"]
+    assert a.perch_offset.std() > 0.5 * ASYMMETRY["fs"]["perch_sd"]
+    c = static_asymmetry(car, seeds)
+    assert c.cg_offset_y.mean() > 0.01  # left-hand drive: the driver sits left of the centreline
+    seg = gen.Segment("models/fs_car/vehicle.toml", "skidpad", "smooth", 3, 1.0)
+    sim, tr = gen.simulate([seg])
+    man = gen.write_segment(tmp_path / "s", seg, sim, tr[0])
+    one = static_asymmetry(fs, [3])
+    assert man["static_asymmetry"]["cg_offset_y_mm"] == pytest.approx(one.cg_offset_y[0] * 1e3, abs=1e-3)
+    assert man["static_asymmetry"]["perch_offset_mm"] == pytest.approx(one.perch_offset[0] * 1e3, abs=1e-3)

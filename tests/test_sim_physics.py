@@ -24,6 +24,53 @@ def test_static_loads_match_runtime_statics(sim):
     assert out["fz"].min() > 0
 
 
+def _at_rest(sim, asym=None):
+    out = sim.run(manual_inputs(sim, np.zeros(600)), 3.0, pre_roll=0.0, asymmetry=asym)
+    return out["fz"][-500:, 0].astype(float).mean(0)
+
+
+def test_static_cg_offset_moves_load_by_the_roll_stiffness_split(sim):
+    """A sprung-CG offset is a static roll moment m_s g dy: whole-car balance, and its split
+    between the axles is the roll stiffness split at the ground (tyres in series)."""
+    from fsae_wheelload.physics.load_transfer import suspension_roll_stiffness
+    from tools.sim.model import StaticAsymmetry
+
+    dy = 0.010
+    base = _at_rest(sim)
+    moved = _at_rest(sim, StaticAsymmetry(np.array([dy]), np.zeros((1, 4))))
+    d = moved - base
+    t = np.array([sim.v.front.track, sim.v.rear.track])
+    assert abs(d.sum()) < 0.5
+    axle_moment = np.array([d[0] - d[1], d[2] - d[3]]) / 2 * t
+    assert axle_moment.sum() == pytest.approx(sim.ms * G * dy, rel=0.02)
+    k = suspension_roll_stiffness(_with_sim_arb(sim))
+    kt = sim.kt * t**2 / 2
+    k = k * kt / (k + kt)
+    assert axle_moment[0] / axle_moment.sum() == pytest.approx(k[0] / k.sum(), abs=0.01)
+
+
+def test_perch_offset_changes_only_the_cross_weight(sim):
+    """Spring-perch errors on a diagonal (corner-weight error): the car's weight, pitch and roll
+    balance cannot change, only the diagonal (cross) weight, and by less than the perch force
+    each corner would take if it were held rigidly (k delta MR)."""
+    from fsae_wheelload.physics.report import corner_geometry_figures
+    from tools.sim.model import StaticAsymmetry
+
+    delta = 0.001
+    base = _at_rest(sim)
+    wedged = _at_rest(sim, StaticAsymmetry(np.zeros(1), np.array([[delta, 0.0, 0.0, delta]])))
+    d = wedged - base
+    xy = np.stack([c.points["wheel_centre"][:2] for c in sim.v.corners])
+    assert abs(d.sum()) < 0.5
+    assert abs((d * xy[:, 0]).sum()) < 1.0 and abs((d * xy[:, 1]).sum()) < 1.0  # N m
+    cross = d[0] + d[3] - d[1] - d[2]
+    assert cross > 0
+    geo = corner_geometry_figures(sim.v)
+    rigid = sim.lm._axis_force.rate * delta * np.array([geo[c]["motion_ratio"] for c in ("fl", "fr", "rl", "rr")])
+    assert np.all(np.abs(d) < rigid)
+    assert np.all(np.abs(d) > 0.1 * rigid)
+
+
 def test_sum_at_speed_includes_downforce(sim):
     v = 20.0
     out = sim.run(manual_inputs(sim, np.full(800, v)), 2.0, pre_roll=1.0)

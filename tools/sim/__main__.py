@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--clean", action="store_true", help="no sensor noise/bias/lag (DBC quantisation only)")
     g.add_argument("--no-wft", action="store_true", help="leave out the WheelForceTransducer frames (unlabelled)")
     g.add_argument("--rate", type=float, default=1000.0, help="internal rate [Hz] (>= 1000)")
+    g.add_argument("--symmetric", action="store_true",
+                   help="no static load asymmetry (CG offset, spring-perch / corner-weight errors)")
     d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
     d.add_argument("--preset", default="default", choices=("default", "small"))
     d.add_argument("--out", default="data/sim")
@@ -46,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--rate must be >= 1000 Hz")
         seg = gen.Segment(a.vehicle, a.scenario, a.style, a.seed, a.duration)
         t0 = time.time()
-        sim, tr = gen.simulate([seg], a.rate)
+        sim, tr = gen.simulate([seg], a.rate, asymmetry=not a.symmetric)
         man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, clean=a.clean, include_wft=not a.no_wft)
         print(f"{a.out}: {man['frames']} frames, {a.duration:g} s, fz {man['stats']['fz_min']:.0f}.."
               f"{man['stats']['fz_max']:.0f} N ({time.time() - t0:.1f} s)")

@@ -16,7 +16,7 @@ import numpy as np
 from fsae_wheelload.physics.vehicle import load_vehicle
 
 from .model import SimConfig, Simulator
-from .scenarios import SCENARIOS, STYLES, driver_inputs, pad_spec, programme
+from .scenarios import SCENARIOS, STYLES, driver_inputs, pad_spec, programme, static_asymmetry
 from .sensors import MESSAGES, T0_UNIX, SensorConfig, frames, save_npz, sensor_signals, write_json, write_log
 
 REPO = Path(__file__).resolve().parents[2]
@@ -39,6 +39,7 @@ class Segment:
     duration: float = 20.0
     name: str = ""
     split: str = "unassigned"
+    static_asymmetry: dict | None = None  # set by `simulate` (mm), written to the manifest
 
     def key(self) -> str:
         return self.name or f"{Path(self.vehicle).parent.name}_{self.scenario}_{self.style}_s{self.seed}"
@@ -73,8 +74,11 @@ def simulator(vehicle_path: str, rate_hz: float = 1000.0) -> Simulator:
 
 
 def simulate(segments: list[Segment], rate_hz: float = 1000.0,
-             pad: tuple[int, int, float] | None = None) -> tuple[Simulator, list[dict[str, np.ndarray]]]:
+             pad: tuple[int, int, float] | None = None,
+             asymmetry: bool = True) -> tuple[Simulator, list[dict[str, np.ndarray]]]:
     """Simulate segments of ONE vehicle (and one duration) as a batch; truth dict per segment.
+    Each segment's static asymmetry (`scenarios.static_asymmetry`, off with asymmetry=False) is
+    set on it as `static_asymmetry` for its manifest.
 
     A segment's result depends only on itself and the batch padding (`scenarios.pad_spec`):
     pass the pad spec of a larger group to get exactly that group's results for a subset."""
@@ -83,7 +87,12 @@ def simulate(segments: list[Segment], rate_hz: float = 1000.0,
     dur = segments[0].duration
     progs = [programme(sim, s.scenario, s.style, s.seed, dur, PRE_ROLL) for s in segments]
     drv = driver_inputs(sim, progs, [s.seed for s in segments], [s.style for s in segments], dur, PRE_ROLL, pad)
-    out = sim.run(drv, dur, pre_roll=PRE_ROLL)
+    asym = static_asymmetry(sim, [s.seed for s in segments]) if asymmetry else None
+    out = sim.run(drv, dur, pre_roll=PRE_ROLL, asymmetry=asym)
+    for b, seg in enumerate(segments):
+        seg.static_asymmetry = {
+            "cg_offset_y_mm": 0.0 if asym is None else round(float(asym.cg_offset_y[b]) * 1e3, 3),
+            "perch_offset_mm": [0.0] * 4 if asym is None else [round(float(x) * 1e3, 3) for x in asym.perch_offset[b]]}
     return sim, [{k: out[k][:, b] for k in TRUTH_KEYS} for b in range(len(segments))]
 
 
@@ -129,6 +138,7 @@ def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, 
         "frames": int(t.size),
         "message_counts": counts,
         "truth_samples": int(n),
+        "static_asymmetry": seg.static_asymmetry,
         "stats": {"fz_min": float(fz.min()), "fz_max": float(fz.max()), "speed_mean": float(truth["speed"].mean()),
                   "ay_max": float(np.abs(truth["accel"][:, 1]).max()), "lift_off_fraction": float((fz <= 0).mean())},
     }

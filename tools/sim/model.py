@@ -128,6 +128,24 @@ class DriverInputs:
     road_ds: float
 
 
+@dataclass
+class StaticAsymmetry:
+    """Per-segment static load asymmetry that the vehicle file (and so the estimator) does not know.
+
+    cg_offset_y: (B,) lateral offset of the sprung CG [m], + left (driver seat, ballast, passengers).
+    perch_offset: (B, 4) spring-perch offset on each damper axis [m], + = more preload: the
+    corner-weight (cross-weight) error of a car that was not scaled after a setup change. The
+    spring force is max(preload + k (x_d + perch_offset), 0) while the estimator assumes
+    preload + k x_d: a real, unmodelled, per-run offset."""
+
+    cg_offset_y: np.ndarray
+    perch_offset: np.ndarray
+
+    @classmethod
+    def none(cls, batch: int) -> StaticAsymmetry:
+        return cls(np.zeros(batch), np.zeros((batch, 4)))
+
+
 def _interp_rows(table: np.ndarray, dx: float, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Linear interpolation of each row of table (B, N) at x (B, k) on a grid 0, dx, 2dx...;
     returns (value, slope)."""
@@ -210,10 +228,12 @@ class Simulator:
 
     # ------------------------------------------------------------------ the integrator
     def run(self, drv: DriverInputs, duration: float, pre_roll: float = 1.0,
-            record_fields: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+            record_fields: tuple[str, ...] | None = None,
+            asymmetry: StaticAsymmetry | None = None) -> dict[str, np.ndarray]:
         cfg, v = self.cfg, self.v
         dt = cfg.dt
         B = drv.v0.shape[0]
+        asym = asymmetry if asymmetry is not None else StaticAsymmetry.none(B)
         n_pre = round(pre_roll * cfg.rate_hz)
         n_rec = round(duration * cfg.rate_hz)
         n_tot = n_pre + n_rec
@@ -324,9 +344,12 @@ class Simulator:
         xd_lo, xd_hi = self.xd_lo, self.xd_hi
         rr = tyre.rolling_resistance
         cgx = cg[0]
-        cg3 = cg[:, None, None]
+        # sprung CG per segment (lateral offset): every moment arm below is taken about it
+        cg3 = (cg[:, None] + np.stack([np.zeros(B), asym.cg_offset_y, np.zeros(B)]))[:, :, None]
         Ixx, Iyy, Izz = np.diag(Is)
         copx, copy_, copz = self.cop
+        copy_ = copy_ - asym.cg_offset_y  # (B,): centre of pressure relative to each segment's CG
+        perch_force = asym.perch_offset * lm._axis_force.rate  # (B, 4) corner-weight error
         opp = [1, 0, 3, 2]
         R1, R2 = [1, 2, 0], [2, 0, 1]  # cyclic component shifts: (a x b)_i = a_R1 b_R2 - a_R2 b_R1
         M6a, M6b = [0, 1, 2, 0, 0, 1], [0, 1, 2, 1, 2, 2]  # second moments xx yy zz xy xz yz
@@ -458,6 +481,7 @@ class Simulator:
 
             # ================= suspension force elements (the package's AxisForceModel)
             f_spr, damper, f_bs = axis_parts(xd, vd)
+            f_spr = np.maximum(f_spr + perch_force, 0.0)  # spring perch offset (StaticAsymmetry)
             f_static = f_spr + f_bs  # = the axis force at v = 0 (damper exactly 0 there)
             f_damp = (f_spr + damper + f_bs) - f_static
             f_lag = f_lag + (f_damp - f_lag) * lag_a

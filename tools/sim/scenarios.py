@@ -14,7 +14,7 @@ import numpy as np
 
 from fsae_wheelload.physics.vehicle import G
 
-from .model import DriverInputs, Simulator
+from .model import DriverInputs, Simulator, StaticAsymmetry
 from .road import road_pair
 
 SCENARIOS = ("skidpad", "acceleration", "autocross", "endurance", "slalom", "double_lane_change",
@@ -346,6 +346,28 @@ def driver_inputs(sim: Simulator, progs: list[Programme], seeds: list[int], styl
         v0=np.array([pg.v0 for pg in progs]),
         road_left=rl, road_right=rrd, road_ds=ROAD_DS,
     )
+
+
+# Static load asymmetry per segment (StaticAsymmetry), drawn from its own stream of the segment seed
+# so the programme, road and sensor draws are untouched: FS car, driver and ballast near the centreline
+# and a car scaled to about +-1 % cross weight; passenger cars, a 75 kg driver on the left
+# (0.37 m off the centreline) plus passengers / luggage, and a perch error of up to 2.5 mm.
+ASYMMETRY = {"fs": {"cg_y_sd": 0.004, "cg_y_max": 0.010, "perch_sd": 0.0005, "perch_max": 0.0012},
+             "car": {"cg_y_sd": 0.008, "cg_y_max": 0.025, "perch_sd": 0.001, "perch_max": 0.0025,
+                     "driver_kg": 75.0, "driver_y": 0.37}}
+
+
+def static_asymmetry(sim: Simulator, seeds: list[int]) -> StaticAsymmetry:
+    """Seeded per-segment CG offset and spring-perch (corner-weight) errors (see ASYMMETRY)."""
+    p = ASYMMETRY["fs" if sim.v.kind == "fs" else "car"]
+    cg_y = np.empty(len(seeds))
+    perch = np.empty((len(seeds), 4))
+    for b, sd in enumerate(seeds):
+        rng = np.random.default_rng([sd, 7])
+        cg_y[b] = np.clip(rng.normal(0.0, p["cg_y_sd"]), -p["cg_y_max"], p["cg_y_max"])
+        perch[b] = np.clip(rng.normal(0.0, p["perch_sd"], 4), -p["perch_max"], p["perch_max"])
+    cg_y += p.get("driver_kg", 0.0) * p.get("driver_y", 0.0) / sim.ms
+    return StaticAsymmetry(cg_y, perch)
 
 
 def manual_inputs(sim: Simulator, v_ref_t: np.ndarray, steer_ol: np.ndarray | None = None,
