@@ -311,7 +311,12 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
                 out.write(text + "\n")
                 out.flush()
                 shown_lines = text.count("\n") + 1
-        time.sleep(0.2)  # let the last answers arrive
+        # let the service work off its queue (a loaded machine falls behind at speed > 1), then
+        # let the last answers arrive at the reader
+        drain_until = time.monotonic() + 5.0
+        while service.stats.frames_in < len(messages) and time.monotonic() < drain_until and th.is_alive():
+            time.sleep(0.02)
+        time.sleep(0.2)
     except KeyboardInterrupt:
         out.write("interrupted\n")
     finally:

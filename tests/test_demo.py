@@ -13,9 +13,14 @@ def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
 
     buf = io.StringIO()
     png = tmp_path / "demo.png"
-    res, svc = run_demo(rt_estimator, rt_messages, speed=2.0, duration=2.0, plot=png, out=buf, refresh_s=0.1)
+    # a loose deadline: this checks what the demo collects, not how fast a shared CI machine is
+    # (at the demo's 50 ms a loaded 2-core runner shed all but ~190 of the 1000 triggers once)
+    res, svc = run_demo(rt_estimator, rt_messages, speed=2.0, duration=2.0, plot=png, out=buf, refresh_s=0.1,
+                        deadline_s=2.0)
+    sent = sum(m.timestamp <= rt_messages[0].timestamp + 2.0 for m in rt_messages)
     assert len(res.t) > 200 and res.crc_errors == 0 and res.counter_errors == 0
-    assert svc.stats.frames_in == svc.stats.decoded + svc.stats.rejected > 4000
+    # every frame fed is accounted for: the demo waits for the service to work off its queue
+    assert svc.stats.frames_in == svc.stats.decoded + svc.stats.rejected == sent
     assert res.truth and "FL" in buf.getvalue()
     fz = np.array(res.fz)
     assert np.isfinite(fz[10:]).all()

@@ -163,3 +163,21 @@ def test_static_asymmetry_is_seeded_bounded_and_in_the_manifest(tmp_path):
     one = static_asymmetry(fs, [3])
     assert man["static_asymmetry"]["cg_offset_y_mm"] == pytest.approx(one.cg_offset_y[0] * 1e3, abs=1e-3)
     assert man["static_asymmetry"]["perch_offset_mm"] == pytest.approx(one.perch_offset[0] * 1e3, abs=1e-3)
+
+
+def test_dataset_report_flags_a_broken_segment(tmp_path):
+    from tools.sim.report import dataset_report, format_report
+
+    idx = gen.build_dataset("small", tmp_path / "ds", jobs=1, vehicles=["fs_car"], progress=False)
+    rep = dataset_report(tmp_path / "ds")
+    assert rep["segments"] == len(idx["segments"]) and not rep["problems"]
+    assert "fs_car" in format_report(rep)
+    # corrupt one segment's truth: the report must name it
+    seg = idx["segments"][0]["path"]
+    path = tmp_path / "ds" / seg / "truth.npz"
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["fz"] = arrays["fz"].copy()
+    arrays["fz"][10, 0] = np.nan
+    np.savez(path, **arrays)
+    assert dataset_report(tmp_path / "ds")["problems"] == [f"{seg}: non-finite state"]

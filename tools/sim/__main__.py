@@ -1,4 +1,4 @@
-"""CLI: python -m tools.sim {generate,dataset,demo-log,plots} ... (see docs/simulator.md)."""
+"""CLI: python -m tools.sim {generate,dataset,report,demo-log,plots} ... (see docs/simulator.md)."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import time
 from pathlib import Path
 
 from .scenarios import SCENARIOS, STYLES
+from .sensors import SensorConfig
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -24,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--clean", action="store_true", help="no sensor noise/bias/lag (DBC quantisation only)")
     g.add_argument("--no-wft", action="store_true", help="leave out the WheelForceTransducer frames (unlabelled)")
     g.add_argument("--rate", type=float, default=1000.0, help="internal rate [Hz] (>= 1000)")
+    g.add_argument("--dropout-prob", type=float, default=0.0, help="per frame: chance a 5-frame dropout burst starts")
+    g.add_argument("--stuck-prob", type=float, default=0.0, help="per channel: chance of one 0.5 s stuck value")
+    g.add_argument("--wft-noise", type=float, default=0.0, help="1-sigma noise on the transducer frames [N]")
     g.add_argument("--symmetric", action="store_true",
                    help="no static load asymmetry (CG offset, spring-perch / corner-weight errors)")
     d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
@@ -36,6 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--rate", type=float, default=1000.0)
     dm = sub.add_parser("demo-log", help="write models/fs_car/demo/autocross_demo.blf (+ manifest)")
     dm.add_argument("--out", default=None)
+    rp = sub.add_parser("report", help="check a built dataset: splits, bounds, loss-of-control segments")
+    rp.add_argument("dir", nargs="?", default="data/sim")
+    rp.add_argument("--json", action="store_true")
     pl = sub.add_parser("plots", help="one plot per scenario type -> docs/img/sim_<scenario>.png")
     pl.add_argument("--out", default="docs/img")
     pl.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
@@ -49,7 +56,13 @@ def main(argv: list[str] | None = None) -> int:
         seg = gen.Segment(a.vehicle, a.scenario, a.style, a.seed, a.duration)
         t0 = time.time()
         sim, tr = gen.simulate([seg], a.rate, asymmetry=not a.symmetric)
-        man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, clean=a.clean, include_wft=not a.no_wft)
+        for name in ("dropout_prob", "stuck_prob", "wft_noise"):
+            if not 0.0 <= getattr(a, name) <= (1.0 if name != "wft_noise" else 1e4):
+                ap.error(f"--{name.replace('_', '-')} {getattr(a, name)}: expected a probability in [0, 1]"
+                         if name != "wft_noise" else f"--wft-noise {a.wft_noise}: expected 0..10000 N")
+        sensors = SensorConfig(clean=a.clean, dropout_prob=a.dropout_prob, stuck_prob=a.stuck_prob,
+                               wft_noise=a.wft_noise)
+        man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, sensors=sensors, include_wft=not a.no_wft)
         print(f"{a.out}: {man['frames']} frames, {a.duration:g} s, fz {man['stats']['fz_min']:.0f}.."
               f"{man['stats']['fz_max']:.0f} N ({time.time() - t0:.1f} s)")
     elif a.cmd == "dataset":
@@ -59,6 +72,14 @@ def main(argv: list[str] | None = None) -> int:
     elif a.cmd == "demo-log":
         man = gen.demo_log(Path(a.out) if a.out else gen.DEMO_DIR)
         print(f"demo log: {man['frames']} frames, {man['duration_s']} s")
+    elif a.cmd == "report":
+        import json
+
+        from .report import dataset_report, format_report
+
+        rep = dataset_report(Path(a.dir))
+        print(json.dumps(rep, indent=1) if a.json else format_report(rep))
+        return 1 if rep["problems"] else 0
     elif a.cmd == "plots":
         from .plots import make_plots
 
