@@ -37,8 +37,8 @@ def _net(seed: int = 0, **kw) -> DamperBPINN:
 
 def _inputs(b: int, seed: int = 1) -> dict:
     rng = np.random.default_rng(seed)
-    return dict(features=rng.normal(size=(b, F)), dpc_now=rng.normal(size=(b, DPC_DIM)),
-                dpc_prev=rng.normal(size=(b, DPC_DIM)), fz_phys=rng.uniform(300, 1200, (b, 4)))
+    return {"features": rng.normal(size=(b, F)), "dpc_now": rng.normal(size=(b, DPC_DIM)),
+                "dpc_prev": rng.normal(size=(b, DPC_DIM)), "fz_phys": rng.uniform(300, 1200, (b, 4))}
 
 
 @pytest.fixture(scope="module")

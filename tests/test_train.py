@@ -20,8 +20,8 @@ def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:
     phys = 700 + 100 * f[:, :4]
     truth = phys + 60 * np.tanh(f[:, 4:8]) + 40 * (now[:, 1:5] - prev[:, 1:5]) * 10 + rng.normal(0, 5, (n, 4))
     lab = rng.random(n) < labelled
-    return dict(features=f, dpc_now=now, dpc_prev=prev, fz_phys=phys, fz_basic=phys, f_vert=truth.sum(1) + rng.normal(0, 30, n),
-                fz_true=np.where(lab[:, None], truth, np.nan), labelled=lab, seg=np.arange(n) // 200)
+    return {"features": f, "dpc_now": now, "dpc_prev": prev, "fz_phys": phys, "fz_basic": phys, "f_vert": truth.sum(1) + rng.normal(0, 30, n),
+                "fz_true": np.where(lab[:, None], truth, np.nan), "labelled": lab, "seg": np.arange(n) // 200}
 
 
 def test_tiny_training_reduces_loss():

@@ -42,5 +42,5 @@ def test_lstm_runs_the_step_budget_not_a_clock():
     tr = [_seg("t0", "train", 400, 0), _seg("t1", "train", 400, 1)]
     va = [_seg("v0", "val", 200, 2)]
     tc = TrainConfig(max_steps=30, eval_every=10, patience=100, batch=32, max_minutes=0.0)
-    net, h = train_lstm(tr, va, 8, tc)
+    _, h = train_lstm(tr, va, 8, tc)
     assert h["steps"] == 30 and h["stopped"] == "max_steps" and np.isfinite(h["best_val_rmse"])

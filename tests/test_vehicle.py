@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 import re
+import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
-import tomllib
 
 from fsae_wheelload.physics.kinematics import CornerKinematics, TravelError
 from fsae_wheelload.physics.vehicle import G, VehicleConfigError, load_vehicle

@@ -47,8 +47,8 @@ def main() -> None:
         s = SensorState(x_d, rng.uniform(-0.2, 0.2, (n, 4)), x_a,
                         np.column_stack([rng.uniform(-10, 10, n), rng.uniform(-15, 15, n), np.full(n, G)]),
                         np.zeros(n), np.full(n, 15.0))
-        rows.append((f"LUT lookup, 4 corners x {n}", *_time(lambda: lut.interpolate(x_d, x_a), repeat), n))
-        rows.append((f"physics-only Fz, 4 corners x {n}", *_time(lambda: model.fz(s), repeat), n))
+        rows.append((f"LUT lookup, 4 corners x {n}", *_time(lambda x_d=x_d, x_a=x_a: lut.interpolate(x_d, x_a), repeat), n))
+        rows.append((f"physics-only Fz, 4 corners x {n}", *_time(lambda s=s: model.fz(s), repeat), n))
     kin = CornerKinematics(v.front.left)
     xd1 = np.array([0.01])
     rows.append(("exact Newton closure, 1 corner x 1", *_time(lambda: kin.solve(xd1, xd1), 50), 1))

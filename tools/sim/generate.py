@@ -47,7 +47,7 @@ class Segment:
 
 def code_version() -> str:
     try:
-        r = subprocess.run(["git", "describe", "--always", "--tags"], cwd=REPO, capture_output=True, text=True,
+        r = subprocess.run(["git", "describe", "--always", "--tags"], cwd=REPO, capture_output=True, text=True, check=False,
                            timeout=5)
         if r.returncode == 0 and r.stdout.strip():
             return r.stdout.strip()
@@ -109,7 +109,7 @@ def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, 
     write_log(log, t, ids, data)
     n = truth["fz"].shape[0]
     arrays = {"t": (np.arange(n) / rate).astype(np.float64), "rate_hz": np.array(rate)}
-    dec = max(1, int(round(rate / 100.0)))  # diagnostics at 100 Hz, the truth at the internal rate
+    dec = max(1, round(rate / 100.0))  # diagnostics at 100 Hz, the truth at the internal rate
     arrays.update({k: v for k, v in truth.items() if k in CORE_KEYS})
     arrays["t_diag"] = arrays["t"][::dec]
     arrays.update({f"diag_{k}": v[::dec] for k, v in truth.items() if k not in CORE_KEYS})
@@ -197,8 +197,8 @@ def assign_splits(segs: list[Segment], offset: int, seed: int) -> None:
         for r, i in enumerate(order):
             rank[i] = (r, (si - offset) % len(scenarios))
     queue = sorted(range(len(segs)), key=lambda i: rank[i])
-    n_test = int(round(SPLIT_FRACTIONS["test"] * len(segs))) if len(segs) >= 2 else 0
-    n_val = int(round(SPLIT_FRACTIONS["val"] * len(segs))) if len(segs) >= 3 else 0
+    n_test = round(SPLIT_FRACTIONS["test"] * len(segs)) if len(segs) >= 2 else 0
+    n_val = round(SPLIT_FRACTIONS["val"] * len(segs)) if len(segs) >= 3 else 0
     for pos, i in enumerate(queue):
         segs[i].split = "test" if pos < n_test else "val" if pos < n_test + n_val else "train"
 
@@ -217,7 +217,7 @@ def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
                 for j in range(k):
                     sd = seed * 1_000_003 + vi * 10007 + si * 101 + sti * 11 + j
                     own.append(Segment(vp, sc, st, sd, pr["duration"]))
-        n_test = int(round(SPLIT_FRACTIONS["test"] * len(own)))
+        n_test = round(SPLIT_FRACTIONS["test"] * len(own))
         assign_splits(own, vi * max(1, n_test), seed)
         segs += own
     for s in segs:

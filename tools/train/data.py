@@ -99,9 +99,9 @@ def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel) -> dict[
     mi = model_inputs(linkage, w)
     fzb = basic.fz(w.accel, w.speed)
     truth = w.fz_true if w.fz_true is not None else np.full((w.n, 4), np.nan)
-    return dict(t=w.t, features=mi.features, dpc_now=mi.dpc_now, dpc_prev=mi.dpc_prev, fz_phys=mi.fz_phys,
-                fz_basic=fzb, f_vert=fzb.sum(1), fz_true=truth, valid=mi.valid, accel=w.accel, gyro=w.gyro,
-                speed=w.speed, x_d=w.x_d, v_d=w.v_d, x_a=w.x_a)
+    return {"t": w.t, "features": mi.features, "dpc_now": mi.dpc_now, "dpc_prev": mi.dpc_prev, "fz_phys": mi.fz_phys,
+                "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid, "accel": w.accel, "gyro": w.gyro,
+                "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a}
 
 
 class Loader:
@@ -152,7 +152,7 @@ def apply_labelled_fraction(segments: list[Segment], fraction: float | None, see
         return segments
     train = [s for s in segments if s.split == "train" and s.labelled]
     rng = np.random.default_rng(seed)
-    n_keep = max(1, int(round(fraction * len(train))))
+    n_keep = max(1, round(fraction * len(train)))
     keep = set(rng.choice(len(train), size=n_keep, replace=False).tolist())
     for i, s in enumerate(train):
         s.labelled = i in keep

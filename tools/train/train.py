@@ -165,8 +165,8 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
         torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
         opt.step()
         sched.step()
-        for k in run:
-            run[k] = 0.98 * run[k] + 0.02 * float(out[k].detach()) if step > 1 else float(out[k].detach())
+        for k, old in run.items():
+            run[k] = 0.98 * old + 0.02 * float(out[k].detach()) if step > 1 else float(out[k].detach())
         if bar is not None:
             bar.update(1)
         if step % tc.eval_every == 0 or step == tc.max_steps:
