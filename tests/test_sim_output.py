@@ -171,6 +171,9 @@ def test_dataset_report_flags_a_broken_segment(tmp_path):
     idx = gen.build_dataset("small", tmp_path / "ds", jobs=1, vehicles=["fs_car"], progress=False)
     rep = dataset_report(tmp_path / "ds")
     assert rep["segments"] == len(idx["segments"]) and not rep["problems"]
+    for o in rep["outside_train_envelope"]:  # flagged only if really outside the train split's envelope
+        assert (o["v_d_p999_mps"] > o["train_v_d_p999_max_mps"] or o["x_d_mm"][0] < o["train_x_d_mm"][0]
+                or o["x_d_mm"][1] > o["train_x_d_mm"][1])
     assert "fs_car" in format_report(rep)
     # corrupt one segment's truth: the report must name it
     seg = idx["segments"][0]["path"]
