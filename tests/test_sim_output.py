@@ -6,7 +6,6 @@ import pytest
 
 from fsae_wheelload.canio.decode import decode_bulk, read_log
 from tools.sim import generate as gen
-from tools.sim.road import ISO8608, psd_slope, road_pair
 from tools.sim.scenarios import SCENARIOS, STYLES
 from tools.sim.sensors import MESSAGES, SensorConfig, sensor_signals
 
@@ -68,15 +67,6 @@ def test_whole_catalog_runs_clean():
             assert all(np.isfinite(v).all() for v in tr.values() if v.dtype.kind == "f"), s.key()
             assert tr["fz"].min() >= 0.0, s.key()
             assert tr["speed"].min() > 0.5, s.key()  # nobody spun to a stop
-
-
-@pytest.mark.parametrize("cls", "ABCD")
-def test_iso8608_psd(cls):
-    zl, zr = road_pair(np.random.default_rng(1), 4000.0, 0.05, cls, 1.5, run_in=0.0)
-    for z in (zl, zr):
-        k, gd0 = psd_slope(z, 0.05)
-        assert abs(k + 2.0) < 0.1
-        assert abs(gd0 / ISO8608[cls] - 1) < 0.15
 
 
 def test_fast_blf_writer_matches_python_can_message_path(segment, tmp_path):

@@ -1,4 +1,4 @@
-"""CLI: python -m tools.sim {generate,dataset,report,demo-log,plots} ... (see docs/simulator.md)."""
+"""CLI: python -m tools.sim {generate,dataset,report,validate,demo-log,plots} ... (see docs/simulator.md)."""
 
 from __future__ import annotations
 
@@ -40,6 +40,7 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--rate", type=float, default=1000.0)
     dm = sub.add_parser("demo-log", help="write models/fs_car/demo/autocross_demo.blf (+ manifest)")
     dm.add_argument("--out", default=None)
+    sub.add_parser("validate", help="run the physical validations (FS car) and print the docs/simulator.md table")
     rp = sub.add_parser("report", help="check a built dataset: splits, bounds, loss-of-control segments")
     rp.add_argument("dir", nargs="?", default="data/sim")
     rp.add_argument("--json", action="store_true")
@@ -72,6 +73,14 @@ def main(argv: list[str] | None = None) -> int:
     elif a.cmd == "demo-log":
         man = gen.demo_log(Path(a.out) if a.out else gen.DEMO_DIR)
         print(f"demo log: {man['frames']} frames, {man['duration_s']} s")
+    elif a.cmd == "validate":
+        from .validation import all_checks, format_table
+
+        t0 = time.time()
+        checks = all_checks()
+        print(format_table(checks))
+        print(f"\n{sum(c.ok for c in checks)} of {len(checks)} pass ({time.time() - t0:.0f} s)")
+        return 0 if all(c.ok for c in checks) else 1
     elif a.cmd == "report":
         import json
 
