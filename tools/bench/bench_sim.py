@@ -43,7 +43,7 @@ def main() -> None:
     a = ap.parse_args()
     print(machine())
     for rate in (1000.0, 2000.0):
-        for b in (1, 32, 128):
+        for b in (1, 32, 40, 128):  # 40: the dataset build's group size
             print(f"FS car, {rate:.0f} Hz internal, batch {b:4d}: {sim_speed(b, a.duration, rate):7.1f} x real time (1 core)")
     if a.dataset:
         with tempfile.TemporaryDirectory() as d:
