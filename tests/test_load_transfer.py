@@ -25,7 +25,7 @@ def test_total_moment_is_m_a_h_plus_the_gravity_overturn(lm):
     lt = lateral_load_transfer(lm, G, H_RC, tyre_stiffness=v.tyre.vertical_stiffness)
     t = np.array([v.front.track, v.rear.track])
     wc = np.stack([c.points["wheel_centre"] for c in v.corners])
-    cg_s = (v.total_mass * v.cg - (lm.m_u[:, None] * wc).sum(0)) / v.sprung_mass
+    cg_s = lm.sprung_cg
     a_s = wc[0, 0] - cg_s[0]
     h_arm = cg_s[2] - (H_RC[0] + (H_RC[1] - H_RC[0]) * a_s / (wc[0, 0] - wc[2, 0]))
     # sum of axle roll moments = m a_y h_cg (lateral d'Alembert force) + m_s g h' phi (CG shifted by roll)

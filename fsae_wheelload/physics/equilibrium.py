@@ -263,6 +263,13 @@ class LinkageModel:
         self.table = LookupTable(np.concatenate([lut.table, coef], -1), lut.xd_min, lut.xd_max,
                                  lut.xa_min, lut.xa_max, lut.vehicle_hash, lut.path)
 
+    @property
+    def sprung_cg(self) -> np.ndarray:
+        """Sprung-mass CG [m]: the total CG without the unsprung masses at their design wheel centres."""
+        v = self.vehicle
+        wc = np.stack([c.points["wheel_centre"] for c in v.corners])
+        return (v.total_mass * v.cg - (self.m_u[:, None] * wc).sum(0)) / v.sprung_mass
+
     def geometry(self, x_d: np.ndarray, x_a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Interpolated hard points + influence coefficients (N,4,F), and the in-range mask."""
         return self.table.interpolate(x_d, x_a)

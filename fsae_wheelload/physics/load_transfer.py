@@ -73,6 +73,23 @@ def suspension_roll_stiffness(lm: LinkageModel, x_d: np.ndarray | None = None, s
     return out
 
 
+def axle_roll_stiffness(lm: LinkageModel, tyre_stiffness: float | None = None) -> np.ndarray:
+    """Roll stiffness of each axle at the ground [N m/rad]: the suspension's
+    (`suspension_roll_stiffness`) in series with the tyres' k_t t^2 / 2 (None: rigid tyres)."""
+    k = suspension_roll_stiffness(lm)
+    if tyre_stiffness is None:
+        return k
+    wc = np.stack([c.points["wheel_centre"] for c in lm.vehicle.corners])
+    t = np.array([abs(wc[i, 1] - wc[j, 1]) for i, j in AXLES])
+    k_t = tyre_stiffness * t**2 / 2
+    return k * k_t / (k + k_t)
+
+
+def roll_centre_heights(corner_figures: dict[str, dict[str, float]]) -> np.ndarray:
+    """(front, rear) kinematic roll-centre heights [m] from `report.corner_geometry_figures`."""
+    return np.array([corner_figures["fl"]["roll_centre_height_mm"], corner_figures["rl"]["roll_centre_height_mm"]]) / 1e3
+
+
 def lateral_load_transfer(lm: LinkageModel, accel_y: float, roll_centre_heights: np.ndarray,
                           tyre_stiffness: float | None = None) -> LateralTransfer:
     """The formula of the module docstring at lateral acceleration `accel_y` [m/s^2].
@@ -84,15 +101,12 @@ def lateral_load_transfer(lm: LinkageModel, accel_y: float, roll_centre_heights:
     m_u = lm.m_u
     wc = np.stack([c.points["wheel_centre"] for c in v.corners])
     m_s = v.sprung_mass
-    cg_s = (v.total_mass * v.cg - (m_u[:, None] * wc).sum(0)) / m_s
+    cg_s = lm.sprung_cg
     t = np.array([abs(wc[i, 1] - wc[j, 1]) for i, j in AXLES])
     x_f, x_r = float(wc[0, 0]), float(wc[2, 0])
     L = x_f - x_r
     a_s, b_s = x_f - cg_s[0], cg_s[0] - x_r
-    k = suspension_roll_stiffness(lm)
-    if tyre_stiffness is not None:
-        k_t = tyre_stiffness * t**2 / 2
-        k = k * k_t / (k + k_t)
+    k = axle_roll_stiffness(lm, tyre_stiffness)
     h_rc = np.asarray(roll_centre_heights, dtype=float)
     h_ra = h_rc[0] + (h_rc[1] - h_rc[0]) * a_s / L
     h_arm = cg_s[2] - h_ra

@@ -6,7 +6,7 @@ import numpy as np
 
 from .equilibrium import LinkageModel, SensorState, corner_system, influence_coefficients
 from .kinematics import CornerKinematics
-from .load_transfer import lateral_load_transfer
+from .load_transfer import lateral_load_transfer, roll_centre_heights
 from .lut import FIELDS, POINT_FIELDS, LookupTable, build_lut, pose_features
 from .vehicle import CORNERS, G, Vehicle
 
@@ -75,7 +75,7 @@ def lut_accuracy(v: Vehicle, lut: LookupTable, n: int = 400, seed: int = 0) -> d
 
 def roll_figures(model: LinkageModel, geo: dict[str, dict[str, float]]) -> dict[str, float]:
     """Roll stiffness, roll gradient and front share of the lateral load transfer at 1 g."""
-    h_rc = np.array([geo["fl"]["roll_centre_height_mm"], geo["rl"]["roll_centre_height_mm"]]) / 1e3
+    h_rc = roll_centre_heights(geo)
     k_t = model.vehicle.tyre.vertical_stiffness
     susp = lateral_load_transfer(model, G, h_rc)
     full = lateral_load_transfer(model, G, h_rc, tyre_stiffness=k_t)

@@ -170,8 +170,7 @@ class Simulator:
         self.mu = lm.m_u.copy()  # (4,)
         self.m = v.total_mass
         self.ms = v.sprung_mass
-        wc0 = np.stack([c.points["wheel_centre"] for c in v.corners])
-        self.cg = (v.total_mass * v.cg - (self.mu[:, None] * wc0).sum(0)) / self.ms  # sprung CG
+        self.cg = lm.sprung_cg
         self.Is = np.diag(v.sprung_inertia)
         self.R = np.array([c.loaded_radius for c in v.corners])
         self.Iw = np.array([a.unsprung_inertia[1] for a in (v.front, v.front, v.rear, v.rear)])

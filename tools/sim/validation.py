@@ -11,7 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from fsae_wheelload.physics.forces import peak_lateral
-from fsae_wheelload.physics.load_transfer import lateral_load_transfer, suspension_roll_stiffness
+from fsae_wheelload.physics.load_transfer import (
+    axle_roll_stiffness,
+    lateral_load_transfer,
+    roll_centre_heights,
+)
 from fsae_wheelload.physics.report import corner_geometry_figures
 from fsae_wheelload.physics.vehicle import G, load_vehicle
 
@@ -84,9 +88,7 @@ def static_cg_offset(sim: Simulator, dy: float = 0.010) -> Check:
     d = _at_rest(sim, StaticAsymmetry(np.array([dy]), np.zeros((1, 4)))) - _at_rest(sim)
     t = np.array([sim.v.front.track, sim.v.rear.track])
     moment = np.array([d[0] - d[1], d[2] - d[3]]) / 2 * t
-    k = suspension_roll_stiffness(with_sim_arb(sim))
-    kt = sim.kt * t**2 / 2
-    k = k * kt / (k + kt)
+    k = axle_roll_stiffness(with_sim_arb(sim), sim.kt)
     rel = float(moment.sum() / (sim.ms * G * dy) - 1)
     share, share_ref = float(moment[0] / moment.sum()), float(k[0] / k.sum())
     return Check(f"CG {dy * 1e3:g} mm left: roll moment, front share", f"{moment.sum():.2f} N m, {100 * share:.1f} %",
@@ -125,9 +127,7 @@ def skidpad_transfer(sim: Simulator, radius: float, v: float) -> Check:
     x_a = float(out["x_a"][sl, 0].mean())
     measured = half_diff(fz)
     lm = with_sim_arb(sim)
-    geo = corner_geometry_figures(sim.v)
-    h_rc = np.array([geo["fl"]["roll_centre_height_mm"], geo["rl"]["roll_centre_height_mm"]]) / 1e3
-    lt = lateral_load_transfer(lm, ay, h_rc, tyre_stiffness=sim.kt)
+    lt = lateral_load_transfer(lm, ay, roll_centre_heights(corner_geometry_figures(sim.v)), tyre_stiffness=sim.kt)
     _, fz_base = lm.steady_state(speed=u, rack=x_a, tyre_stiffness=sim.kt)
     formula = lt.transfer + half_diff(fz_base)
     _, fz_ref = lm.steady_state(speed=u, accel_y=ay, rack=x_a, tyre_stiffness=sim.kt)
