@@ -251,7 +251,7 @@ class LinkageModel:
         self.L = self.a + self.b
         self.arb = np.array([v.front.springs.arb_rate] * 2 + [v.rear.springs.arb_rate] * 2)
         self.m_u = self.k.unsprung_mass
-        self._axis_force = forces.AxisForceModel([a.springs for a in (v.front, v.front, v.rear, v.rear)])
+        self.axis_force = forces.AxisForceModel([a.springs for a in (v.front, v.front, v.rear, v.rear)])
         self._axle_split = np.array([self.b / self.L, self.a / self.L])
         self._drag = 0.5 * v.aero.air_density * v.aero.cda
         # Peak slip angle at the mean static load: the clip for the linearised reference slip.
@@ -281,7 +281,7 @@ class LinkageModel:
     # -- force elements -----------------------------------------------------------------
     def damper_axis_force(self, x_d: np.ndarray, v_d: np.ndarray) -> np.ndarray:
         """Spring + damper + bump stop on each damper axis (N,4), compression +."""
-        return self._axis_force(x_d, v_d)
+        return self.axis_force(x_d, v_d)
 
     def arb_torque(self, geo: np.ndarray) -> np.ndarray:
         """Bar torque on each carrier about its own axis, from the L-R twist (N,4)."""
