@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 
@@ -11,7 +13,7 @@ from fsae_wheelload.canio.encode import EstimatorMode
 from fsae_wheelload.canio.validity import StaleBits, ValidityStatus
 from fsae_wheelload.estimator import Estimator, RowValidity
 from fsae_wheelload.live import WindowAssembler
-from fsae_wheelload.physics.basic import BasicModel, BasicParams, roll_stiffness
+from fsae_wheelload.physics.basic import BasicModel, BasicParams
 from fsae_wheelload.physics.vehicle import G
 from fsae_wheelload.window import windows_from_streams
 
@@ -51,8 +53,10 @@ def test_basic_model_of_the_fs_car(rt_estimator):
     p = b.params
     assert p.static_fz.sum() == pytest.approx(v.total_mass * G, rel=1e-6)
     assert 0.2 < p.roll_share_front < 0.8
-    k = roll_stiffness(rt_estimator.linkage, rt_estimator.linkage.static_state()[0])
-    assert (k > 0).all()
+    # a stiffer front bar moves lateral load transfer to the front (the share comes from the statics)
+    stiff = copy.copy(rt_estimator.linkage)
+    stiff.arb = rt_estimator.linkage.arb * np.array([3.0, 3.0, 1.0, 1.0])
+    assert BasicModel(v, linkage=stiff).params.roll_share_front > p.roll_share_front + 0.02
     fz = b.fz(np.array([[3.0, 8.0, G]]), np.array([0.0]))[0]
     assert fz.sum() == pytest.approx(v.total_mass * G, rel=1e-9)  # transfers conserve the total
     assert fz[1] > fz[0] and fz[3] > fz[2]  # left turn loads the right wheels

@@ -12,7 +12,8 @@ compares against and the estimator's DEGRADED fallback for a corner whose damper
 the front, the rack) cannot be trusted: it needs only the IMU and the speed.
 
 The static loads and the roll-stiffness split come from the linkage model's own statics
-(`LinkageModel.static_state`, and a small antisymmetric damper travel about it), so the
+(`LinkageModel.static_state`; `load_transfer.axle_roll_stiffness`, the suspension's roll
+stiffness in series with the tyres, i.e. the split at the ground where the loads act), so the
 basic model and the physics model agree on the car at rest by construction.
 """
 
@@ -22,39 +23,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .equilibrium import LinkageModel, SensorState
+from .equilibrium import LinkageModel
+from .load_transfer import axle_roll_stiffness
 from .lut import LookupTable
 from .vehicle import G, Vehicle
 
-__all__ = ["BasicModel", "BasicParams", "basic_params", "roll_stiffness"]
-
-
-def roll_stiffness(model: LinkageModel, x_static: np.ndarray, delta: float = 1e-3) -> np.ndarray:
-    """Roll stiffness of the front and rear axle [N m/rad] from the linkage statics.
-
-    Compress the left damper of one axle by ``delta`` and extend the right one by the same
-    amount (a small antisymmetric travel about the static pose); the change of the
-    left-right load difference times half the track is the roll moment, the change of the
-    left-right wheel-travel difference over the track the roll angle. Springs, bump stops
-    and the anti-roll bar all enter through the same equilibrium the physics model uses.
-    """
-    out = np.zeros(2)
-    for ax, (li, ri) in enumerate(((0, 1), (2, 3))):
-        d = np.zeros((3, 4))
-        d[1, li], d[1, ri] = delta, -delta
-        d[2, li], d[2, ri] = -delta, delta
-        xd = x_static[None, :] + d
-        n = xd.shape[0]
-        st = SensorState(xd, np.zeros_like(xd), np.zeros(n), np.tile([0.0, 0.0, G], (n, 1)),
-                         np.zeros(n), np.zeros(n))
-        geo, _ = model.geometry(xd, st.x_a)
-        fz = model.fz_details(st, geo)["fz_vertical"]
-        wt = model.lut.field(geo, "wheel_travel")
-        track = abs(float(model.lut.field(geo, "contact")[0, li, 1] - model.lut.field(geo, "contact")[0, ri, 1]))
-        dm = ((fz[1, li] - fz[1, ri]) - (fz[2, li] - fz[2, ri])) / 2.0 * track / 2.0
-        dphi = ((wt[1, li] - wt[1, ri]) - (wt[2, li] - wt[2, ri])) / 2.0 / track
-        out[ax] = abs(dm / dphi) if dphi != 0 else 0.0
-    return out
+__all__ = ["BasicModel", "BasicParams", "basic_params"]
 
 
 @dataclass(frozen=True)
@@ -75,8 +49,9 @@ class BasicParams:
 
 
 def basic_params(vehicle: Vehicle, linkage: LinkageModel) -> BasicParams:
-    x0, fz0 = linkage.static_state()
-    k = roll_stiffness(linkage, x0)
+    _, fz0 = linkage.static_state()
+    # lateral transfer splits by the roll stiffness at the ground (suspension in series with the tyres)
+    k = axle_roll_stiffness(linkage, vehicle.tyre.vertical_stiffness)
     share = float(k[0] / k.sum()) if k.sum() > 0 else 0.5
     v = vehicle
     xf = float(v.front.left.points["wheel_centre"][0])
