@@ -17,6 +17,16 @@ Design for a small logger that must run for hours whatever the bus throws at it:
   decoded and assembled (nothing logged is lost); only that estimate is not sent, so the
   service catches up instead of falling further behind. In fixed-rate mode a tick that
   could not run on time counts the same way. There is no internal queue to overflow.
+* **The status frame never goes silent.** A skipped trigger still sends
+  ``EstimatorStatus`` (no estimate/sigma frames), its DroppedFrames counting the skip. In
+  trigger mode a watchdog (the supervisor loop) sends status with bit 0 (DAMPERS) and Mode
+  NO_OUTPUT at the DBC's nominal ``EstimatorStatus`` rate (GenMsgCycleTime, 2 ms) whenever
+  no trigger has been handled for the Dampers stale timeout (10 ms).
+* **The clock is not latched by one bad stamp.** A frame stamped outside
+  [latest stamp - ``clock_tolerance_s``, service clock + ``clock_tolerance_s``] (a clock
+  glitch: +1 h, NaN) is re-stamped with the service clock and counted; only
+  ``clock_resync_frames`` consecutive frames that agree on the new clock move it (a real
+  clock step, e.g. NTP at boot).
 * **Never raises on bus input.** Unknown IDs, wrong DLC, error/remote/FD frames are
   counted by the decoder (``frames in = decoded + rejected``) and logged rate-limited;
   an exception anywhere in the handler is caught and counted; `on_error` is implemented
@@ -70,6 +80,14 @@ class ServiceConfig:
     # long. 0.5 ms keeps the estimator's wait below its own cost (p99 3.2 -> 1.9 ms in
     # tools/bench/bench_latency at 500 Hz). Process-wide; None leaves it alone.
     gil_switch_interval_s: float | None = 0.0005
+    # Trigger mode: status with bit 0 while no trigger is handled for the Dampers stale timeout,
+    # every watchdog_period_s (None: EstimatorStatus's GenMsgCycleTime from the DBC, else Dampers',
+    # else 10 ms). 0 disables it.
+    watchdog_period_s: float | None = None
+    # A stamp further than this from the service clock is a glitch (re-stamped, counted) ...
+    clock_tolerance_s: float = 0.1
+    # ... unless this many consecutive frames agree on the new clock (then the clock steps to it).
+    clock_resync_frames: int = 10
 
 
 @dataclass
@@ -85,8 +103,13 @@ class ServiceStats:
     sent: int = 0
     send_errors: int = 0
     bus_errors: int = 0  # error frames + bus exceptions
-    reconnects: int = 0
+    reconnect_attempts: int = 0  # connect tries after the first one
+    reconnects: int = 0  # successful ones among them
     connect_failures: int = 0
+    status_only: int = 0  # status frames of skipped triggers (no estimate)
+    watchdog_status: int = 0  # status frames sent by the watchdog (no trigger for a while)
+    clock_glitches: int = 0  # frames re-stamped: stamp far from the service clock
+    clock_resyncs: int = 0  # service clock stepped to a new, consistent clock
     handler_errors: int = 0
     inference_us_last: int = 0
     inference_us_max: int = 0
@@ -167,11 +190,22 @@ class EstimatorService:
         self.on_estimate = on_estimate
         self.rlog = RateLimitedLog(log, self.config.log_interval_s)
         self._lock = threading.Lock()
+        self._tx_lock = threading.Lock()  # encode (alive counter) + send, trigger path vs watchdog
         self._stop = threading.Event()
         self._failed = threading.Event()
         self._last_ts: float | None = None  # latest frame timestamp (the frames' clock)
         self._last_mono = time.monotonic()
         self._fixed = self.config.rate_hz is not None and self.config.rate_hz > 0
+        self._jump_n = 0  # consecutive frames off the service clock ...
+        self._jump_off = 0.0  # ... and their (stamp - monotonic) offset
+        self._last_mode = int(EstimatorMode.NO_OUTPUT)
+        self._last_bits = 0  # stale bits of the latest estimate
+        self._tracker_bits = int(StaleBits.DAMPERS | StaleBits.STEERING | StaleBits.IMU_ACCEL | StaleBits.IMU_GYRO
+                                 | StaleBits.WHEEL_SPEEDS | StaleBits.VEHICLE_SPEED | StaleBits.UPRIGHT_ACCEL
+                                 | StaleBits.NAN_INPUT | StaleBits.OUT_OF_RANGE | StaleBits.STUCK
+                                 | StaleBits.BUS_ERROR)
+        self._last_trigger_mono = time.monotonic()  # when the trigger path last sent status
+        self.watchdog_after_s, self.watchdog_period_s = self._watchdog_timing()
         if estimator.model is None and estimator.model_unavailable_reason:
             log.warning("model unavailable: %s -> PHYSICS_FALLBACK, status bit 10", estimator.model_unavailable_reason)
 
@@ -181,6 +215,72 @@ class EstimatorService:
         if self._last_ts is None:
             return time.time()
         return self._last_ts + (time.monotonic() - self._last_mono)
+
+    def _watchdog_timing(self) -> tuple[float, float]:
+        """(silence before the watchdog starts, its period): the Dampers stale timeout and the
+        nominal status period (EstimatorStatus's DBC cycle time, else the trigger's, else 10 ms)."""
+        trig = self.assembler.trigger
+        try:
+            after = self.tracker.timeout_of(trig)
+        except KeyError:
+            after = 0.010
+        period = self.config.watchdog_period_s
+        if period is None:
+            period = 0.010
+            for name in (OutputEncoder.STATUS, trig):
+                try:
+                    cycle = getattr(self.db.get_message_by_name(name), "cycle_time", None)
+                except (KeyError, AttributeError):
+                    cycle = None
+                if cycle:
+                    period = cycle / 1000.0
+                    break
+        return after, max(float(period), 0.0)
+
+    def _clock(self, ts: float) -> float:
+        """The stamp to use for a frame; moves the service clock (see the module doc).
+
+        In band: ``latest stamp - tol <= ts <= service clock + tol``; a newer in-band stamp
+        moves the clock. Out of band (or not finite): a glitch, re-stamped with the service
+        clock, unless ``clock_resync_frames`` consecutive out-of-band frames agree on one
+        offset to the monotonic clock: then the clock steps to them."""
+        mono = time.monotonic()
+        last = self._last_ts
+        try:
+            ts = float(ts)
+            finite = math.isfinite(ts)
+        except (TypeError, ValueError):
+            finite = False
+        if last is None:
+            if not finite:
+                self.stats.clock_glitches += 1
+                return time.time()
+            self._last_ts, self._last_mono = ts, mono
+            return ts
+        tol = self.config.clock_tolerance_s
+        predicted = last + (mono - self._last_mono)
+        if finite and last - tol <= ts <= predicted + tol:
+            self._jump_n = 0
+            if ts >= last:
+                self._last_ts, self._last_mono = ts, mono
+            return ts
+        if finite:
+            off = ts - mono
+            if self._jump_n and abs(off - self._jump_off) <= tol:
+                self._jump_n += 1
+            else:
+                self._jump_n, self._jump_off = 1, off
+            if self._jump_n >= max(1, self.config.clock_resync_frames):
+                self._jump_n = 0
+                self.stats.clock_resyncs += 1
+                self._last_ts, self._last_mono = ts, mono
+                self.rlog("resync", f"frame clock stepped by {ts - predicted:+.3f} s: service clock follows "
+                          f"(resyncs {self.stats.clock_resyncs})")
+                return ts
+        self.stats.clock_glitches += 1
+        self.rlog("glitch", f"frame stamped {ts - predicted:+.3f} s off the service clock: re-stamped "
+                  f"(glitches {self.stats.clock_glitches})")
+        return predicted
 
     def _mark_time(self) -> float:
         """When a bus problem happened, on the frames' clock: the latest frame's stamp (so the
@@ -204,24 +304,33 @@ class EstimatorService:
                 self._rejected(msg)
                 return
             st.decoded += 1
-            ts = frame.timestamp
             with self._lock:
-                if self._last_ts is None or ts >= self._last_ts:
-                    self._last_ts = ts
-                    self._last_mono = time.monotonic()
+                ts = self._clock(frame.timestamp)
+                if ts != frame.timestamp:
+                    frame.timestamp = ts
                 self.tracker.update(frame)
                 if not self.assembler.update(frame) or self._fixed:
                     return
                 st.triggers += 1
-                if self._lateness(ts) > self.config.deadline_s:
+                late = self._lateness(ts)
+                if late > self.config.deadline_s:
                     st.dropped += 1
                     self.assembler.window()  # keep x_{t-1} in step; the estimate is skipped
-                    self.rlog("late", f"service behind: trigger {self._lateness(ts) * 1e3:.1f} ms late, "
-                              f"estimate skipped (dropped so far: {st.dropped})")
-                    return
-                win = self.assembler.window()
-                status = self.tracker.status(ts)
+                    bits = int(self.tracker.status(ts).bitmask) | (self._last_bits & ~self._tracker_bits)
+                    self.rlog("late", f"service behind: trigger {late * 1e3:.1f} ms late, "
+                              f"estimate skipped, status sent (dropped so far: {st.dropped})")
+                    skipped = True
+                else:
+                    win = self.assembler.window()
+                    status = self.tracker.status(ts)
+                    skipped = False
+            if skipped:
+                self._send_status(self._last_mode, bits, ts)
+                st.status_only += 1
+                self._last_trigger_mono = time.monotonic()
+                return
             self._estimate_and_send(win, status, ts)
+            self._last_trigger_mono = time.monotonic()
         except Exception as e:  # noqa: BLE001 - the live loop must survive anything
             st.handler_errors += 1
             self.rlog("handler", f"frame handler error ({type(e).__name__}: {e}); continuing")
@@ -256,15 +365,31 @@ class EstimatorService:
         mode = int(res.mode[0])
         st.mode_counts[EstimatorMode(mode).name] += 1
         st.estimates += 1
-        frames = self.encoder.encode(res.fz[0], res.sigma[0], mode, int(res.stale_bits[0]), us, st.dropped,
-                                     timestamp=ts)
-        self._send(frames)
+        bits = int(res.stale_bits[0])
+        self._last_mode, self._last_bits = mode, bits
+        with self._tx_lock:
+            frames = self.encoder.encode(res.fz[0], res.sigma[0], mode, bits, us, st.dropped, timestamp=ts)
+            self._send(frames)
         if self.on_estimate is not None:
             try:
                 self.on_estimate(res, frames)
             except Exception as e:  # noqa: BLE001
                 self.rlog("callback", f"on_estimate callback failed: {e}")
         return frames
+
+    def _send_status(self, mode: int, bits: int, ts: float) -> None:
+        """A status frame alone (skipped trigger, watchdog): InferenceTimeUs 0."""
+        with self._tx_lock:
+            self._send([self.encoder.status(mode, bits, 0, self.stats.dropped, ts)])
+
+    def watchdog_status(self) -> None:
+        """Status while the trigger is missing: bit 0 (DAMPERS) forced, Mode NO_OUTPUT (no estimate
+        frames go with it), the other bits as the tracker sees them now."""
+        with self._lock:
+            now = self.now()
+            bits = int(self.tracker.status(now).bitmask) | int(StaleBits.DAMPERS)
+        self._send_status(int(EstimatorMode.NO_OUTPUT), bits, now)
+        self.stats.watchdog_status += 1
 
     def _send(self, frames: list[can.Message]) -> None:
         bus = self.bus
@@ -325,7 +450,26 @@ class EstimatorService:
             try:
                 b.shutdown()
             except Exception as e:  # noqa: BLE001
+                # A bus whose peer went away can raise here (python-can-remote: OSError 107 from
+                # socket.shutdown) before BusABC.shutdown marked it shut down; BusABC.__del__ would
+                # then retry at garbage collection and print "Exception ignored ...". Mark it shut
+                # down and close its socket ourselves.
                 log.debug("bus shutdown: %s", e)
+                self._force_closed(b)
+
+    @staticmethod
+    def _force_closed(bus: can.BusABC) -> None:
+        try:
+            can.BusABC.shutdown(bus)
+        except Exception as e:  # noqa: BLE001
+            log.debug("bus shutdown (base): %s", e)
+        bus._is_shutdown = True
+        sock = getattr(bus, "socket", None)
+        if sock is not None and hasattr(sock, "close"):
+            try:
+                sock.close()
+            except Exception as e:  # noqa: BLE001
+                log.debug("bus socket close: %s", e)
 
     def stop(self) -> None:
         self._stop.set()
@@ -346,17 +490,22 @@ class EstimatorService:
         next_stats = time.monotonic() + cfg.stats_interval_s if cfg.stats_interval_s > 0 else math.inf
         first = True
         backoff_at_connect = 0
+        wd_period = self.watchdog_period_s if period is None else 0.0
+        next_wd = 0.0
         try:
             while not self._stop.is_set() and (end is None or time.monotonic() < end):
                 if self.bus is None:
-                    if not first:
-                        self.stats.reconnects += 1
-                    first = False
+                    retry, first = not first, False
+                    if retry:
+                        self.stats.reconnect_attempts += 1
                     if not self._connect():
                         self._stop.wait(backoff)
                         backoff = min(backoff * 2, cfg.reconnect_max_s)
                         continue
+                    if retry:
+                        self.stats.reconnects += 1
                     backoff_at_connect = self.stats.frames_in
+                    self._last_trigger_mono = time.monotonic()
                 if self._failed.is_set():
                     self._teardown()
                     if self.stats.frames_in > backoff_at_connect:
@@ -373,6 +522,16 @@ class EstimatorService:
                         next_tick += (missed + 1) * period
                         self.tick()
                     self._stop.wait(max(0.0, min(next_tick - time.monotonic(), cfg.poll_s)))
+                elif wd_period > 0:
+                    quiet_from = self._last_trigger_mono + self.watchdog_after_s
+                    if now < quiet_from:
+                        next_wd = quiet_from
+                    elif now >= next_wd:
+                        self.watchdog_status()
+                        next_wd += wd_period  # a steady rate; behind by a period or more: no burst
+                        if next_wd <= now:
+                            next_wd = now + wd_period
+                    self._stop.wait(max(0.0, min(next_wd - time.monotonic(), cfg.poll_s)))
                 else:
                     self._stop.wait(cfg.poll_s)
                 if now >= next_stats:
@@ -387,6 +546,8 @@ class EstimatorService:
         modes = " ".join(f"{k}={v}" for k, v in s.mode_counts.items() if v)
         return (f"frames in {s.frames_in} (decoded {s.decoded}, rejected {s.rejected}), triggers {s.triggers}, "
                 f"estimates {s.estimates}, dropped {s.dropped}, sent {s.sent}, send errors {s.send_errors}, "
-                f"bus errors {s.bus_errors}, reconnects {s.reconnects}, inference {s.inference_us_last} us "
+                f"bus errors {s.bus_errors}, reconnects {s.reconnects} ok of {s.reconnect_attempts} attempts "
+                f"({s.connect_failures} failed opens), status-only {s.status_only}, watchdog status "
+                f"{s.watchdog_status}, clock glitches {s.clock_glitches} (resyncs {s.clock_resyncs}), inference {s.inference_us_last} us "
                 f"(max {s.inference_us_max}), modes {modes or '-'}; stale bits now "
                 f"{int(self.tracker.status(self.now()).bitmask) | int(StaleBits.NONE):#06x}")

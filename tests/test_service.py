@@ -58,7 +58,9 @@ def _expected(est, db, messages):
 def test_virtual_loopback_equals_estimator(rt_estimator, rt_db, rt_messages):
     chan = f"loop-{os.getpid()}-{time.monotonic_ns()}"
     msgs = rt_messages[: 6000]
-    svc = EstimatorService(rt_estimator, make_bus_factory("virtual", chan), db=rt_db)
+    # watchdog off: it would add status frames before the feeder starts (tested on its own below)
+    svc = EstimatorService(rt_estimator, make_bus_factory("virtual", chan), db=rt_db,
+                           config=ServiceConfig(watchdog_period_s=0))
     th = _start(svc)
     reader = can.Bus(interface="virtual", channel=chan)
     feeder = can.Bus(interface="virtual", channel=chan, preserve_timestamps=True)
@@ -162,7 +164,9 @@ def test_bus_goes_away_and_comes_back(rt_estimator, rt_db, rt_messages):
     th.join(10)
     assert not th.is_alive()
     st = svc.stats
-    assert st.bus_errors >= 1 and st.connect_failures == 1 and st.reconnects >= 2
+    assert st.bus_errors >= 1 and st.connect_failures == 1
+    assert st.reconnect_attempts == 2 and st.reconnects == 1  # one failed try, one that worked
+    assert "reconnects 1 ok of 2 attempts" in svc.summary()
     assert st.frames_in >= 350 and st.frames_in == st.decoded + st.rejected
     assert len(made) == 2 and made[1].sent  # estimates flow again on the new bus
 

@@ -80,27 +80,30 @@ def test_service_over_can_remote(rt_log, rt_db):
         feeder = subprocess.Popen([sys.executable, "-c", FEEDER, url, str(rt_log), str(n_frames)], cwd=REPO,
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(feeder)
-        status = []
+        status = []  # every EstimatorStatus: one per trigger + the watchdog's (bit 0) while no Dampers flow
+        n_answer = 0
         sensor = 0
         n_trig = sum(1 for i, m in enumerate(can.LogReader(str(rt_log))) if i < n_frames and m.arbitration_id == 256)
         deadline = time.monotonic() + 75  # generous: a loaded CI box; no shedding (--deadline-ms 1e6)
-        while time.monotonic() < deadline and not (len(status) >= n_trig and sensor >= n_frames):
+        while time.monotonic() < deadline and not (n_answer >= n_trig and sensor >= n_frames):
             m = reader.recv(timeout=0.5)
             if m is None:
                 continue
             if m.arbitration_id == 770:
                 status.append(bytes(m.data))
+                n_answer += not (m.data[1] & 1)  # StaleInputs bit 0 (start bit 8): a watchdog frame
             elif m.arbitration_id < 0x300:
                 sensor += 1
         assert feeder.wait(30) == 0, feeder.stderr.read()
         assert sensor == n_frames  # the reader saw the same traffic as the service
-        assert len(status) == n_trig  # one answer per Dampers frame, across three processes
+        answers = [d for d in status if not d[1] & 1]
+        assert len(answers) == n_trig  # one answer per Dampers frame, across three processes
         for d in status:
             assert crc8_j1850(d[:7]) == d[7]
         alive = [d[0] >> 4 for d in status]
         gaps = sum(1 for a, b in itertools.pairwise(alive) if b != (a + 1) % 16)
         assert gaps == 0
-        last = rt_db.decode_message(770, status[-1], decode_choices=False)
+        last = rt_db.decode_message(770, answers[-1], decode_choices=False)
         assert last["Mode"] in (1, 2)
     finally:
         if reader is not None:
