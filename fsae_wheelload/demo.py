@@ -26,8 +26,9 @@ import can
 import numpy as np
 
 from .canio.database import load_database
-from .canio.decode import FrameDecoder, read_log
+from .canio.decode import FrameDecoder
 from .canio.encode import EstimatorMode, encode_bulk
+from .canio.logs import arrays_to_messages, read_log, write_messages
 from .canio.signals import ChannelMap
 from .estimator import Estimator
 from .features import sensor_state
@@ -160,22 +161,13 @@ def synthetic_messages(estimator: Estimator, duration: float = 30.0, *, seed: in
 
 
 def write_log(messages: list[can.Message], path: str | os.PathLike[str]) -> Path:
-    """Write frames with python-can's writer for the file's suffix (.blf .asc .log .csv ...)."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    with can.Logger(str(p)) as lg:
-        for m in messages:
-            lg.on_message_received(m)
-    return p
+    """Write frames with python-can's writer for the file's suffix (`canio.logs.write_messages`)."""
+    return write_messages(messages, path)
 
 
 def messages_from_log(path: str | os.PathLike[str]) -> list[can.Message]:
-    """All frames of a log (checked by `read_log` first, so errors name the file)."""
-    arr = read_log(path)
-    return [can.Message(timestamp=float(arr.t[i]), arbitration_id=int(arr.ids[i]), is_extended_id=bool(arr.flags[i] & 1),
-                        is_remote_frame=bool(arr.flags[i] & 2), is_error_frame=bool(arr.flags[i] & 4),
-                        dlc=int(arr.dlc[i]), data=bytes(arr.data[i, : min(int(arr.dlc[i]), 8)]))
-            for i in range(arr.t.shape[0])]
+    """All frames of a log (read by `read_log`, so errors name the file)."""
+    return arrays_to_messages(read_log(path))
 
 
 # ---------------------------------------------------------------------- reader side

@@ -25,6 +25,7 @@ from .encode import (
     encode_bulk,
     encode_sensor_frame,
 )
+from .logs import IncompleteLogError, write_frames, write_messages
 from .signals import (
     ALL_CHANNELS,
     CORNERS,
@@ -59,6 +60,7 @@ __all__ = [
     "EncodeStats",
     "EstimatorMode",
     "FrameDecoder",
+    "IncompleteLogError",
     "LogArrays",
     "LogReadError",
     "MissingMessagesError",
@@ -78,4 +80,6 @@ __all__ = [
     "load_database",
     "read_log",
     "require_messages",
+    "write_frames",
+    "write_messages",
 ]

@@ -7,7 +7,8 @@ Two decoders over one precompiled layout per message:
   instead of crashing the estimator.  It extracts signals with
   ``int.from_bytes`` + shift/mask (a few microseconds), not cantools' generic
   path, because it runs for every frame at ~1-2 kHz.
-* :func:`decode_bulk` for replay: numpy over whole logs, vectorised per message ID.
+* :func:`decode_bulk` for replay: numpy over whole logs, vectorised per message ID
+  (the logs themselves are read by :mod:`.logs`; ``read_log`` is re-exported here).
 
 Both are tested bit-identical to ``cantools`` ``decode_message(...,
 decode_choices=False, scaling=True)`` followed by the channel map conversion
@@ -20,16 +21,24 @@ outputs) appear under their DBC signal name (``FzEstFL``) in DBC units.
 """
 from __future__ import annotations
 
-import os
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields
-from pathlib import Path
 from typing import Any, NamedTuple
 
 import can
 import numpy as np
 
 from .database import CanIoError
+from .logs import (  # re-exported: log I/O lives in logs.py, these names stay importable from here
+    FLAG_ERROR,
+    FLAG_EXTENDED,
+    FLAG_FD,
+    FLAG_REMOTE,
+    LogArrays,
+    LogReadError,
+    frames_to_arrays,
+    read_log,
+)
 from .signals import DEFAULT_CHANNEL_MAP, ChannelMap
 
 __all__ = [
@@ -53,17 +62,7 @@ __all__ = [
     "require_messages",
 ]
 
-# bit flags of read_log's ``flags`` array
-FLAG_EXTENDED = 1
-FLAG_REMOTE = 2
-FLAG_ERROR = 4
-FLAG_FD = 8
-
 _NAN = float("nan")
-
-
-class LogReadError(CanIoError):
-    """A CAN log could not be read (missing, empty, corrupt or unsupported)."""
 
 
 class MissingMessagesError(CanIoError):
@@ -463,96 +462,3 @@ def require_messages(decoded: Mapping[str, Any], names: Iterable[str], *, source
         raise MissingMessagesError(
             f"{source}: required CAN message(s) missing: {', '.join(missing)} (present: {present})"
         )
-
-
-# --------------------------------------------------------------------------
-# log reading
-# --------------------------------------------------------------------------
-class LogArrays(NamedTuple):
-    """Columns of a CAN log. ``data`` is ``(n, 8)`` uint8 (longer FD payloads truncated,
-    shorter zero-padded), ``dlc`` the true payload length, ``flags`` ``FLAG_*`` bits."""
-
-    t: np.ndarray
-    ids: np.ndarray
-    data: np.ndarray
-    dlc: np.ndarray
-    flags: np.ndarray
-
-
-def read_log(path: str | os.PathLike[str]) -> LogArrays:
-    """Read any python-can log (.blf .asc .log .trc .csv .mf4 ...) into arrays.
-
-    Raises :class:`LogReadError` naming the file for a missing, empty, corrupt
-    or unsupported log.
-    """
-    p = Path(path)
-    if not p.exists():
-        raise LogReadError(f"{p}: CAN log file not found")
-    if not p.is_file():
-        raise LogReadError(f"{p}: CAN log path is not a regular file")
-    if p.stat().st_size == 0:
-        raise LogReadError(f"{p}: CAN log file is empty")
-    ts: list[float] = []
-    ids: list[int] = []
-    dlcs: list[int] = []
-    flags: list[int] = []
-    payload = bytearray()
-    zero8 = bytes(8)
-    try:
-        reader = can.LogReader(str(p))
-    except ValueError as exc:
-        raise LogReadError(f"{p}: unsupported CAN log format {p.suffix!r}: {exc}") from exc
-    except Exception as exc:
-        raise LogReadError(f"{p}: corrupt or unreadable CAN log: {type(exc).__name__}: {exc}") from exc
-    try:
-        with reader:
-            for m in reader:
-                raw = bytes(m.data[:8]) if m.data is not None else b""
-                payload += raw + zero8[len(raw):]
-                ts.append(m.timestamp)
-                ids.append(m.arbitration_id)
-                dlcs.append(len(m.data) if m.data is not None else 0)
-                flags.append(
-                    (FLAG_EXTENDED if m.is_extended_id else 0)
-                    | (FLAG_REMOTE if m.is_remote_frame else 0)
-                    | (FLAG_ERROR if m.is_error_frame else 0)
-                    | (FLAG_FD if m.is_fd else 0)
-                )
-    except Exception as exc:
-        raise LogReadError(
-            f"{p}: corrupt or unreadable CAN log (after {len(ts)} frames): {type(exc).__name__}: {exc}"
-        ) from exc
-    if not ts:
-        raise LogReadError(f"{p}: CAN log contains no CAN frames")
-    return LogArrays(
-        np.asarray(ts, dtype=np.float64),
-        np.asarray(ids, dtype=np.int64),
-        np.frombuffer(bytes(payload), dtype=np.uint8).reshape(-1, 8).copy(),
-        np.asarray(dlcs, dtype=np.int64),
-        np.asarray(flags, dtype=np.int64),
-    )
-
-
-def frames_to_arrays(messages: Sequence[can.Message]) -> LogArrays:
-    """In-memory equivalent of :func:`read_log` (for tests and simulators)."""
-    n = len(messages)
-    data = np.zeros((n, 8), np.uint8)
-    for i, m in enumerate(messages):
-        b = bytes(m.data[:8])
-        data[i, : len(b)] = np.frombuffer(b, np.uint8)
-    return LogArrays(
-        np.array([m.timestamp for m in messages], np.float64),
-        np.array([m.arbitration_id for m in messages], np.int64),
-        data,
-        np.array([len(m.data) for m in messages], np.int64),
-        np.array(
-            [
-                (FLAG_EXTENDED if m.is_extended_id else 0)
-                | (FLAG_REMOTE if m.is_remote_frame else 0)
-                | (FLAG_ERROR if m.is_error_frame else 0)
-                | (FLAG_FD if m.is_fd else 0)
-                for m in messages
-            ],
-            np.int64,
-        ),
-    )

@@ -15,11 +15,11 @@ import zipfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import can
 import numpy as np
 
 from fsae_wheelload.canio.database import load_database
 from fsae_wheelload.canio.encode import encode_bulk
+from fsae_wheelload.canio.logs import write_frames
 from fsae_wheelload.canio.signals import DEFAULT_CHANNEL_MAP
 
 CORNERS = ("fl", "fr", "rl", "rr")
@@ -162,73 +162,12 @@ def frames(signals: dict[str, tuple[np.ndarray, dict[str, np.ndarray]]], db=None
 
 
 def write_log(path: Path, t: np.ndarray, ids: np.ndarray, data: np.ndarray, fast: bool = True) -> Path:
-    """Write frames through python-can's writers (.blf, .asc, .log by suffix); deterministic bytes.
+    """Write frames (t in s from the segment start, T0_UNIX added) with the package's log writer.
 
-    `.blf` (the default format) takes a fast path: the fixed-size CAN_MESSAGE objects are packed
-    with numpy exactly as `BLFWriter.on_message_received` / `_add_object` pack them, and handed to
-    the writer's own container/compression/header code; the bytes are identical to the
-    message-by-message path (`fast=False`; tested), ~6x faster."""
-    path = Path(path)
-    if path.suffix == ".blf" and fast and len(t) > 0:
-        return _write_blf_fast(path, t, ids, data)
-    msgs = [can.Message(timestamp=T0_UNIX + float(tt), arbitration_id=int(a), is_extended_id=False, dlc=8,
-                        data=bytes(row), channel=0)
-            for tt, a, row in zip(t, ids, data)]
-    if path.suffix == ".blf":
-        w = can.BLFWriter(path)
-    elif path.suffix == ".asc":
-        w = can.ASCWriter(path)
-    elif path.suffix == ".log":
-        w = can.CanutilsLogWriter(path, channel="can0")
-    else:
-        raise ValueError(f"{path}: unsupported log format (use .blf, .asc or .log)")
-    for m in msgs:
-        w.on_message_received(m)
-    w.stop()
-    if path.suffix == ".asc":  # python-can stamps the wall clock in the 'date' line: use the log start
-        raw = path.read_text().splitlines(keepends=True)
-        trig = next((ln for ln in raw if ln.startswith("Begin Triggerblock")), None)
-        if raw and raw[0].startswith("date") and trig is not None:
-            raw[0] = "date " + trig[len("Begin Triggerblock "):]
-        path.write_text("".join(raw))
-    return path
-
-
-_BLF_REC = np.dtype([("sig", "S4"), ("hsize", "<u2"), ("hver", "<u2"), ("osize", "<u4"), ("otype", "<u4"),
-                     ("tflags", "<u4"), ("cver", "<u2"), ("res", "<u2"), ("ts", "<u8"),
-                     ("channel", "<u2"), ("flags", "u1"), ("dlc", "u1"), ("id", "<u4"), ("data", "u1", (8,))])
-
-
-def _write_blf_fast(path: Path, t: np.ndarray, ids: np.ndarray, data: np.ndarray) -> Path:
-    from can.io import blf
-
-    assert _BLF_REC.itemsize == (blf.OBJ_HEADER_BASE_STRUCT.size + blf.OBJ_HEADER_V1_STRUCT.size
-                                 + blf.CAN_MSG_STRUCT.size) == 48
-    ts = T0_UNIX + np.asarray(t, dtype=np.float64)  # = T0_UNIX + float(tt), per message
-    w = can.BLFWriter(path)
-    start = int(float(ts[0]) * 1000) / 1000  # _add_object: start truncated to ms
-    rec = np.zeros(ts.size, _BLF_REC)
-    rec["sig"] = b"LOBJ"
-    rec["hsize"] = 32
-    rec["hver"] = 1
-    rec["osize"] = 48
-    rec["otype"] = blf.CAN_MESSAGE
-    rec["tflags"] = blf.TIME_ONE_NANS
-    rec["ts"] = np.maximum(((ts - start) * 1e9).astype(np.int64), 0)  # int() truncation, max(., 0)
-    rec["channel"] = 1  # channel 0 -> 1 (BLF channels start at 1)
-    rec["dlc"] = 8  # flags 0: received, standard id, data frame
-    rec["id"] = np.asarray(ids, dtype=np.int64) & 0x1FFFFFFF
-    rec["data"] = np.asarray(data, dtype=np.uint8).reshape(-1, 8)
-    buf = rec.tobytes()
-    w.start_timestamp = start
-    w.stop_timestamp = float(ts[-1])
-    w.object_count += ts.size
-    w._buffer = [buf]
-    w._buffer_size = len(buf)
-    while w._buffer_size >= w.max_container_size:  # the writer flushes whenever a container is full
-        w._flush()
-    w.stop()
-    return path
+    `.blf` (the default format) goes through the numpy BLF writer (`canio.blf.write_blf`, bytes
+    identical to python-can's message-by-message `BLFWriter` path, which `fast=False` takes;
+    tested); `.asc` / `.log` through python-can's writers; deterministic bytes either way."""
+    return write_frames(path, T0_UNIX + np.asarray(t, dtype=np.float64), ids, data, channel=0, fast=fast)
 
 
 def save_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
