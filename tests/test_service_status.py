@@ -272,7 +272,8 @@ def test_clean_shutdown_after_a_reconnect(rt_estimator, rt_db, rt_messages):
         assert not th.is_alive()
         assert svc.stats.reconnects == 1 and svc.stats.reconnect_attempts == 1
         assert all(b._is_shutdown for b in made)
-        del made, svc, factory, th
+        made.clear()
+        del svc, factory, th
         gc.collect()
     finally:
         sys.unraisablehook = old_hook

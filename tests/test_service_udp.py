@@ -1,0 +1,35 @@
+"""Cross-process over python-can's udp_multicast (loopback only, TTL 0): feeder, `fsae-wheelload run`
+and recorder in three processes (tools/bench/bench_live's machinery), physics-only, no shedding."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+from conftest import crc8_j1850
+
+pytest.importorskip("msgpack", reason="msgpack is not installed (dev extra; python-can's udp_multicast needs it)")
+
+from tools.bench.bench_live import run_one
+
+
+def test_service_over_udp_multicast(rt_db, tmp_path):
+    r = run_one(speed=1.0, physics_only=True, seconds=2.0, warmup=0.5,
+                service_args=["--deadline-ms", "1e6"], workdir=str(tmp_path))  # no shedding: a loaded CI box
+    assert r.backend == "physics"
+    assert r.n_dampers >= 500  # ~1.5 s counted at 500 Hz
+    # every Dampers frame answered (UDP may drop a datagram on an overloaded box: allow 2 %)
+    assert r.n_answered >= 0.98 * r.n_dampers, (r.n_answered, r.n_dampers)
+    assert r.n_estimated == r.n_answered and r.shed == 0
+    assert r.lat_us.size == r.n_estimated and np.isfinite(r.lat_us).all() and (r.lat_us > 0).all()
+    for d in r.status_frames:
+        assert crc8_j1850(d[:7]) == d[7]
+    alive = [d[0] >> 4 for d in r.status_frames]
+    gaps = sum(1 for a, b in itertools.pairwise(alive) if b != (a + 1) % 16)
+    assert gaps <= 0.02 * len(alive)
+    # before the feeder starts, the watchdog speaks: bit 0, Mode NO_OUTPUT
+    wd = [rt_db.decode_message(770, d, decode_choices=False) for d in r.status_frames if d[1] & 1]
+    assert wd and all(s["Mode"] == 3 for s in wd)
+    # TTL 0: the multicast never reached a non-loopback interface (~4 000 frames were sent)
+    assert r.tx_packets < 500
