@@ -22,11 +22,12 @@ EXPECTED_IDS = {
     "WheelLoadEstimate": 0x300,
     "WheelLoadSigma": 0x301,
     "EstimatorStatus": 0x302,
+    "DamperZeroOffsets": 0x303,
 }
 EXPECTED_CYCLE_MS = {
     "Dampers": 2, "Steering": 5, "ImuAccel": 2, "ImuGyro": 2, "WheelSpeeds": 5, "VehicleSpeed": 10,
     "UprightAccel": 2, "WheelForceTransducer": 2, "WheelLoadEstimate": 2, "WheelLoadSigma": 2,
-    "EstimatorStatus": 2,
+    "EstimatorStatus": 2, "DamperZeroOffsets": 1000,
 }
 
 
@@ -94,7 +95,7 @@ def test_value_tables(db):
     assert (crc.start, crc.length) == (56, 8)
     assert "0x1D" in crc.comment and "0xFF" in crc.comment
     stale = st.get_signal_by_name("StaleInputs").comment
-    for word in ("bit0 Dampers", "bit7 NaN", "bit9 stuck", "bit11"):
+    for word in ("bit0 Dampers", "bit7 NaN", "bit9 stuck", "bit11", "bit13 CAL_DRIFT", "bit14 CAL_ACTIVE"):
         assert word in stale
 
 

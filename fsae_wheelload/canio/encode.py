@@ -153,6 +153,7 @@ class OutputEncoder:
     ESTIMATE = "WheelLoadEstimate"
     SIGMA = "WheelLoadSigma"
     STATUS = "EstimatorStatus"
+    OFFSETS = "DamperZeroOffsets"
 
     def __init__(self, db: Any = None) -> None:
         if db is None:
@@ -191,6 +192,16 @@ class OutputEncoder:
         }
         self.alive_counter = 0  # value the next status frame carries
         self.stats = EncodeStats()
+        # Optional: DamperZeroOffsets (self-calibration); a team DBC without it just never sends it.
+        lay = by_name.get(self.OFFSETS)
+        self._off_lay: MessageLayout | None = None
+        if lay is not None and lay.fast:
+            pos = {sl.name: i for i, sl in enumerate(lay.signals)}
+            names = [f"Offset{c}" for c in _CORNERS] + ["CalStatus", "CalCount", "OffsetSigmaMax"]
+            if all(n in pos for n in names):
+                self._off_lay = lay
+                self._off_order = [pos[n] for n in names]
+                self._off_ranges = [_phys_range(sl) for sl in lay.signals]
 
     # -- helpers --------------------------------------------------------
     def _message(self, lay: MessageLayout, data: bytes, timestamp: float | None) -> can.Message:
@@ -245,6 +256,24 @@ class OutputEncoder:
         data[7] = crc8_sae_j1850(data[:7])
         self.alive_counter = (self.alive_counter + 1) & 0xF
         return self._message(lay, bytes(data), timestamp)
+
+    def offsets(self, offsets_m: Any, sigma_max_m: Any, status: Any, count: Any = 0,
+                timestamp: float | None = None) -> can.Message | None:
+        """``DamperZeroOffsets`` from 4 offsets in m (NaN -> SNA), the largest 1-sigma in m, the
+        CalStatus value and the attempt count (mod 16); None if the DBC has no such message."""
+        lay = self._off_lay
+        if lay is None:
+            return None
+        o, rng = self._off_order, self._off_ranges
+        raws = [0] * len(lay.signals)
+        for k, v in enumerate(_four(offsets_m)):
+            raws[o[k]] = _quantise(lay.signals[o[k]], v * 1e3, *rng[o[k]], self.stats)
+        st = _to_float(status)
+        raws[o[4]] = int(st) if st in (0.0, 1.0, 2.0, 3.0) else 0
+        c = _to_float(count)
+        raws[o[5]] = int(c) & 0xF if math.isfinite(c) else 0
+        raws[o[6]] = _quantise(lay.signals[o[6]], _to_float(sigma_max_m) * 1e3, *rng[o[6]], self.stats)
+        return self._message(lay, _pack(lay, raws), timestamp)
 
     def encode(
         self,

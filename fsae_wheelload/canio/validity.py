@@ -51,6 +51,8 @@ class StaleBits(IntFlag):
     STUCK = 1 << 9
     MODEL = 1 << 10
     BUS_ERROR = 1 << 11
+    CAL_DRIFT = 1 << 13  # sum Fz disagrees with m (g + a_z) + downforce beyond its sigma, sustained
+    CAL_ACTIVE = 1 << 14  # damper zero offsets from a standstill self-calibration applied
 
 
 def channel_bit(channel: str) -> StaleBits:

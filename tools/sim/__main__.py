@@ -7,7 +7,7 @@ import sys
 import time
 from pathlib import Path
 
-from .scenarios import SCENARIOS, STYLES
+from .scenarios import EXTRA_SCENARIOS, SCENARIOS, STYLES
 from .sensors import SensorConfig
 
 
@@ -16,7 +16,7 @@ def main(argv: list[str] | None = None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="simulate one segment: CAN log + truth.npz + manifest.json")
     g.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
-    g.add_argument("--scenario", default="skidpad", choices=SCENARIOS)
+    g.add_argument("--scenario", default="skidpad", choices=SCENARIOS + EXTRA_SCENARIOS)
     g.add_argument("--style", default="aggressive", choices=STYLES)
     g.add_argument("--duration", type=float, default=20.0)
     g.add_argument("--seed", type=int, default=0)
@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--dropout-prob", type=float, default=0.0, help="per frame: chance a 5-frame dropout burst starts")
     g.add_argument("--stuck-prob", type=float, default=0.0, help="per channel: chance of one 0.5 s stuck value")
     g.add_argument("--wft-noise", type=float, default=0.0, help="1-sigma noise on the transducer frames [N]")
+    g.add_argument("--damper-offset-mm", default=None, metavar="FL,FR,RL,RR",
+                   help="known damper pot zero offsets [mm] added to the readings (also with --clean)")
     g.add_argument("--symmetric", action="store_true",
                    help="no static load asymmetry (CG offset, spring-perch / corner-weight errors)")
     d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
@@ -61,8 +63,16 @@ def main(argv: list[str] | None = None) -> int:
             if not 0.0 <= getattr(a, name) <= (1.0 if name != "wft_noise" else 1e4):
                 ap.error(f"--{name.replace('_', '-')} {getattr(a, name)}: expected a probability in [0, 1]"
                          if name != "wft_noise" else f"--wft-noise {a.wft_noise}: expected 0..10000 N")
+        offset = (0.0,) * 4
+        if a.damper_offset_mm is not None:
+            try:
+                offset = tuple(float(x) * 1e-3 for x in a.damper_offset_mm.split(","))
+            except ValueError:
+                offset = ()
+            if len(offset) != 4 or not all(abs(x) <= 0.05 for x in offset):
+                ap.error(f"--damper-offset-mm {a.damper_offset_mm!r}: expected four numbers FL,FR,RL,RR in mm (|x| <= 50)")
         sensors = SensorConfig(clean=a.clean, dropout_prob=a.dropout_prob, stuck_prob=a.stuck_prob,
-                               wft_noise=a.wft_noise)
+                               wft_noise=a.wft_noise, damper_offset=offset)
         man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, sensors=sensors, include_wft=not a.no_wft)
         print(f"{a.out}: {man['frames']} frames, {a.duration:g} s, fz {man['stats']['fz_min']:.0f}.."
               f"{man['stats']['fz_max']:.0f} N ({time.time() - t0:.1f} s)")

@@ -103,7 +103,8 @@ def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, 
     out_dir.mkdir(parents=True, exist_ok=True)
     rate = sim.cfg.rate_hz
     cfg = sensors or SensorConfig(clean=clean)
-    sig = sensor_signals(truth, rate, sim.rack_per_steer_signed, seg.seed, cfg)
+    biases: dict[str, float] = {}
+    sig = sensor_signals(truth, rate, sim.rack_per_steer_signed, seg.seed, cfg, biases)
     t, ids, data = frames(sig, include_wft=include_wft)
     log = out_dir / (log_name or f"can.{fmt}")
     write_log(log, t, ids, data)
@@ -140,6 +141,8 @@ def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, 
         "message_counts": counts,
         "truth_samples": int(n),
         "static_asymmetry": seg.static_asymmetry,
+        # every damper pot's constant zero offset (random bias + SensorConfig.damper_offset), mm
+        "damper_bias_mm": [round(biases.get(f"damper_{c}", 0.0) * 1e3, 6) for c in ("fl", "fr", "rl", "rr")],
         "stats": {"fz_min": float(fz.min()), "fz_max": float(fz.max()), "speed_mean": float(truth["speed"].mean()),
                   "ay_max": float(np.abs(truth["accel"][:, 1]).max()), "lift_off_fraction": float((fz <= 0).mean())},
     }

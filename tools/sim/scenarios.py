@@ -19,6 +19,9 @@ from .road import road_pair
 
 SCENARIOS = ("skidpad", "acceleration", "autocross", "endurance", "slalom", "double_lane_change",
              "step_steer", "sine_with_dwell", "braking_in_turn", "rough_road")
+# Not in the dataset (its plan enumerates SCENARIOS): test scenarios for the runtime.
+# standstill: parked, drive a lap of straight road, stop, parked again (self-calibration).
+EXTRA_SCENARIOS = ("standstill",)
 STYLES = ("smooth", "aggressive")
 PATH_DS = 0.5
 ROAD_DS = 0.05
@@ -275,13 +278,26 @@ def programme(sim: Simulator, scenario: str, style: str, seed: int, duration: fl
         road_class = ("B" if fs else "C") if not agg else ("B" if fs else "D")
         road_scale = 1.0 if not fs else 0.6
         bumps = 2 if agg else 1
+    elif scenario == "standstill":
+        # Parked for the first 40 % of the log (and the pre-roll), drive straight at a few m/s,
+        # stop, parked for the last 25 %: standstill phases for the self-calibration.
+        vset = (10.0 if fs else 14.0) * (1.0 if not agg else 1.4) * rng.uniform(0.9, 1.1)
+        path = straight(need(vset))
+        vs = np.full(len(path), vset)
+        by_time = True
+        t_go, t_stop = 0.4 * duration, 0.75 * duration
+        ramp = vset / (0.25 * G)
+        v_ref_t = vset * np.clip((t - t_go) / ramp, 0, 1) * np.clip((t_stop - t) / ramp, 0, 1)
+        road_class, road_scale = "A", 0.02
     else:
-        raise ValueError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS)}")
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS + EXTRA_SCENARIOS)}")
     if not by_time:
         v_ref_t[:] = vs[min(start, len(vs) - 1)]
     v0 = float(max(v_ref_t[0] if by_time else vs[min(start + 4, len(vs) - 1)], 2.0))
     if scenario == "acceleration":
         v0 = 3.0
+    elif scenario == "standstill":
+        v0 = 0.0
     cap = 0.08 if scenario in ("step_steer", "sine_with_dwell") else 10.0
     return Programme(path, vs, v_ref_t, steer_ol, closed, by_time, v0, start, road_class, road_scale, kerbs, bumps,
                      cap)

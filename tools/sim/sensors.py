@@ -73,11 +73,18 @@ class SensorConfig:
     stuck_s: float = 0.5
     wft_noise: float = 0.0  # N, 1-sigma, on the transducer frames (ground truth stays clean by default)
     jitter_s: float = 20e-6
+    # Known damper potentiometer zero offsets [m] (FL FR RL RR), added on top of the random bias,
+    # also in clean mode: a pot not re-zeroed after a set-up change (self-calibration tests).
+    damper_offset: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
 
 
 def sensor_signals(truth: dict[str, np.ndarray], rate: float, rack_per_steer: float, seed: int,
-                   cfg: SensorConfig) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:
+                   cfg: SensorConfig, biases: dict[str, float] | None = None
+                   ) -> dict[str, tuple[np.ndarray, dict[str, np.ndarray]]]:
     """{message: (t [s from segment start], {channel: SI values before quantisation})}.
+
+    `biases`, if given, is filled with every channel's constant offset (random bias + the
+    configured damper offset), SI: the known answer for calibration tests.
 
     rack_per_steer is signed (`Simulator.rack_per_steer_signed` = sign(d steer_FL / d x_a) x the
     vehicle's ratio), so SteerWheelAngle = x_a / rack_per_steer is positive for a left turn."""
@@ -91,8 +98,15 @@ def sensor_signals(truth: dict[str, np.ndarray], rate: float, rack_per_steer: fl
             if np.isnan(scale):  # steering-wheel angle = rack / (signed) rack_per_steer, ISO 8855 + = left
                 x = x / rack_per_steer
             nz = ChannelNoise(noise=cfg.wft_noise) if ch.startswith("fz_true") else cfg.channels.get(ch, ChannelNoise())
+            off = 0.0
             if not cfg.clean and nz.bias > 0:
-                x = x + rng.normal(0.0, nz.bias)
+                off = float(rng.normal(0.0, nz.bias))
+            if ch.startswith("damper_"):
+                off += float(cfg.damper_offset[CORNERS.index(ch[len("damper_"):])])
+            if off != 0.0:
+                x = x + off
+            if biases is not None:
+                biases[ch] = off
             names.append(ch)
             cols.append(x)
             nzs.append(nz)

@@ -1,0 +1,238 @@
+"""Self-calibration at standstill (issue 9 item 4): offset recovery, no calibration while moving,
+the drift alarm, live == offline, persistence, the DamperZeroOffsets frame."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from fsae_wheelload.calibration import (
+    CalStatus,
+    SelfCalConfig,
+    SelfCalibration,
+    apply_offsets,
+    estimate_calibrated,
+    solve_offsets,
+)
+from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.physics.vehicle import G
+from fsae_wheelload.window import DPC_DIM, SensorWindow
+
+RATE = 500.0
+ACTIVE = int(StaleBits.CAL_ACTIVE)
+DRIFT = int(StaleBits.CAL_DRIFT)
+
+
+@pytest.fixture(scope="module")
+def static(rt_estimator):
+    """Design static travel and loads of the FS car (what a parked car reads with zeroed pots)."""
+    return rt_estimator.linkage.static_state()
+
+
+def make_window(x_true: np.ndarray, offsets_mm=(0, 0, 0, 0), seconds: float = 6.0, speed: float = 0.0,
+                accel=(0.0, 0.0, G), noise_mm: float = 0.02, t0: float = 100.0, seed: int = 0,
+                fz_true: np.ndarray | None = None) -> SensorWindow:
+    """Rows of a car at rest (or rolling at `speed`): pot readings = truth + offsets + noise."""
+    rng = np.random.default_rng(seed)
+    n = int(seconds * RATE)
+    t = t0 + np.arange(n) / RATE
+    x_d = np.broadcast_to(x_true, (n, 4)) + np.asarray(offsets_mm) * 1e-3 + rng.normal(0, noise_mm * 1e-3, (n, 4))
+    acc = np.broadcast_to(np.asarray(accel, float), (n, 3)) + rng.normal(0, 0.02, (n, 3))
+    fz = None if fz_true is None else np.broadcast_to(fz_true, (n, 4)).copy()
+    return SensorWindow(t=t, x_d=x_d, v_d=rng.normal(0, 0.003, (n, 4)), x_a=np.zeros(n), steer_wheel=np.zeros(n),
+                        accel=acc, gyro=rng.normal(0, 0.002, (n, 3)), speed=np.full(n, float(speed)),
+                        wheel_speed=np.full((n, 4), speed / 0.23), upright_accel=np.full((n, 4), np.nan),
+                        dpc_prev=np.zeros((n, DPC_DIM)), fz_true=fz)
+
+
+def test_offset_recovery_within_5s(rt_estimator, static):
+    xs, _ = static
+    off = np.array([2.0, 0.0, 0.0, 0.0])
+    cal = SelfCalibration(rt_estimator.linkage)
+    win = make_window(xs, off, seconds=5.0)
+    rows = cal.process(win)
+    assert len(rows.events) == 1
+    ev = rows.events[0]
+    assert ev.status == CalStatus.ACTIVE
+    assert ev.t - win.t[0] <= 5.0
+    err = np.array(ev.offsets_m) * 1e3 - off
+    assert np.abs(err).max() <= 0.2, err
+    # applied from the solve on, with bit 14; nothing before it
+    k = int(np.searchsorted(win.t, ev.t))
+    assert np.allclose(rows.offsets[k:], ev.offsets_m) and not rows.offsets[:k].any()
+    bits = rows.bits()
+    assert (bits[k:] & ACTIVE).all() and not (bits[:k] & ACTIVE).any()
+
+
+@pytest.mark.parametrize("off", [(1.0, -1.5, 0.5, 2.0), (2.0, 2.0, 2.0, 2.0), (2.0, -2.0, -2.0, 2.0)])
+def test_every_mode_recovered(rt_estimator, static, off):
+    """Heave, pitch, roll (balance) and warp (coplanarity) are all identified on a car as designed."""
+    xs, _ = static
+    cal = solve_offsets(rt_estimator.linkage, xs + np.array(off) * 1e-3, np.array([0.0, 0.0, G]), 0.0, 0.0,
+                        SelfCalConfig())
+    assert cal.status == CalStatus.ACTIVE
+    assert np.abs(np.array(cal.offsets_m) * 1e3 - off).max() < 0.05
+    assert all(0 < s < 1e-3 for s in cal.sigma_m)
+
+
+def test_fz_error_removed(rt_estimator, static):
+    xs, fz_static = static
+    win = make_window(xs, (2.0, 0.0, 0.0, 0.0), seconds=8.0, fz_true=fz_static)
+    win.v_d[:] = 0.0  # the damper-rate noise is not what this test is about
+    cal = SelfCalibration(rt_estimator.linkage)
+    res, rows = estimate_calibrated(rt_estimator, cal, win, None, batch=20_000)
+    raw = rt_estimator.estimate(win)
+    after = rows.active
+    assert after.sum() > 2000
+    rmse_raw = np.sqrt(np.mean((raw.physics_fz[after] - fz_static) ** 2))
+    rmse_cal = np.sqrt(np.mean((res.physics_fz[after] - fz_static) ** 2))
+    assert rmse_raw > 80.0  # 2 mm at FL: ~200 N there, ~140 N the other way at FR (the bar)
+    assert rmse_cal < 10.0, (rmse_raw, rmse_cal)
+    assert (res.stale_bits[after] & ACTIVE).all()
+
+
+def test_no_calibration_while_moving(rt_estimator, static):
+    xs, _ = static
+    lm = rt_estimator.linkage
+    cases = {
+        "rolling": make_window(xs, (2, 0, 0, 0), speed=3.0),
+        "accelerating": make_window(xs, (2, 0, 0, 0), accel=(2.0, 0.0, G)),
+        "too short": make_window(xs, (2, 0, 0, 0), seconds=1.8),
+    }
+    bouncing = make_window(xs, (2, 0, 0, 0))
+    bouncing.v_d[:] = 0.05 * np.sin(2 * np.pi * 2.0 * (bouncing.t - bouncing.t[0]))[:, None]
+    cases["dampers moving"] = bouncing
+    nan_speed = make_window(xs, (2, 0, 0, 0))
+    nan_speed.speed[:] = np.nan
+    cases["speed unknown"] = nan_speed
+    for name, win in cases.items():
+        cal = SelfCalibration(lm)
+        rows = cal.process(win)
+        assert not rows.events, name
+        assert not rows.offsets.any() and not (rows.bits() & ACTIVE).any(), name
+
+
+def test_creep_postpones_the_solve(rt_estimator, static):
+    """A car still settling (damper friction after a stop) is not averaged until it has settled."""
+    xs, _ = static
+    win = make_window(xs, (2, 0, 0, 0), seconds=6.0)
+    tt = win.t - win.t[0]
+    win.x_d[:] += (0.4e-3 * np.exp(-tt / 0.7))[:, None]
+    rows = SelfCalibration(rt_estimator.linkage).process(win)
+    assert len(rows.events) == 1
+    ev = rows.events[0]
+    assert ev.t - win.t[0] > 2.5  # not at the first 2 s
+    assert np.abs(np.array(ev.offsets_m) * 1e3 - [2, 0, 0, 0]).max() < 0.1
+
+
+def test_one_solve_per_standstill(rt_estimator, static):
+    xs, _ = static
+    parts = [make_window(xs, (2, 0, 0, 0), seconds=4.0, t0=0.0, seed=1),
+             make_window(xs, (2, 0, 0, 0), seconds=1.0, speed=4.0, t0=4.0, seed=2),
+             make_window(xs, (1, 0, 0, 0), seconds=4.0, t0=5.0, seed=3)]
+    cal = SelfCalibration(rt_estimator.linkage)
+    events = []
+    for w in parts:
+        events += cal.process(w).events
+    assert len(events) == 2 and cal.count == 2
+    assert abs(events[1].offsets_m[0] * 1e3 - 1.0) < 0.1  # the second standstill re-calibrates
+
+
+def test_rejected_keeps_earlier_offsets(rt_estimator, static):
+    xs, _ = static
+    cal = SelfCalibration(rt_estimator.linkage)
+    cal.process(make_window(xs, (2, 0, 0, 0), seconds=4.0, t0=0.0))
+    cal.process(make_window(xs, (0, 0, 0, 0), seconds=0.5, speed=4.0, t0=4.0))
+    # car on stands: every wheel at full droop, nothing balances
+    stands = make_window(np.array([-0.02, -0.02, -0.02, -0.02]), seconds=4.0, t0=4.5)
+    rows = cal.process(stands)
+    assert [e.status for e in rows.events] == [CalStatus.REJECTED] and rows.events[0].reason
+    assert np.allclose(rows.offsets[-1] * 1e3, [2, 0, 0, 0], atol=0.1)
+    assert (rows.bits()[-1] & ACTIVE) and rows.status[-1] == int(CalStatus.REJECTED)
+
+
+def test_drift_alarm_sustained_not_noise(rt_estimator, static):
+    """Sustained sum-Fz mismatch -> bit 13 after drift_sustain_s; white noise and a spike -> never."""
+    xs, fz_static = static
+    cfg = SelfCalConfig()
+    lm = rt_estimator.linkage
+    win = make_window(xs, seconds=10.0, speed=5.0)
+    n = win.n
+    rng = np.random.default_rng(4)
+    base = np.broadcast_to(fz_static, (n, 4)) * (win.accel[:, 2:3] / G)
+    cases = {"noise": base + rng.normal(0, 150.0, (n, 4)),
+             "spike": base + np.where((np.arange(n) == 2000)[:, None], 5000.0, 0.0)}
+    for name, fz in cases.items():
+        cal = SelfCalibration(lm, cfg)
+        rows = cal.process(win)
+        cal.drift(win, fz, rows)
+        assert not rows.drift.any(), name
+    shifted = base + np.where((win.t - win.t[0] > 3.0)[:, None], 60.0, 0.0)  # +240 N on the car from t = 3 s
+    cal = SelfCalibration(lm, cfg)
+    rows = cal.process(win)
+    cal.drift(win, shifted, rows)
+    first = win.t[np.argmax(rows.drift)] - win.t[0]
+    assert rows.drift.any() and 3.0 + cfg.drift_sustain_s <= first < 3.0 + cfg.drift_sustain_s + 2 * cfg.drift_tau_s
+    assert rows.drift[-1] and (rows.bits()[-1] & DRIFT)
+
+
+def test_live_equals_offline(rt_estimator, static):
+    xs, fz_static = static
+    parts = [make_window(xs, (2, -1, 0.5, 0), seconds=3.0, t0=0.0, seed=5, fz_true=fz_static),
+             make_window(xs, (2, -1, 0.5, 0), seconds=1.0, speed=4.0, t0=3.0, seed=6, fz_true=fz_static)]
+    win = SensorWindow(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in parts[0].__dataclass_fields__})
+    off_cal = SelfCalibration(rt_estimator.linkage)
+    res_off, rows_off = estimate_calibrated(rt_estimator, off_cal, win, None, batch=700)
+    live_cal = SelfCalibration(rt_estimator.linkage)
+    fz, bits, offs = [], [], []
+    for i in range(win.n):
+        r, rows = estimate_calibrated(rt_estimator, live_cal, win.rows(slice(i, i + 1)), None)
+        fz.append(r.fz[0])
+        bits.append(int(r.stale_bits[0]))
+        offs.append(rows.offsets[0])
+    assert rows_off.events and np.array_equal(np.array(offs), rows_off.offsets)
+    assert np.array_equal(np.array(bits), res_off.stale_bits)
+    np.testing.assert_allclose(np.array(fz), res_off.fz, rtol=0, atol=1e-6)
+
+
+def test_state_file_round_trip(rt_estimator, static, tmp_path):
+    xs, _ = static
+    path = tmp_path / "selfcal.json"
+    cal = SelfCalibration(rt_estimator.linkage, state_path=path)
+    cal.process(make_window(xs, (1.5, 0, 0, -0.5), seconds=3.0))
+    saved = json.loads(path.read_text())
+    assert saved["status"] == "ACTIVE" and abs(saved["offsets_mm"][0] - 1.5) < 0.1
+    again = SelfCalibration(rt_estimator.linkage, state_path=path)
+    rows = again.process(make_window(xs, (1.5, 0, 0, -0.5), seconds=0.2, speed=5.0))
+    assert rows.status[0] == int(CalStatus.LOADED) and (rows.bits() & ACTIVE).all()
+    assert np.allclose(rows.offsets[0] * 1e3, [1.5, 0, 0, -0.5], atol=0.1)
+    assert rows.events and rows.report[0]
+    path.write_text("{not json")
+    bad = SelfCalibration(rt_estimator.linkage, state_path=path)  # a broken file: uncalibrated, no crash
+    assert bad.current.status == CalStatus.NONE
+
+
+def test_apply_offsets_corrects_dpc_state(static):
+    xs, _ = static
+    win = make_window(xs, seconds=0.1)
+    off = np.tile([1e-3, 0, 0, -1e-3], (win.n, 1))
+    c = apply_offsets(win, off)
+    assert np.allclose(c.x_d, win.x_d - off) and np.allclose(c.dpc_prev[:, 1:5], win.dpc_prev[:, 1:5] - off)
+    assert apply_offsets(win, np.zeros_like(off)) is win
+
+
+def test_offsets_frame_round_trip(rt_db):
+    from fsae_wheelload.canio.encode import OutputEncoder
+
+    enc = OutputEncoder(rt_db)
+    m = enc.offsets([1.9e-3, -0.5e-3, float("nan"), 0.05], 0.34e-3, int(CalStatus.ACTIVE), 17)
+    assert m.arbitration_id == 0x303 and m.dlc == 8
+    d = rt_db.decode_message(m.arbitration_id, m.data, decode_choices=False)
+    assert abs(d["OffsetFL"] - 1.9) < 0.006 and abs(d["OffsetFR"] + 0.5) < 0.006
+    assert d["OffsetRL"] == pytest.approx(-20.48)  # SNA
+    assert d["OffsetRR"] == pytest.approx(20.47)  # clipped
+    assert d["CalStatus"] == 1 and d["CalCount"] == 1 and abs(d["OffsetSigmaMax"] - 0.34) < 0.006
+    sig = rt_db.get_message_by_name("DamperZeroOffsets").get_signal_by_name("OffsetFL")
+    assert sig.unit == "mm"
