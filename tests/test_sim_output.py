@@ -165,6 +165,16 @@ def test_dataset_report_flags_a_broken_segment(tmp_path):
         assert (o["v_d_p999_mps"] > o["train_v_d_p999_max_mps"] or o["x_d_mm"][0] < o["train_x_d_mm"][0]
                 or o["x_d_mm"][1] > o["train_x_d_mm"][1])
     assert "fs_car" in format_report(rep)
+    # a held-out segment whose damper speeds are far beyond anything in training must be flagged, by name
+    held = next(s["path"] for s in idx["segments"] if s["split"] != "train")
+    path = tmp_path / "ds" / held / "truth.npz"
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    fast = dict(arrays, v_d=arrays["v_d"] * 100.0)
+    np.savez(path, **fast)
+    flagged = {o["segment"] for o in dataset_report(tmp_path / "ds")["outside_train_envelope"]}
+    assert held in flagged
+    np.savez(path, **arrays)
     # corrupt one segment's truth: the report must name it
     seg = idx["segments"][0]["path"]
     path = tmp_path / "ds" / seg / "truth.npz"

@@ -41,8 +41,27 @@ def test_straight_line_braking_transfer(sim):
     _passes(V.braking_transfer(sim))
 
 
-def test_step_steer_stable_and_saturates(sim):
+def test_step_steer_settles_at_the_drivers_friction_circle(sim):
     _passes(V.step_steer(sim))
+
+
+def test_coast_down_matches_the_closed_form(sim):
+    """Independent of the package statics: drag + rolling resistance + spin inertia, solved by hand."""
+    _passes(V.coast_down(sim))
+
+
+def test_lateral_momentum_balance_in_the_skidpad(sim):
+    """Independent of the package statics: m a_y (IMU) = sum of the tyres' body-frame Fy."""
+    _passes(V.lateral_momentum(sim))
+
+
+def test_coast_down_check_can_fail(sim):
+    """The closed form is sharp: a reference that forgets the rolling resistance (drag alone,
+    u = u0 / (1 + a u0 t)) misses the simulated car by 5x the check's 2 % limit."""
+    c = V.coast_down(sim)
+    m_eff = sim.m + float((sim.Iw / sim.R**2).sum())
+    u_drag_only = 25.0 / (1 + sim.drag_coef / m_eff * 25.0 * 12.0)
+    assert abs(u_drag_only - c.values["u_end"]) / (25.0 - c.values["u_end"]) > 0.05  # measured 0.106
 
 
 @pytest.mark.parametrize("cls", "ABCD")

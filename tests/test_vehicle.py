@@ -89,10 +89,15 @@ def test_every_model_loads_and_is_consistent(path: Path):
     # wheelbase: as written, and from the wheel centres; front axle at the origin
     assert v.wheelbase == pytest.approx(raw["mass"]["wheelbase_mm"] * 1e-3, abs=2e-3)
     assert abs(x_f) < 5e-3
-    # static axle loads from the CG sum to m g
-    wf = v.total_mass * G * (v.cg[0] - x_r) / v.wheelbase
-    wr = v.total_mass * G * (x_f - v.cg[0]) / v.wheelbase
-    assert wf + wr == pytest.approx(v.total_mass * G)
+    # the linkage statics put the CG's axle loads on the ground (lever rule about the axles),
+    # from the vehicle file's hard points, springs and masses alone
+    from fsae_wheelload.physics.equilibrium import LinkageModel
+    from fsae_wheelload.physics.lut import lut_for
+
+    _, fz = LinkageModel(v, lut_for(v)).static_state()
+    wf = v.total_mass * G * (v.cg[0] - x_r) / (x_f - x_r)
+    assert fz[:2].sum() == pytest.approx(wf, rel=5e-3)
+    assert fz.sum() == pytest.approx(v.total_mass * G, rel=1e-6)
     # ground, wheels, units
     for c in v.corners:
         assert c.points["wheel_centre"][2] == pytest.approx(c.loaded_radius, abs=2e-3)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from .equilibrium import LinkageModel, SensorState, corner_system, influence_coefficients
@@ -88,6 +90,20 @@ def roll_figures(model: LinkageModel, geo: dict[str, dict[str, float]]) -> dict[
             "lateral_transfer_rear_n_per_g": float(full.transfer[1])}
 
 
+def share_iteration_error(model: LinkageModel, accel_g: float = 1.5) -> float:
+    """Largest |Fz| change [N] from the estimator's `passes` of the tyre-force-share iteration to a
+    converged one (12 passes), at the static travel under accel_g of lateral, braking and combined
+    acceleration: how far the fast path's fixed pass count is from the fixed point."""
+    x0, _ = model.static_state()
+    a = accel_g * G
+    acc = np.array([[0.0, a, G], [-a, 0.0, G], [-a / 1.4, a / 1.4, G]])
+    n = acc.shape[0]
+    s = SensorState(np.tile(x0, (n, 1)), np.zeros((n, 4)), np.zeros(n), acc, np.zeros(n), np.full(n, 15.0))
+    converged = copy.copy(model)
+    converged.passes = 12
+    return float(np.abs(model.fz(s) - converged.fz(s)).max())
+
+
 def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = True) -> dict:
     table = lut if lut is not None else build_lut(v)
     model = LinkageModel(v, table)
@@ -104,6 +120,8 @@ def vehicle_report(v: Vehicle, lut: LookupTable | None = None, accuracy: bool = 
         "static_damper_travel_mm": {c: float(x * 1e3) for c, x in zip(CORNERS, x_d)},
         "corners": geo,
         "roll": roll_figures(model, geo),
+        "share_iteration_passes": model.passes,
+        "share_iteration_error_n_at_1_5g": share_iteration_error(model),
         "lookup_table": None if lut is None else {"path": str(lut.path), "shape": list(lut.table.shape)},
     }
     if lut is not None and accuracy:
@@ -128,6 +146,8 @@ def format_report(rep: dict) -> str:
                  f" N m/deg (suspension), roll gradient {r['roll_gradient_deg_per_g']:.2f} deg/g (tyres in series),"
                  f" lateral load transfer at 1 g {r['lateral_transfer_front_n_per_g']:.0f} / "
                  f"{r['lateral_transfer_rear_n_per_g']:.0f} N (front share {100 * r['lateral_transfer_front_share']:.1f} %)")
+    lines.append(f"  tyre-force shares: {rep['share_iteration_passes']} passes are within "
+                 f"{rep['share_iteration_error_n_at_1_5g']:.2f} N of converged at 1.5 g")
     lt = rep.get("lookup_table")
     if lt is None:
         lines.append("  lookup table: none found (build with `fsae-wheelload lut build`)")

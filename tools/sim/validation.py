@@ -171,31 +171,78 @@ def braking_transfer(sim: Simulator, v0: float = 20.0, decel: float = 0.5 * G) -
 
 
 def step_steer(sim: Simulator, v: float = 15.0) -> Check:
-    """Open-loop step to 0.95 of full lock: settles (no growing oscillation) at the friction
-    limit (a_y within 0.7-1.1 mu_eff g, front axle at >= 0.8 of its peak lateral force)."""
+    """Open-loop step to 0.95 of full lock: settles (no growing oscillation) where the driver model
+    holds it. The limits come from the model, not from the result: the driver's friction circle
+    (`Simulator._driver`: throttle x max(1 - (use / 0.8)^2, 0) + 0.02 with use = |u r| / (mu g))
+    lets the speed fall until |u r| is just under 0.8 mu g, so the steady state is driver-limited
+    in [0.7, 0.8] mu g and the front axle stays below its peak slip angle (`forces.peak_lateral`:
+    not sliding, which is why it is stable; a front at its peak would be the tyre-limited case)."""
     t = np.arange(2400) / 200.0 - 1.0
     delta = 0.95 * sim.delta_max * np.clip((t - 1.0) / 0.12, 0, 1)
     out = sim.run(manual_inputs(sim, np.full(t.size, v), steer_ol=delta, closed_loop=False, style="aggressive"),
                   10.0, pre_roll=1.0)
     r = out["gyro"][:, 0, 2].astype(float)
     hold = slice(-3000, None)
-    ay = np.abs(out["speed"][:, 0] * r)
     u = out["speed"][hold, 0].astype(float)
-    mu_eff = sim.mu_peak * (1 + sim.df_coef * (u**2).mean() / (sim.m * G))
     ripple = float(np.std(r[hold]) / abs(r[hold].mean()))
-    ay_ratio = float(ay[hold].mean() / (mu_eff * G))
+    use = float(np.abs(u * r[hold]).mean() / (sim.mu_peak * G))
     fz_f = out["fz"][hold, 0, :2].astype(float)
-    use = float((np.abs(out["fy"][hold, 0, :2].astype(float).sum(-1)) / peak_lateral(sim.v.tyre, fz_f)[1].sum(-1)).mean())
-    # 0.80, not 1.0: the relaxation length and compliance steer keep the front just under its peak in a step
-    ok = bool(np.isfinite(r).all()) and ripple < 0.1 and 0.7 < ay_ratio < 1.1 and use > 0.80
-    return Check("step steer 15 m/s: settled, at the friction limit",
-                 f"yaw-rate std/mean {ripple:.4f}; a_y {ay_ratio:.2f} mu g; front at {use:.3f} of peak",
-                 "stable; a_y at mu_eff g; front saturated", "< 0.1; 0.7-1.1; > 0.80", ok,
-                 {"ripple": ripple, "ay_ratio": ay_ratio, "front_use": use})
+    alpha_f = np.abs(out["slip_angle"][hold, 0, :2].astype(float))
+    slip_over_peak = float((alpha_f / peak_lateral(sim.v.tyre, fz_f)[0]).max(1).mean())
+    ok = bool(np.isfinite(r).all()) and ripple < 0.1 and 0.7 <= use <= 0.8 and slip_over_peak < 1.0
+    return Check("step steer 15 m/s: settled where the driver's friction circle holds it",
+                 f"yaw-rate std/mean {ripple:.4f}; |u r| {use:.3f} mu g; outer front slip {slip_over_peak:.2f} x its "
+                 "peak slip", "stable; driver set point 0.8 mu g; front below its peak slip",
+                 "< 0.1; 0.7-0.8; < 1", ok, {"ripple": ripple, "use": use, "slip_over_peak": slip_over_peak})
+
+
+def coast_down(sim: Simulator, v0: float = 25.0, seconds: float = 12.0) -> Check:
+    """Momentum / energy balance in closed form, without the package statics: no drive or brake
+    torque on a flat straight, so drag, rolling resistance (on the weight and the downforce) and
+    the wheels' spin inertia are all that act:
+        m_eff u' = -(D + c_rr K) u^2 - c_rr m g,   m_eff = m + sum I_w / R^2,
+    D = rho CdA / 2, K = rho ClA / 2, whose solution with a = (D + c_rr K) / m_eff, b = c_rr m g / m_eff is
+        u(t) = sqrt(b / a) tan(atan(u0 sqrt(a / b)) - sqrt(a b) t)."""
+    n = int(seconds * 200)
+    drv = manual_inputs(sim, np.full(n, v0))
+    drv.drive_max_g[:] = 0.0  # the driver's force command is clipped to exactly 0: coasting
+    drv.brake_max_g[:] = 0.0
+    out = sim.run(drv, seconds, pre_roll=0.0)
+    t = (np.arange(out["speed"].shape[0]) + 1) * sim.cfg.dt
+    u_sim = out["speed"][:, 0].astype(float)
+    c_rr = sim.v.tyre.rolling_resistance
+    m_eff = sim.m + float((sim.Iw / sim.R**2).sum())
+    a = (sim.drag_coef + c_rr * sim.df_coef) / m_eff
+    b = c_rr * sim.m * G / m_eff
+    u_ref = np.sqrt(b / a) * np.tan(np.arctan(v0 * np.sqrt(a / b)) - np.sqrt(a * b) * t)
+    sl = slice(int(0.5 / sim.cfg.dt), None)  # after the tyres' first half second of relaxation
+    lost = v0 - u_ref[-1]
+    err = float(np.max(np.abs(u_sim[sl] - u_ref[sl])) / lost)
+    return Check(f"coast-down {v0:g} m/s, {seconds:g} s: speed vs closed form (drag, rolling resistance, spin inertia)",
+                 f"{u_sim[-1]:.3f} m/s at the end, max error {100 * err:.2f} % of the {lost:.2f} m/s lost",
+                 f"{u_ref[-1]:.3f} m/s", "2 % of the speed lost", err < 0.02 and lost > 2.0,
+                 {"err": err, "u_end": float(u_sim[-1]), "u_ref_end": float(u_ref[-1])})
+
+
+def lateral_momentum(sim: Simulator, radius: float = 15.0, v: float = 10.0) -> Check:
+    """Newton's second law sideways in the steady skidpad, without the package statics: the IMU's
+    lateral specific force times the whole car's mass equals the sum of the tyres' lateral forces in
+    the body frame, Fy + phi Fz per wheel (the rolled body sees the vertical tyre force tilted by the
+    roll angle). The wheels' centripetal terms cancel left against right about the CG."""
+    out = sim.run(manual_inputs(sim, np.full(1600, v), radius=radius), 6.0, pre_roll=2.0)
+    sl = slice(-2000, None)
+    m_ay = sim.m * out["accel"][sl, 0, 1].astype(float)
+    fy_b = (out["fy"][sl, 0].astype(float) + out["roll"][sl, 0, None].astype(float) * out["fz"][sl, 0].astype(float))
+    tyres = fy_b.sum(-1)
+    rel = float(abs(tyres.mean() - m_ay.mean()) / abs(m_ay.mean()))
+    return Check(f"skidpad R {radius:g} m, {v:g} m/s: m a_y (IMU) = sum of tyre Fy (body frame)",
+                 f"{tyres.mean():.1f} N ({100 * rel:.2f} %)", f"{m_ay.mean():.1f} N", "1 %",
+                 rel < 0.01 and m_ay.mean() > 0.3 * sim.m * G, {"rel": rel})
 
 
 def road_psd(cls: str) -> Check:
-    zl, zr = road_pair(np.random.default_rng(1), 4000.0, 0.05, cls, 1.5, run_in=0.0)
+    # one independent road per class: a shared draw would make the four checks one check, scaled
+    zl, zr = road_pair(np.random.default_rng(1 + "ABCD".index(cls)), 4000.0, 0.05, cls, 1.5, run_in=0.0)
     fits = [psd_slope(z, 0.05) for z in (zl, zr)]
     ok = all(abs(k + 2.0) < 0.1 and abs(g / ISO8608[cls] - 1) < 0.15 for k, g in fits)
     return Check(f"ISO 8608 class {cls}: PSD slope, G_d(n0) L / R",
@@ -220,8 +267,8 @@ def step_halving() -> Check:
 def all_checks() -> list[Check]:
     sim = fs_simulator()
     return [static_loads(sim), sum_at_speed(sim), static_cg_offset(sim), perch_offset(sim),
-            skidpad_transfer(sim, 15.0, 7.5), skidpad_transfer(sim, 9.125, 8.0), braking_transfer(sim),
-            step_steer(sim), *(road_psd(c) for c in "ABCD"), step_halving()]
+            skidpad_transfer(sim, 15.0, 7.5), skidpad_transfer(sim, 15.0, 10.0), skidpad_transfer(sim, 9.125, 8.0), braking_transfer(sim),
+            step_steer(sim), coast_down(sim), lateral_momentum(sim), *(road_psd(c) for c in "ABCD"), step_halving()]
 
 
 def format_table(checks: list[Check]) -> str:
