@@ -5,13 +5,23 @@ Names are prefixed ``rt_`` so they never shadow a module's own fixtures.
 
 from __future__ import annotations
 
+import os
 import socket
+import sys
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 FS_CAR = REPO / "models" / "fs_car" / "vehicle.toml"
+
+
+def pytest_configure(config):
+    """The suite runs from any directory: tests name shipped files as `models/...` and import
+    `tools` (not an installed package), both relative to the repository root."""
+    os.chdir(REPO)
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
 
 
 @pytest.fixture(scope="session")
