@@ -1,8 +1,9 @@
 """`fsae-wheelload` command line: thin faces over the package (cantools-style).
 
 Sub-commands register themselves in COMMANDS; each is (help, add_arguments, run) and
-returns a process exit code. Errors a user can fix (bad file, mismatched table) print one
-clear line and exit 2, never a traceback.
+returns a process exit code (`errors.ExitCode`). Errors a user can fix (bad file,
+mismatched table) print one clear line and exit 3, never a traceback; a bad option is
+argparse's usage error, exit 2.
 """
 
 from __future__ import annotations
@@ -14,13 +15,40 @@ from collections.abc import Callable
 from pathlib import Path
 
 from . import __version__
+from .errors import ConfigError, ExitCode
 
 Command = tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
 COMMANDS: dict[str, Command] = {}
 
 
-class UserError(Exception):
-    """A problem with the user's input; printed as one line, exit code 2."""
+class UserError(ConfigError):
+    """A problem with the user's input files or paths; printed as one line, exit code 3."""
+
+
+class UsageError(Exception):
+    """A bad option value found after parsing; printed as one line, exit code 2 (as argparse)."""
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite number > 0 (a bad value is a usage error, exit 2)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (v > 0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text}")
+    return v
+
+
+def positive_int(text: str) -> int:
+    """argparse type: an integer >= 1."""
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return v
 
 
 # ----------------------------------------------------------------------------- lut
@@ -31,8 +59,8 @@ def _lut_args(p: argparse.ArgumentParser) -> None:
     b = sub.add_parser("build", help="precompute the hard-point lookup table of a vehicle")
     b.add_argument("vehicle", type=Path, help="models/<vehicle>/vehicle.toml")
     b.add_argument("-o", "--out", type=Path, help="output .npz (default: beside the vehicle file)")
-    b.add_argument("--n-xd", type=int, default=61, help="grid nodes along damper travel")
-    b.add_argument("--n-xa", type=int, default=41, help="grid nodes along rack travel")
+    b.add_argument("--n-xd", type=positive_int, default=61, help="grid nodes along damper travel")
+    b.add_argument("--n-xa", type=positive_int, default=41, help="grid nodes along rack travel")
     c = sub.add_parser("check", help="accuracy of a table against the exact linkage closure")
     c.add_argument("vehicle", type=Path)
     c.add_argument("lut", type=Path, nargs="?")
@@ -121,16 +149,22 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from .canio.database import CanIoError
+    from .model import ModelError
     from .physics.kinematics import TravelError
     from .physics.lut import LutError
     from .physics.vehicle import VehicleConfigError
+    from .plotting import PlotError
 
     args = build_parser().parse_args(argv)
     try:
-        return COMMANDS[args.cmd][2](args)
-    except (UserError, VehicleConfigError, LutError, TravelError, CanIoError, FileNotFoundError) as e:
+        return int(COMMANDS[args.cmd][2](args))
+    except (ConfigError, VehicleConfigError, LutError, TravelError, CanIoError, ModelError, PlotError,
+            OSError) as e:
         print(f"fsae-wheelload {args.cmd}: error: {e}", file=sys.stderr)
-        return 2
+        return int(ExitCode.CONFIG)
+    except UsageError as e:
+        print(f"fsae-wheelload {args.cmd}: error: {e}", file=sys.stderr)
+        return int(ExitCode.USAGE)
 
 
 if __name__ == "__main__":

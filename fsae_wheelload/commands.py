@@ -14,7 +14,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from .cli import COMMANDS, UserError
+from .cli import COMMANDS, UsageError, positive_float, positive_int
+from .errors import check_output_path
 
 log = logging.getLogger("fsae_wheelload")
 
@@ -33,11 +34,13 @@ def _estimator_args(p: argparse.ArgumentParser, vehicle_required: bool = True) -
     p.add_argument("--channels", type=Path, help="channel map TOML ([channels.<name>] tables)")
 
 
-def _estimator(a: argparse.Namespace):
+def _estimator(a: argparse.Namespace, *, strict_model: bool):
+    """``strict_model``: an explicit --model that cannot be used is an error (replay scores
+    it); the live service (`run`) falls back to physics with the reason instead."""
     from .estimator import build_estimator
 
     est = build_estimator(a.vehicle, lut_path=a.lut, model_path=a.model, channels_path=a.channels,
-                          physics_only=a.physics_only)
+                          physics_only=a.physics_only, strict_model=strict_model)
     if est.model is None:
         print(f"model unavailable: {est.model_unavailable_reason} -> PHYSICS_FALLBACK (status bit 10)",
               file=sys.stderr)
@@ -54,9 +57,11 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--channel", default="can0", help="interface channel (can0, PCAN_USBBUS1, ws://127.0.0.1:54701/ ...)")
     p.add_argument("--bitrate", type=int, help="bit rate, for interfaces that set it (not socketcan: use ip link)")
     _estimator_args(p)
-    p.add_argument("--rate", type=float, help="estimate at a fixed rate [Hz] instead of on every Dampers frame")
-    p.add_argument("--duration", type=float, help="stop after this many seconds")
-    p.add_argument("--deadline-ms", type=float, default=4.0, help="skip (count dropped) triggers later than this")
+    p.add_argument("--rate", type=positive_float,
+                   help="estimate at a fixed rate [Hz] instead of on every Dampers frame")
+    p.add_argument("--duration", type=positive_float, help="stop after this many seconds")
+    p.add_argument("--deadline-ms", type=positive_float, default=4.0,
+                   help="skip (count dropped) triggers later than this")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -67,11 +72,9 @@ def _run_run(a: argparse.Namespace) -> int:
     import can
 
     if a.interface not in can.VALID_INTERFACES:
-        raise UserError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
+        raise UsageError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
                         f"{', '.join(sorted(can.VALID_INTERFACES))}")
-    if a.rate is not None and not a.rate > 0:
-        raise UserError(f"--rate: expected a positive rate in Hz, got {a.rate}")
-    est = _estimator(a)
+    est = _estimator(a, strict_model=False)
     cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3)
     svc = EstimatorService(est, make_bus_factory(a.interface, a.channel, a.bitrate), config=cfg)
 
@@ -101,33 +104,34 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, required=True, help="estimates CSV")
     p.add_argument("--plot", type=Path, help="PNG of truth, estimate and +-2 sigma per wheel")
     p.add_argument("--json", action="store_true", help="metrics as one JSON object on stdout")
-    p.add_argument("--batch", type=int, default=20_000, help="rows per estimator call")
+    p.add_argument("--batch", type=positive_int, default=20_000, help="rows per estimator call")
 
 
 def _replay_run(a: argparse.Namespace) -> int:
     from .replay import format_table, metrics, replay_logs, write_csv
 
-    if a.batch < 1:
-        raise UserError(f"--batch: expected a positive row count, got {a.batch}")
-    est = _estimator(a)
+    check_output_path(a.out, "--out")
+    if a.plot is not None:
+        from .plotting import plot_path
+
+        check_output_path(plot_path(a.plot), "--plot")
+    est = _estimator(a, strict_model=True)
     t0 = time.perf_counter()
     r = replay_logs(a.logs, est, batch=a.batch)
-    write_csv(r, a.out)
+    out = write_csv(r, a.out)
     m = metrics(r)
     m["wall_s"] = round(time.perf_counter() - t0, 3)
+    png = None
     if a.plot is not None:
-        from .plotting import PlotError, plot_estimates
+        from .plotting import plot_estimates
 
-        try:
-            plot_estimates(a.plot, r.t, r.estimate.fz, r.estimate.sigma, r.truth,
-                           title=", ".join(p.name for p in a.logs))
-        except PlotError as e:
-            raise UserError(str(e)) from None
+        png = plot_estimates(a.plot, r.t, r.estimate.fz, r.estimate.sigma, r.truth,
+                             title=", ".join(p.name for p in a.logs))
     if a.json:
         print(json.dumps(m))
     else:
         print(format_table(m))
-        print(f"wrote {a.out}" + (f" and {a.plot}" if a.plot else "") + f" ({m['wall_s']:.2f} s)")
+        print(f"wrote {out}" + (f" and {png}" if png else "") + f" ({m['wall_s']:.2f} s)")
     return 0
 
 
@@ -138,11 +142,11 @@ COMMANDS["replay"] = ("estimate offline from CAN logs: CSV, metrics, plot", _rep
 
 
 def _demo_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--speed", type=float, default=1.0, help="play N times faster than real time")
+    p.add_argument("--speed", type=positive_float, default=1.0, help="play N times faster than real time")
     p.add_argument("--log", type=Path, help="CAN log to play (default: the shipped FS-car demo log)")
     p.add_argument("--vehicle", type=Path, help="vehicle file (default: models/fs_car/vehicle.toml)")
     p.add_argument("--model", type=Path, help="ONNX model (default: damper_b_pinn.onnx beside the vehicle)")
-    p.add_argument("--duration", type=float, default=30.0, help="seconds of log to play (default 30)")
+    p.add_argument("--duration", type=positive_float, default=30.0, help="seconds of log to play (default 30)")
     p.add_argument("--plot", type=Path, default=Path("out/demo.png"), help="plot file (default out/demo.png)")
     p.add_argument("--no-plot", action="store_true")
 
@@ -158,14 +162,13 @@ def _demo_run(a: argparse.Namespace) -> int:
     )
     from .estimator import build_estimator
 
-    if not a.speed > 0:
-        raise UserError(f"--speed: expected a positive factor, got {a.speed}")
-    if a.duration is not None and not a.duration > 0:
-        raise UserError(f"--duration: expected a positive number of seconds, got {a.duration}")
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("fsae_wheelload.service").setLevel(logging.ERROR)  # the table shows drops
     vehicle = a.vehicle or DEMO_VEHICLE
-    est = build_estimator(vehicle, model_path=a.model)
+    from .plotting import plot_path
+
+    plot = None if a.no_plot else check_output_path(plot_path(a.plot), "--plot")
+    est = build_estimator(vehicle, model_path=a.model, strict_model=True)
     if est.model is not None:
         print(f"backend: ONNX model {est.backend_name}")
     else:
@@ -181,7 +184,6 @@ def _demo_run(a: argparse.Namespace) -> int:
         write_log(msgs, tmp)
         print(f"shipped demo log not found: generated a {dur:g} s synthetic FS-car log ({tmp}); "
               f"playing it at {a.speed:g}x real time on a python-can virtual bus")
-    plot = None if a.no_plot else a.plot
     res, svc = run_demo(est, msgs, speed=a.speed, duration=a.duration, plot=plot)
     s = svc.stats
     print(f"done: {len(res.t)} estimates received, {res.status_frames} status frames "

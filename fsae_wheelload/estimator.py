@@ -304,41 +304,61 @@ def default_model_path(vehicle: Vehicle) -> Path:
     return Path(vehicle.path).parent / "damper_b_pinn.onnx"
 
 
-def load_model_backend(path: str | Path | None, vehicle: Vehicle, lut: LookupTable
-                       ) -> tuple[Backend | None, str | None]:
-    """(backend, None) or (None, reason): a missing, corrupt or mismatched model is not fatal.
+def load_model_backend(path: str | Path | None, vehicle: Vehicle, lut: LookupTable, *,
+                       strict: bool = False) -> tuple[Backend | None, str | None]:
+    """(backend, None) or (None, reason): a missing, corrupt or mismatched model is not fatal...
 
-    ``path=None`` uses `default_model_path` if that file exists. The ONNX backend module
-    is imported lazily so the physics-only estimator works without it.
+    ...unless ``strict`` and the model was named explicitly (``path`` given): then it raises
+    `ModelError` naming the file, so offline scoring (replay, demo) never passes physics off
+    as the model; only the live service falls back. ``path=None`` uses `default_model_path`
+    if that file exists. The ONNX backend module is imported lazily so the physics-only
+    estimator works without it.
     """
     explicit = path is not None
     p = Path(path) if explicit else default_model_path(vehicle)
+    reason: str | None = None
+    backend: Backend | None = None
     if not p.is_file():
         why = "not found" if not p.exists() else "not a regular file"
-        return None, (f"{p}: model file {why}" if explicit else f"no model ({p} {why}); physics only")
-    try:
-        from . import model as model_mod
-    except ImportError as e:
-        return None, f"{p}: ONNX backend unavailable ({e})"
-    try:
-        return model_mod.OnnxBackend(p, vehicle, lut), None
-    except Exception as e:  # noqa: BLE001 - ModelError or anything onnxruntime throws
-        return None, f"{p}: {type(e).__name__}: {e}"
+        reason = f"{p}: model file {why}" if explicit else f"no model ({p} {why}); physics only"
+    else:
+        try:
+            from . import model as model_mod
+        except ImportError as e:
+            reason = f"{p}: ONNX backend unavailable ({e})"
+        else:
+            try:
+                backend = model_mod.OnnxBackend(p, vehicle, lut)
+            except Exception as e:  # noqa: BLE001 - ModelError or anything onnxruntime throws
+                reason = str(e) if isinstance(e, model_mod.ModelError) else f"{p}: {type(e).__name__}: {e}"
+    if backend is None and strict and explicit:
+        from .model import ModelError
+
+        raise ModelError(f"--model {reason}")
+    return backend, reason
 
 
 def build_estimator(vehicle_path: str | Path, *, lut_path: str | Path | None = None,
                     model_path: str | Path | None = None, channels_path: str | Path | None = None,
-                    physics_only: bool = False) -> Estimator:
+                    physics_only: bool = False, strict_model: bool = False, db: Any = None) -> Estimator:
     """Vehicle file (+ table, model, channel map) -> ready Estimator; config errors raise
-    the loaders' own errors (VehicleConfigError, LutError, ChannelMapError) naming the file."""
+    the loaders' own errors (VehicleConfigError, LutError, ChannelMapError) naming the file.
+
+    ``strict_model``: an explicit ``model_path`` that cannot be used raises `ModelError`
+    instead of falling back to physics (see `load_model_backend`). The channel map is
+    checked against the CAN database (``db``, default the project DBC) here, at start-up:
+    a channel it cannot find raises `ChannelMapError` naming the key."""
     from .physics.lut import lut_for
     from .physics.vehicle import load_vehicle
 
     vehicle = load_vehicle(vehicle_path)
     lut = lut_for(vehicle, lut_path)
+    from .canio.database import load_database
+
     cmap = ChannelMap.from_toml(channels_path) if channels_path is not None else ChannelMap.default()
+    cmap = cmap.validate_against(db if db is not None else load_database())
     if physics_only:
         backend, reason = None, "physics only (requested)"
     else:
-        backend, reason = load_model_backend(model_path, vehicle, lut)
+        backend, reason = load_model_backend(model_path, vehicle, lut, strict=strict_model)
     return Estimator(vehicle, lut, backend, cmap, model_unavailable_reason=reason)

@@ -11,13 +11,27 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["PlotError", "plot_estimates"]
+__all__ = ["PlotError", "plot_estimates", "plot_path"]
 
 _NAMES = ("FL", "FR", "RL", "RR")
 
 
 class PlotError(RuntimeError):
     """matplotlib missing or the plot could not be written (the message says which)."""
+
+
+def plot_path(path: str | os.PathLike[str], fig=None) -> Path:
+    """The file matplotlib really writes: ``out/x`` (or ``x.v2``, no image suffix) gets ``.png``.
+
+    savefig appends its default format to a name without a known suffix; naming that file
+    here lets the CLI print the real name.
+    """
+    p = Path(path)
+    known = {"png", "pdf", "svg", "jpg", "jpeg", "eps", "ps", "tif", "tiff", "webp", "pgf", "raw", "rgba",
+             "svgz"}
+    if fig is not None:
+        known = set(fig.canvas.get_supported_filetypes())
+    return p if p.suffix[1:].lower() in known else p.with_name(p.name + ".png")
 
 
 def plot_estimates(path: str | os.PathLike[str], t: np.ndarray, fz: np.ndarray, sigma: np.ndarray,
@@ -51,7 +65,7 @@ def plot_estimates(path: str | os.PathLike[str], t: np.ndarray, fz: np.ndarray, 
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    out = Path(path)
+    out = plot_path(path, fig)
     try:
         out.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(out, dpi=110)

@@ -42,14 +42,14 @@ def test_lut_build_then_check_and_stale_table_is_refused(tmp_path, capsys):
     acc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert acc["position_error_max_mm"] < 1.0
     veh.write_text(FS.read_text().replace("cla_m2 = 3.2", "cla_m2 = 3.3"))
-    assert main(["lut", "check", str(veh), str(out)]) == 2
+    assert main(["lut", "check", str(veh), str(out)]) == 3
     err = capsys.readouterr().err
     assert "lut.npz" in err and "rebuild" in err
 
 
-def test_bad_vehicle_file_is_one_line_error_exit_2(tmp_path, capsys):
+def test_bad_vehicle_file_is_one_line_error_exit_3(tmp_path, capsys):
     bad = tmp_path / "vehicle.toml"
     bad.write_text(FS.read_text().replace("u1 = [140.0, 265.0, 285.0]", "u1 = [140.0, 265.0]"))
-    assert main(["vehicle", "check", str(bad)]) == 2
+    assert main(["vehicle", "check", str(bad)]) == 3
     err = capsys.readouterr().err
     assert "front.hardpoints_mm.u1" in err and "3 finite numbers" in err and "Traceback" not in err

@@ -65,18 +65,18 @@ def test_replay_json_two_segments(rt_log, rt_messages, tmp_path, capsys):
 def test_replay_errors_name_the_file(tmp_path, rt_messages, capsys):
     out = str(tmp_path / "x.csv")
     missing = tmp_path / "nope.blf"
-    assert main(["replay", str(missing), *VEH, "--out", out]) == 2
+    assert main(["replay", str(missing), *VEH, "--out", out]) == 3
     assert str(missing) in capsys.readouterr().err
     empty = tmp_path / "empty.blf"
     empty.write_bytes(b"")
-    assert main(["replay", str(empty), *VEH, "--out", out]) == 2
+    assert main(["replay", str(empty), *VEH, "--out", out]) == 3
     assert "empty" in capsys.readouterr().err
     bad = tmp_path / "bad.blf"
     bad.write_bytes(b"\x00garbage" * 100)
-    assert main(["replay", str(bad), *VEH, "--out", out]) == 2
+    assert main(["replay", str(bad), *VEH, "--out", out]) == 3
     assert str(bad) in capsys.readouterr().err
     imu_only = write_log([m for m in rt_messages if m.arbitration_id == 258][:100], tmp_path / "imu.asc")
-    assert main(["replay", str(imu_only), *VEH, "--out", out]) == 2
+    assert main(["replay", str(imu_only), *VEH, "--out", out]) == 3
     err = capsys.readouterr().err
     assert "Dampers" in err and "Steering" in err and str(imu_only) in err
 

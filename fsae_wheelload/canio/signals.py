@@ -110,6 +110,9 @@ class ChannelMap:
 
     specs: Mapping[str, ChannelSpec] = field(default_factory=dict)
     source: str = "<default>"
+    # channels the map's file set itself (the rest are defaults): a missing one is an error
+    # even when the channel is optional, because the user said it exists
+    overridden: frozenset[str] = frozenset()
 
     def __post_init__(self) -> None:
         # read-only view: a map shared by decoder, tracker and encoder must not change under them
@@ -199,7 +202,7 @@ class ChannelMap:
                     raise ChannelMapError(f"{source}: key '{key}.sign': expected 1 or -1, got {v!r}")
                 kw["sign"] = int(v)
             base[name] = replace(base[name], **kw)
-        return cls(base, source)
+        return cls(base, source, frozenset(channels))
 
     # -- queries --------------------------------------------------------
     def __getitem__(self, name: str) -> ChannelSpec:
@@ -239,7 +242,8 @@ class ChannelMap:
 
     def without(self, names: Iterable[str]) -> ChannelMap:
         drop = set(names)
-        return ChannelMap({n: s for n, s in self.specs.items() if n not in drop}, self.source)
+        return ChannelMap({n: s for n, s in self.specs.items() if n not in drop}, self.source,
+                          self.overridden - drop)
 
     # -- database check -------------------------------------------------
     def missing(self, db: Any) -> dict[str, str]:
@@ -260,14 +264,25 @@ class ChannelMap:
 
         Missing *optional* channels are dropped from the returned map (a car
         without upright accelerometers is a normal car) unless
-        ``allow_missing_optional`` is False.  Missing *required* channels raise
-        :class:`ChannelMapError` listing every missing channel and why.
+        ``allow_missing_optional`` is False or the map's file named the channel
+        itself (a misspelt optional signal must not silently cost accuracy).
+        Missing *required* channels raise :class:`ChannelMapError` listing every
+        missing channel and why; a channel the file set is named by its key
+        (``channels.<name>.signal``).
         """
         missing = self.missing(db)
-        fatal = {n: r for n, r in missing.items() if n in REQUIRED_CHANNELS or not allow_missing_optional}
+        fatal = {n: r for n, r in missing.items()
+                 if n in REQUIRED_CHANNELS or n in self.overridden or not allow_missing_optional}
         if fatal:
-            lines = "; ".join(f"{n}: {r}" for n, r in fatal.items())
-            raise ChannelMapError(f"channel map {self.source} does not match the database: {lines}")
+            parts = []
+            for n, r in fatal.items():
+                if n in self.overridden:
+                    k = "message" if r.startswith("message") else "signal"
+                    parts.append(f"key 'channels.{n}.{k}': {r}")
+                else:
+                    parts.append(f"{n}: {r}")
+            raise ChannelMapError(f"channel map {self.source} does not match the database: "
+                                  + "; ".join(parts))
         return self.without(missing) if missing else self
 
 
