@@ -96,7 +96,7 @@ class PhysicsGraph(nn.Module):
         fill[SENSOR_NAMES.index("accel_z")] = feat._REST_ACCEL[2]
         reg("fill", torch.as_tensor(fill, dtype=torch.float64))
         # AxisForceModel: hinge sums (damper), spring, bump stop.
-        af = m._axis_force
+        af = m.axis_force
         for name in ("bump_knot", "bump_dk", "reb_knot", "reb_dk", "preload", "rate", "gap", "bs_rate", "bs_rate3"):
             reg(name, _f32(getattr(af, name)))
         # ARB: arb_i = -k_i s_i (s_i phi_i - s_p(i) phi_p(i)) = sum_j phi_j M[j, i], p = L<->R partner.
