@@ -53,7 +53,7 @@ from .physics.vehicle import G
 from .window import SensorWindow
 
 __all__ = ["CalRows", "CalStatus", "Calibration", "SelfCalConfig", "SelfCalibration", "apply_offsets",
-           "estimate_calibrated", "solve_offsets"]
+           "estimate_calibrated", "offsets_frames", "solve_offsets"]
 
 log = logging.getLogger(__name__)
 
@@ -225,8 +225,19 @@ class CalRows:
     active: np.ndarray  # (N,) bool: offsets from a calibration applied (CAL_ACTIVE)
     events: list[Calibration] = field(default_factory=list)  # solves (and the load) in this window
 
+    @property
+    def n(self) -> int:
+        return int(self.status.shape[0])
+
     def bits(self) -> np.ndarray:
         return np.where(self.active, int(StaleBits.CAL_ACTIVE), 0) | np.where(self.drift, int(StaleBits.CAL_DRIFT), 0)
+
+    @staticmethod
+    def concat(parts: list[CalRows]) -> CalRows:
+        cat = np.concatenate
+        names = ("offsets", "sigma", "status", "count", "drift", "drift_residual", "report", "active")
+        return CalRows(*(cat([getattr(p, k) for p in parts]) for k in names),
+                       events=[e for p in parts for e in p.events])
 
 
 def apply_offsets(win: SensorWindow, offsets: np.ndarray) -> SensorWindow:
@@ -257,6 +268,7 @@ class SelfCalibration:
         self._m = float(v.total_mass)
         self._df_coef = 0.5 * v.aero.air_density * v.aero.cla
         self.initial = self._load() if self.state_path is not None else NO_CALIBRATION
+        self.last: CalRows | None = None  # rows of the latest `estimate_calibrated` call
         self.reset()
 
     # -- state -------------------------------------------------------------------
@@ -468,4 +480,16 @@ def estimate_calibrated(estimator: Any, cal: SelfCalibration | None, win: Sensor
     res = estimator.estimate(cwin, validity) if batch is None else estimator.estimate_batched(cwin, validity, batch)
     cal.drift(win, res.physics_fz, rows)
     res.stale_bits = res.stale_bits | rows.bits()
+    cal.last = rows
     return res, rows
+
+
+def offsets_frames(encoder: Any, rows: CalRows | None, timestamp: float | None = None) -> list[Any]:
+    """[DamperZeroOffsets] when the last row says one is due (`SelfCalConfig.report_period_s`), else []."""
+    if rows is None or not rows.n or not rows.report[-1]:
+        return []
+    sd = rows.sigma[-1]
+    m = encoder.offsets(np.where(rows.active[-1], rows.offsets[-1], np.nan),
+                        float(np.max(sd)) if np.isfinite(sd).all() else math.nan,
+                        int(rows.status[-1]), int(rows.count[-1]), timestamp)
+    return [] if m is None else [m]

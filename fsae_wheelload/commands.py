@@ -34,6 +34,17 @@ def _estimator_args(p: argparse.ArgumentParser, vehicle_required: bool = True) -
     p.add_argument("--channels", type=Path, help="channel map TOML ([channels.<name>] tables)")
 
 
+def _selfcal_args(p: argparse.ArgumentParser, state_help: str) -> None:
+    p.add_argument("--no-selfcal", action="store_true", help="no damper-zero self-calibration at standstill")
+    p.add_argument("--selfcal-state", type=Path, help=state_help)
+
+
+def _selfcal_config(a: argparse.Namespace):
+    from .calibration import SelfCalConfig
+
+    return SelfCalConfig(enabled=not a.no_selfcal)
+
+
 def _estimator(a: argparse.Namespace, *, strict_model: bool):
     """``strict_model``: an explicit --model that cannot be used is an error (replay scores
     it); the live service (`run`) falls back to physics with the reason instead."""
@@ -62,6 +73,7 @@ def _run_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     p.add_argument("--deadline-ms", type=positive_float, default=4.0,
                    help="skip (count dropped) triggers later than this")
+    _selfcal_args(p, "JSON file: damper zero offsets loaded at start and saved after every standstill calibration")
     p.add_argument("-v", "--verbose", action="store_true")
 
 
@@ -75,7 +87,8 @@ def _run_run(a: argparse.Namespace) -> int:
         raise UsageError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
                         f"{', '.join(sorted(can.VALID_INTERFACES))}")
     est = _estimator(a, strict_model=False)
-    cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3)
+    cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3, selfcal=_selfcal_config(a),
+                        selfcal_state_path=str(a.selfcal_state) if a.selfcal_state else None)
     svc = EstimatorService(est, make_bus_factory(a.interface, a.channel, a.bitrate), config=cfg)
 
     def _stop(signum, _frame):
@@ -105,6 +118,7 @@ def _replay_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=Path, help="PNG of truth, estimate and +-2 sigma per wheel")
     p.add_argument("--json", action="store_true", help="metrics as one JSON object on stdout")
     p.add_argument("--batch", type=positive_int, default=20_000, help="rows per estimator call")
+    _selfcal_args(p, "JSON file of `run --selfcal-state`: every log starts from these offsets (read only)")
 
 
 def _replay_run(a: argparse.Namespace) -> int:
@@ -117,7 +131,7 @@ def _replay_run(a: argparse.Namespace) -> int:
         check_output_path(plot_path(a.plot), "--plot")
     est = _estimator(a, strict_model=True)
     t0 = time.perf_counter()
-    r = replay_logs(a.logs, est, batch=a.batch)
+    r = replay_logs(a.logs, est, batch=a.batch, selfcal=_selfcal_config(a), selfcal_state=a.selfcal_state)
     out = write_csv(r, a.out)
     m = metrics(r)
     m["wall_s"] = round(time.perf_counter() - t0, 3)

@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from .calibration import CalRows, SelfCalConfig, SelfCalibration, estimate_calibrated
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
 from .canio.encode import EstimatorMode
@@ -48,6 +49,8 @@ class ReplayResult:
     frames: int
     counters: DecodeCounters
     logs: list[str] = field(default_factory=list)
+    calibration: CalRows | None = None  # self-calibration per row (None: switched off)
+    cal_events: list[dict[str, Any]] = field(default_factory=list)  # every solve, with its segment
 
     @property
     def n(self) -> int:
@@ -115,8 +118,10 @@ def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: Val
 
 def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: str = "log",
                   batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None,
-                  counters: DecodeCounters | None = None) -> tuple[SensorWindow, EstimateResult]:
-    """One log's `LogArrays` -> (windows, estimates)."""
+                  counters: DecodeCounters | None = None, selfcal: SelfCalibration | None = None
+                  ) -> tuple[SensorWindow, EstimateResult]:
+    """One log's `LogArrays` -> (windows, estimates); ``selfcal``: damper zeros self-calibrated
+    (its rows in ``selfcal.last``)."""
     db = db if db is not None else load_database()
     decoded = decode_bulk(arrays.t, arrays.ids, arrays.data, arrays.dlc, flags=arrays.flags, db=db,
                           channel_map=estimator.channel_map, counters=counters)
@@ -125,21 +130,38 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
     win = windows_from_streams(decoded, trigger=trigger)
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
     val = row_validity(decoded, win.t, tracker, estimator, db)
-    return win, estimator.estimate_batched(win, val, batch)
+    return win, estimate_calibrated(estimator, selfcal, win, val, batch)[0]
 
 
 def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *, db: Any = None,
-                batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None) -> ReplayResult:
-    """Every log through the estimator; raises LogReadError / MissingMessagesError naming the file."""
+                batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None,
+                selfcal: SelfCalConfig | None = None, selfcal_state: str | os.PathLike[str] | None = None
+                ) -> ReplayResult:
+    """Every log through the estimator; raises LogReadError / MissingMessagesError naming the file.
+
+    Each log is one run for the self-calibration (``selfcal``, default on; ``enabled=False``
+    off): it starts uncalibrated, or from ``selfcal_state`` if given (read-only here)."""
     db = db if db is not None else load_database()
     counters = DecodeCounters()
     ts, segs, ests, truths = [], [], [], []
+    cal_cfg = selfcal if selfcal is not None else SelfCalConfig()
+    cal = SelfCalibration(estimator.linkage, cal_cfg, selfcal_state) if cal_cfg.enabled else None
+    if cal is not None:
+        cal.state_path = None  # replay reads a saved state, never writes one
+    cal_rows: list[CalRows] = []
+    cal_events: list[dict[str, Any]] = []
     frames = 0
     for i, p in enumerate(paths):
         arr = read_log(p)
         frames += int(arr.t.shape[0])
+        if cal is not None:
+            cal.reset()
         win, est = replay_arrays(arr, estimator, db=db, source=str(p), batch=batch,
-                                 validity_config=validity_config, counters=counters)
+                                 validity_config=validity_config, counters=counters, selfcal=cal)
+        if cal is not None and cal.last is not None:
+            cal_rows.append(cal.last)
+            cal_events += [{"segment": i, "t_log": round(ev.t - float(win.t[0]), 4) if win.n else None, **ev.as_dict()}
+                           for ev in cal.last.events]
         ts.append(win.t)
         segs.append(np.full(win.n, i, np.int64))
         ests.append(est)
@@ -147,7 +169,7 @@ def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *
     truth = np.concatenate(truths)
     return ReplayResult(np.concatenate(ts), np.concatenate(segs), EstimateResult.concat(ests),
                         truth if np.isfinite(truth).any() else None, frames, counters,
-                        [str(p) for p in paths])
+                        [str(p) for p in paths], CalRows.concat(cal_rows) if cal_rows else None, cal_events)
 
 
 def metrics(r: ReplayResult) -> dict[str, Any]:
@@ -171,6 +193,10 @@ def metrics(r: ReplayResult) -> dict[str, Any]:
     out["decode"] = r.counters.as_dict()
     out["backend"] = e.backend_name
     out["segments"] = len(r.logs)
+    if r.calibration is not None:
+        c = r.calibration
+        out["selfcal"] = {"events": r.cal_events, "cal_active_rows": int(c.active.sum()),
+                          "drift_rows": int(c.drift.sum())}
     return out
 
 
@@ -200,7 +226,8 @@ def format_table(m: dict[str, Any]) -> str:
 
 
 def write_csv(r: ReplayResult, path: str | os.PathLike[str]) -> Path:
-    """t, segment, fz_est_*, fz_sigma_*, mode, stale_bits, fz_true_* (if logged)."""
+    """t, segment, fz_est_*, fz_sigma_*, mode, stale_bits, fz_true_* (if logged), cal_offset_*_mm and
+    cal_status (if the self-calibration ran)."""
     p = Path(path)
     if p.parent and not p.parent.exists():
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -213,6 +240,10 @@ def write_csv(r: ReplayResult, path: str | os.PathLike[str]) -> Path:
         cols += [f"fz_true_{c}" for c in CORNERS]
         data.append(r.truth)
         fmt += ["%.2f"] * 4
+    if r.calibration is not None:  # damper zero offsets subtracted at each row (mm), CalStatus
+        cols += [f"cal_offset_{c}_mm" for c in CORNERS] + ["cal_status"]
+        data += [r.calibration.offsets * 1e3, r.calibration.status[:, None]]
+        fmt += ["%.4f"] * 4 + ["%d"]
     arr = np.concatenate([np.asarray(d, float) for d in data], axis=1)
     buf = io.StringIO()
     np.savetxt(buf, arr, fmt=fmt, delimiter=",", header=",".join(cols), comments="")

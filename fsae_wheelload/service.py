@@ -50,6 +50,7 @@ from typing import Any
 
 import can
 
+from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, offsets_frames
 from .canio.database import load_database
 from .canio.decode import FrameDecoder
 from .canio.encode import EstimatorMode, OutputEncoder
@@ -88,6 +89,10 @@ class ServiceConfig:
     clock_tolerance_s: float = 0.1
     # ... unless this many consecutive frames agree on the new clock (then the clock steps to it).
     clock_resync_frames: int = 10
+    # Damper-zero self-calibration at standstill (fsae_wheelload/calibration.py); state file: the
+    # offsets survive a restart (opt-in; None: every run starts uncalibrated).
+    selfcal: SelfCalConfig = field(default_factory=SelfCalConfig)
+    selfcal_state_path: str | None = None
 
 
 @dataclass
@@ -182,6 +187,8 @@ class EstimatorService:
         self.tracker = ValidityTracker(self.db, cmap, validity_config)
         self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message)
         self.encoder = OutputEncoder(self.db)
+        sc = self.config
+        self.selfcal = SelfCalibration(estimator.linkage, sc.selfcal, sc.selfcal_state_path) if sc.selfcal.enabled else None
         self.bus_factory = bus_factory
         self.bus: can.BusABC | None = None
         self.notifier: can.Notifier | None = None
@@ -358,7 +365,7 @@ class EstimatorService:
     def _estimate_and_send(self, win: SensorWindow, status: ValidityStatus, ts: float) -> list[can.Message]:
         st = self.stats
         t0 = time.perf_counter()
-        res = self.estimator.estimate(win, status)
+        res, cal = estimate_calibrated(self.estimator, self.selfcal, win, status)
         us = int((time.perf_counter() - t0) * 1e6)
         st.inference_us_last = us
         st.inference_us_max = max(st.inference_us_max, us)
@@ -369,6 +376,7 @@ class EstimatorService:
         self._last_mode, self._last_bits = mode, bits
         with self._tx_lock:
             frames = self.encoder.encode(res.fz[0], res.sigma[0], mode, bits, us, st.dropped, timestamp=ts)
+            frames += offsets_frames(self.encoder, cal, ts)
             self._send(frames)
         if self.on_estimate is not None:
             try:

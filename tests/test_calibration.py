@@ -236,3 +236,72 @@ def test_offsets_frame_round_trip(rt_db):
     assert d["CalStatus"] == 1 and d["CalCount"] == 1 and abs(d["OffsetSigmaMax"] - 0.34) < 0.006
     sig = rt_db.get_message_by_name("DamperZeroOffsets").get_signal_by_name("OffsetFL")
     assert sig.unit == "mm"
+
+
+# ---------------------------------------------------------------------------- through the bus
+def standstill_messages(db, xs, offsets_mm, seconds: float = 4.0, seed: int = 0):
+    """Sensor frames of a parked FS car whose pots read `offsets_mm` too much (500 Hz dampers)."""
+    from fsae_wheelload.canio.encode import encode_sensor_frame
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for k in range(int(seconds * RATE)):
+        t = k / RATE
+        if k % 2 == 0:
+            out.append(encode_sensor_frame(db, "Steering", {"rack": 0.0, "steer_wheel": 0.0}, timestamp=t))
+            out.append(encode_sensor_frame(db, "WheelSpeeds", {f"wheel_speed_{c}": 0.0 for c in "fl fr rl rr".split()},
+                                           timestamp=t))
+        if k % 5 == 0:
+            out.append(encode_sensor_frame(db, "VehicleSpeed", {"speed": abs(rng.normal(0, 0.03))}, timestamp=t))
+        a = rng.normal(0, 0.02, 3) + [0, 0, G]
+        out.append(encode_sensor_frame(db, "ImuAccel", dict(zip(("accel_x", "accel_y", "accel_z"), a)), timestamp=t))
+        out.append(encode_sensor_frame(db, "ImuGyro", dict(zip(("roll_rate", "pitch_rate", "yaw_rate"),
+                                                                 rng.normal(0, 0.002, 3))), timestamp=t))
+        x = xs + np.asarray(offsets_mm) * 1e-3 + rng.normal(0, 2e-5, 4)
+        out.append(encode_sensor_frame(db, "Dampers", {f"damper_{c}": v for c, v in zip("fl fr rl rr".split(), x)},
+                                       timestamp=t))
+    return out
+
+
+def test_service_and_replay_calibrate_alike(rt_estimator, rt_db, static, tmp_path):
+    """Live service (frame by frame) and replay of the same frames: same offsets, same bits, 0x303 on the bus."""
+    from fsae_wheelload.demo import write_log
+    from fsae_wheelload.replay import replay_logs, write_csv
+    from fsae_wheelload.service import EstimatorService, ServiceConfig
+
+    xs, _ = static
+    off = [0.0, 0.0, 0.0, 2.0]
+    msgs = standstill_messages(rt_db, xs, off, seconds=3.0)
+    got_bits, got_off, sent = [], [], []
+
+    def on_estimate(res, frames):
+        got_bits.append(int(res.stale_bits[0]))
+        got_off.append(svc.selfcal.last.offsets[0].copy())
+        sent.extend(frames)
+
+    svc = EstimatorService(rt_estimator, None, db=rt_db, config=ServiceConfig(gil_switch_interval_s=None),
+                           on_estimate=on_estimate)
+    for m in msgs:
+        svc.handle(m)
+    assert svc.stats.handler_errors == 0
+    zero = [m for m in sent if m.arbitration_id == 0x303]
+    assert len(zero) >= 1
+    d = rt_db.decode_message(0x303, zero[0].data, decode_choices=False)
+    assert d["CalStatus"] == int(CalStatus.ACTIVE)
+    assert max(abs(d[f"Offset{c}"] - o) for c, o in zip(("FL", "FR", "RL", "RR"), off)) <= 0.2
+    assert got_bits[-1] & ACTIVE and not got_bits[0] & ACTIVE
+
+    log_path = write_log(msgs, tmp_path / "standstill.blf")
+    r = replay_logs([log_path], rt_estimator)
+    assert r.n == len(got_bits) and len(r.cal_events) == 1
+    np.testing.assert_allclose(r.calibration.offsets, np.array(got_off), rtol=0, atol=1e-9)
+    assert np.array_equal(r.estimate.stale_bits & (ACTIVE | DRIFT), np.array(got_bits) & (ACTIVE | DRIFT))
+    csv = write_csv(r, tmp_path / "est.csv").read_text().splitlines()
+    assert csv[0].endswith("cal_offset_fl_mm,cal_offset_fr_mm,cal_offset_rl_mm,cal_offset_rr_mm,cal_status")
+    assert abs(float(csv[-1].split(",")[-2]) - 2.0) <= 0.2
+    from fsae_wheelload.replay import metrics
+
+    m = metrics(r)
+    assert m["selfcal"]["events"][0]["status"] == "ACTIVE" and m["selfcal"]["cal_active_rows"] > 0
+    off_r = replay_logs([log_path], rt_estimator, selfcal=SelfCalConfig(enabled=False))
+    assert off_r.calibration is None and not (off_r.estimate.stale_bits & ACTIVE).any()
