@@ -29,6 +29,79 @@ class VehicleConfigError(ValueError):
     """A vehicle file is wrong; the message names file, key and the expected value."""
 
 
+# Plausible range of every physical key, in the key's own unit (docs/vehicle_toml.md "Plausible
+# ranges" is this table). Wide enough for a Formula Student car up to a van; narrow enough that a
+# value in the wrong unit (N/m in an N/mm key, m in an mm key) is refused. Keys of the `axle` tables
+# apply to [front], [rear] and [<axle>.right]; a vector key bounds each component.
+PLAUSIBLE_RANGES: dict[str, tuple[float, float]] = {
+    "mass.total_mass_kg": (50.0, 5000.0),
+    "mass.cg_mm": (-6000.0, 6000.0),
+    "mass.wheelbase_mm": (800.0, 5000.0),
+    "mass.sprung_inertia_kgm2": (1.0, 20000.0),
+    "aero.cla_m2": (0.0, 10.0),
+    "aero.cda_m2": (0.0, 5.0),
+    "aero.cop_x_mm": (-6000.0, 2000.0),
+    "aero.cop_z_mm": (0.0, 3000.0),
+    "aero.air_density_kg_m3": (0.5, 1.5),
+    "aero.cla_pitch_sensitivity_per_deg": (-1.0, 1.0),
+    "drivetrain.brake_bias_front": (0.0, 1.0),
+    "steering.rack_mm_per_deg": (0.01, 2.0),
+    "steering.rack_travel_mm": (1.0, 200.0),
+    "tyre.fz0_n": (100.0, 20000.0),
+    "tyre.pcx1": (0.5, 3.0),
+    "tyre.pdx1": (0.1, 4.0),
+    "tyre.pdx2": (-1.0, 1.0),
+    "tyre.pkx1": (1.0, 100.0),
+    "tyre.pex1": (-10.0, 1.0),
+    "tyre.pcy1": (0.5, 3.0),
+    "tyre.pdy1": (0.1, 4.0),
+    "tyre.pdy2": (-1.0, 1.0),
+    "tyre.pky1": (1.0, 100.0),
+    "tyre.pky2": (0.1, 10.0),
+    "tyre.pey1": (-10.0, 1.0),
+    "tyre.rbx1": (0.0, 100.0),
+    "tyre.rby1": (0.0, 100.0),
+    "tyre.trail0_mm": (0.0, 100.0),
+    "tyre.qbz1": (0.0, 50.0),
+    "tyre.vertical_stiffness_n_per_mm": (20.0, 2000.0),
+    "tyre.vertical_damping_n_s_per_m": (0.0, 20000.0),
+    "tyre.rolling_resistance": (0.0, 0.1),
+    "axle.tyre_loaded_radius_mm": (100.0, 700.0),
+    "axle.hardpoints_mm": (-6000.0, 6000.0),
+    "axle.actuation": (-6000.0, 6000.0),
+    "axle.travel.damper_min_mm": (-300.0, 300.0),  # sign: the min < 0 < max check below
+    "axle.travel.damper_max_mm": (-300.0, 300.0),
+    "axle.spring.rate_n_per_mm": (1.0, 1000.0),
+    "axle.spring.preload_n": (0.0, 50000.0),
+    "axle.damper.bump_velocity_mm_s": (0.0, 20000.0),
+    "axle.damper.bump_force_n": (0.0, 100000.0),
+    "axle.damper.rebound_velocity_mm_s": (0.0, 20000.0),
+    "axle.damper.rebound_force_n": (0.0, 100000.0),
+    "axle.bumpstop.gap_mm": (0.0, 300.0),
+    "axle.bumpstop.rate_n_per_mm": (0.0, 20000.0),
+    "axle.bumpstop.rate3_n_per_mm3": (0.0, 1000.0),
+    "axle.arb.rate_nm_per_deg": (0.0, 5000.0),
+    "axle.unsprung.mass_kg": (1.0, 300.0),
+    "axle.unsprung.inertia_kgm2": (0.001, 100.0),
+}
+
+
+def _schema_key(dotted: str) -> str:
+    """'front.right.spring.rate_n_per_mm' -> 'axle.spring.rate_n_per_mm' (the PLAUSIBLE_RANGES key)."""
+    parts = dotted.split(".")
+    if parts[0] in ("front", "rear"):
+        parts = ["axle"] + parts[2 if len(parts) > 1 and parts[1] == "right" else 1:]
+    return ".".join(parts)
+
+
+def _plausible(dotted: str) -> tuple[float, float] | None:
+    k = _schema_key(dotted)
+    if k in PLAUSIBLE_RANGES:
+        return PLAUSIBLE_RANGES[k]
+    table = k.rsplit(".", 1)[0]  # whole-table ranges: every point of hardpoints_mm / actuation
+    return PLAUSIBLE_RANGES.get(table)
+
+
 @dataclass(frozen=True)
 class Rocker:
     """Bell-crank on the chassis: pushrod/pullrod in, damper (and ARB) out."""
@@ -199,6 +272,19 @@ class _Reader:
             raise self.fail(k, "a table [...]", v)
         return _Reader(self.path, v, f"{self.prefix}{k}.")
 
+    def _check_plausible(self, k: str, values: list[float], unit: str) -> None:
+        """Every value inside PLAUSIBLE_RANGES for its key (a wrong unit is caught here)."""
+        rng = _plausible(self.key(k))
+        if rng is None:
+            return
+        lo, hi = rng
+        bad = [x for x in values if not lo <= x <= hi]
+        if bad:
+            what = "a number" if len(values) == 1 else "values"
+            got = values[0] if len(values) == 1 else values
+            raise self.fail(k, f"{what} in the plausible range [{lo:g}, {hi:g}]{' ' + unit if unit else ''}"
+                            " (a value in another unit?)", got)
+
     def number(self, k: str, default: float | None = None, lo: float | None = None,
                hi: float | None = None, unit: str = "") -> float:
         if k not in self.data:
@@ -211,6 +297,7 @@ class _Reader:
         if lo is not None and v < lo or hi is not None and v > hi:
             rng = f">= {lo}" if hi is None else f"<= {hi}" if lo is None else f"in [{lo}, {hi}]"
             raise self.fail(k, f"a number {rng}{' ' + unit if unit else ''}", v)
+        self._check_plausible(k, [float(v)], unit)
         return float(v)
 
     def vector(self, k: str, n: int = 3, unit: str = "mm") -> np.ndarray:
@@ -221,6 +308,7 @@ class _Reader:
             isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
         if not ok:
             raise self.fail(k, f"a list of {n} finite numbers in {unit}", v)
+        self._check_plausible(k, [float(x) for x in v], unit)
         return np.array(v, dtype=float)
 
     def table_of(self, k: str, unit: str, min_len: int = 2) -> np.ndarray:
@@ -231,6 +319,7 @@ class _Reader:
             isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
         if not ok:
             raise self.fail(k, f"a list of at least {min_len} finite numbers in {unit}", v)
+        self._check_plausible(k, [float(x) for x in v], unit)
         return np.array(v, dtype=float)
 
     def string(self, k: str, choices: tuple[str, ...], default: str | None = None) -> str:
