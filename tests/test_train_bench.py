@@ -1,46 +1,164 @@
-"""Accuracy-bench plumbing: pooled passenger groups and the step budget of the LSTM baseline."""
+"""Accuracy bench: the plan, the step budget (not a clock), tuned ridge, cached resumable runs,
+and `--quick` end to end on a tiny fake two-vehicle dataset."""
 
 from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
-from tools.bench.accuracy import Group, pool, train_lstm
+from fsae_wheelload import features as feat
+from tools.bench import accuracy as A
+from tools.bench import accuracy_methods as M
+from tools.bench import accuracy_runs as R
 from tools.train import data as D
-from tools.train.train import TrainConfig
+from tools.train.train import PHYSICS_FEATURES, default_config, fit
 
 
-def _seg(name: str, split: str, n: int, seed: int, style: str = "smooth") -> D.Segment:
+def _seg(name: str, split: str, n: int, seed: int, style: str = "smooth", lag: int = 0) -> D.Segment:
     rng = np.random.default_rng(seed)
     a = {"x_d": rng.normal(size=(n, 4)), "v_d": rng.normal(size=(n, 4)), "x_a": rng.normal(size=n),
          "accel": rng.normal(size=(n, 3)), "gyro": rng.normal(size=(n, 3)), "speed": rng.uniform(5, 20, n),
-         "valid": np.ones(n, bool)}
-    a["fz_true"] = 700 + 50 * a["x_d"] + rng.normal(0, 5, (n, 4))
+         "upright_accel": np.full((n, 4), np.nan), "valid": np.ones(n, bool),
+         "features": rng.normal(size=(n, feat.N_FEATURES)), "fz_phys": np.full((n, 4), 700.0)}
+    xl = a["x_d"][np.maximum(np.arange(n) - lag, 0)]
+    a["fz_true"] = 700 + 50 * xl + rng.normal(0, 1, (n, 4))
     s = D.Segment(name, split, True, "car", style, log=None)  # type: ignore[arg-type]
     s.arrays, s.has_truth = a, True
     return s
 
 
-def _group(name: str, n_test: int, rows: int) -> Group:
-    te = {"t": np.arange(rows * n_test, dtype=float), "seg": np.repeat(np.arange(n_test), rows)}
-    tr = {"t": np.arange(rows, dtype=float), "seg": np.zeros(rows, int)}
-    segs = [_seg(f"{name}{i}", "test", rows, i) for i in range(n_test)]
-    return Group(name, None, {"train": [segs[0]], "val": [], "test": segs}, tr, dict(tr), te, segs)
+def test_plan_covers_every_column_and_orders_dependencies():
+    env = R.Env(budget=A.QUICK)
+    tasks = A.plan(tuple(M.METHODS), (0, 1), R.VEHICLES, A.SENSORS, env)
+    folds = {t.fold for t in tasks}
+    assert {"fs_car@no_upright", "fs_car@upright", "passenger@no_upright", "passenger@upright"} <= folds
+    assert {f"lovo-{v}@no_upright" for v in R.VEHICLES} <= folds and "compact@no_upright" in folds
+    # every method on the passenger cars, both seeds for a learned one, one run for a deterministic fit
+    for m in M.METHODS:
+        assert any(t.method == m and t.fold == "passenger@no_upright" for t in tasks), m
+    assert {t.seed for t in tasks if t.method == "ours" and t.fold == "passenger@no_upright"} == {0, 1}
+    assert [t.seed for t in tasks if t.method == "ridge" and t.fold == "fs_car@upright"] == [0]
+    # ablations only on the default sensor set; an ensemble after all its members
+    assert not any(t.method in A.ABLATIONS and t.fold.endswith("@upright") for t in tasks)
+    idx = {t: i for i, t in enumerate(tasks)}
+    for t in tasks:
+        if t.method == "ensemble":
+            for s in M.ensemble_seeds(t.seed, env):
+                assert idx[A.Task("det", s, t.fold)] < idx[t]
+    assert len(set(tasks)) == len(tasks)
 
 
-def test_pool_offsets_segments_and_tags_cars():
-    p = pool([_group("a", 2, 5), _group("b", 3, 4)])
-    assert len(p.test_segs) == 5 and len(p.te["t"]) == 2 * 5 + 3 * 4
-    assert p.te["seg"].max() == 4 and set(p.te["seg"][:10]) == {0, 1} and set(p.te["seg"][10:]) == {2, 3, 4}
-    assert (p.car[:10] == 0).all() and (p.car[10:] == 1).all()
-    assert [s.name for s in p.test_segs] == ["a0", "a1", "b0", "b1", "b2"]
-
-
-def test_lstm_runs_the_step_budget_not_a_clock():
+def test_budget_is_steps_not_a_clock():
+    """The bench's TrainConfig has no wall-clock cut-off; the cap and the convergence rule stop runs,
+    the same rule in the library's `fit` and in the bench's LSTM."""
+    env = R.Env(budget=R.Budget(max_steps=30, eval_every=10, patience=100, batch=32, min_delta_rel=0.0))
+    tc = M.train_config(env, 0)
+    assert getattr(tc, "max_minutes", math.inf) == math.inf and tc.max_steps == 30 and tc.batch == 32
     tr = [_seg("t0", "train", 400, 0), _seg("t1", "train", 400, 1)]
     va = [_seg("v0", "val", 200, 2)]
-    tc = TrainConfig(max_steps=30, eval_every=10, patience=100, batch=32, max_minutes=0.0)
-    _, h = train_lstm(tr, va, 8, tc)
+    _, h = M.train_lstm(tr, va, tc)
     assert h["steps"] == 30 and h["stopped"] == "max_steps" and np.isfinite(h["best_val_rmse"])
+    # only the first evaluation can improve by 99 %: stop after `patience` more evaluations, far below the cap
+    tc2 = M.train_config(replace(env, budget=replace(env.budget, max_steps=100, patience=2, min_delta_rel=0.99)), 0)
+    _, h2 = M.train_lstm(tr, va, tc2)
+    assert h2["stopped"] == "early_stop" and h2["steps"] == 30
+    _, hf = fit(default_config(), _fit_arrays(tr), _fit_arrays(va), tc2, progress=False)
+    assert hf["stopped"] == "early_stop" and hf["steps"] == 30
+
+
+def _fit_arrays(segs) -> dict:
+    n = sum(len(s.arrays["valid"]) for s in segs)
+    rng = np.random.default_rng(0)
+    y = np.concatenate([s.arrays["fz_true"] for s in segs])
+    from fsae_wheelload.window import DPC_DIM
+    return {"features": rng.normal(size=(n, feat.N_FEATURES)), "dpc_now": rng.normal(size=(n, DPC_DIM)),
+            "dpc_prev": rng.normal(size=(n, DPC_DIM)), "fz_phys": np.full((n, 4), 700.0),
+            "fz_basic": np.full((n, 4), 700.0), "f_vert": np.full(n, 2800.0), "fz_true": y,
+            "labelled": np.ones(n, bool)}
+
+
+def test_ridge_window_is_tuned_on_val():
+    """y depends on the damper travel 25 samples back (white noise: only an exact tap helps): the val-tuned
+    window is the one with that tap (25 samples = 50 ms)."""
+    env = R.Env(budget=R.Budget(train_stride=1, val_stride=1))
+    tr = [_seg(f"t{i}", "train", 600, i, lag=25) for i in range(3)]
+    va = [_seg("v", "val", 600, 10, lag=25)]
+    te = [_seg("e", "test", 600, 11, lag=25)]
+    m, s, info = M.ridge_tuned(tr, va, te, False, False, env)
+    assert info["window_ms"] == 50.0
+    err = np.sqrt(np.mean((m - te[0].arrays["fz_true"]) ** 2))
+    assert err < 10.0 and s.shape == m.shape
+    # residual ridge: the same relation on top of the physics
+    mr, _, ir = M.ridge_tuned(tr, va, te, False, True, env)
+    assert np.sqrt(np.mean((mr - te[0].arrays["fz_true"]) ** 2)) < 10.0 and ir["n_features"] > len(PHYSICS_FEATURES)
+
+
+def test_label_fraction_copies_and_keeps_at_least_one():
+    segs = [_seg(f"s{i}", "val", 10, i) for i in range(12)]
+    out = R.label_fraction(segs, 0.1, 3)
+    assert sum(s.labelled for s in out) == 1 and all(s.labelled for s in segs)
+    assert R.label_fraction(segs, 0.1, 3)[0].labelled == out[0].labelled  # seeded
+
+
+def test_drop_channels_removes_a_sensor_set():
+    from fsae_wheelload.canio.decode import DecodedMessage
+    t = np.arange(3.0)
+    dec = {"UprightAccel": DecodedMessage(t, {c: t for c in R.UPRIGHT_CHANNELS}),
+           "Dampers": DecodedMessage(t, {"damper_fl": t})}
+    out = D.drop_channels(dec, R.SENSOR_SETS["no_upright"])
+    assert "UprightAccel" not in out and "Dampers" in out and D.drop_channels(dec, ()) is dec
+
+
+@pytest.fixture(scope="module")
+def fake_two_cars(tmp_path_factory) -> Path:
+    from tools.train.fake import make_dataset
+    root = tmp_path_factory.mktemp("fake")
+    for car, seed in (("fs_car", 0), ("compact", 50)):
+        make_dataset(root / car, f"models/{car}/vehicle.toml", n_segments=6, seconds=2.0, seed=seed)
+        for mf in (root / car).rglob("manifest.json"):
+            m = json.loads(mf.read_text())
+            m.update(vehicle=car, name=f"{car}/{m['name']}")
+            mf.write_text(json.dumps(m))
+    return root
+
+
+def test_run_one_is_cached_and_deterministic(fake_two_cars, tmp_path):
+    env = R.Env(data=str(fake_two_cars), cache=str(tmp_path / "cache"), runs=str(tmp_path / "runs"),
+                budget=replace(A.QUICK, max_steps=40), vehicles=("fs_car", "compact"))
+    a = R.run_one("det", 0, "fs_car@no_upright", env)
+    assert not a.info["cached"] and a.info["steps"] <= a.info["cap"] == 40
+    assert a.info["stopped"] in ("max_steps", "early_stop") and a.mean.shape == (a.info["rows"], 4)
+    b = R.run_one("det", 0, "fs_car@no_upright", env)
+    assert b.info["cached"] and np.array_equal(a.mean.astype(np.float32), b.mean.astype(np.float32))
+    R.run_path(env, "det", 0, R.Fold.parse("fs_car@no_upright")).unlink()
+    c = R.run_one("det", 0, "fs_car@no_upright", env)
+    assert not c.info["cached"] and np.allclose(a.mean, c.mean, atol=1e-3)
+    lovo = R.run_one("physics", 0, "lovo-compact@no_upright", env)  # test car's own vehicle file only
+    own = R.run_one("physics", 0, "compact@no_upright", env)
+    assert np.array_equal(lovo.mean, own.mean)
+
+
+def test_quick_bench_end_to_end_and_resume(fake_two_cars, tmp_path, capsys):
+    args = ["--quick", "--data", str(fake_two_cars), "--vehicles", "fs_car,compact", "--jobs", "1",
+            "--cache", str(tmp_path / "cache"), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "r.md"),
+            "--img", str(tmp_path / "img"), "--steps", "40", "--seeds", "0,1"]
+    assert A.main(args) == 0
+    text = (tmp_path / "r.md").read_text()
+    for must in ("## Accuracy, FS car", "## Accuracy, passenger cars", "RMSE all (no upright)", "RMSE all (upright)",
+                 "Ridge, tuned causal window", "Ridge on the physics residual", "leave-one-vehicle-out",
+                 "## Targets (issue 9)", "steps used against the cap", "Command: `python -m tools.bench.accuracy --quick",
+                 "Segments where the Damper-B-PINN is worse than physics-only", "machine:", " ± "):
+        assert must in text, must
+    assert "not run" not in text
+    assert (tmp_path / "img" / "results_smooth.png").is_file()
+    capsys.readouterr()
+    assert A.main(args) == 0  # everything cached: resumes, trains nothing
+    out = capsys.readouterr().out
+    assert " 0 not cached" in out and "[1/" not in out

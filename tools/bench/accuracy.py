@@ -1,593 +1,624 @@
-"""python -m tools.bench.accuracy: every method on the same held-out test segments, one run.
+"""python -m tools.bench.accuracy: every method on the same held-out test segments.
 
-Writes docs/results.md (command at the top) and docs/img/results_{aggressive,smooth}.png.
+Writes docs/results.md (the command beside every table) and docs/img/results_{aggressive,smooth}.png.
 
-Fairness rules:
-* every learned method gets the same optimisation budget in *steps* (``--steps``, batch 512,
-  same cosine LR schedule length, evaluation on the val split every ``eval_every`` steps,
-  early stop after ``patience`` evaluations without improvement, best-val weights kept); no
-  wall-clock cut-off, so a loaded machine changes the run time, not the result. A deep
-  ensemble member gets the same budget as any other network (the ensemble costs K x);
-* one seed (``--seed``) for every method, the same held-out test segments for every method;
-* nothing is tuned on the test split (ridge's lambda and all early stopping use val only).
+Fairness and honesty rules:
+* every learned method gets the same budget (`accuracy_runs.Budget`: batch 512, cosine LR over
+  the cap, val every `eval_every` steps, stop once the val RMSE has not improved by more than
+  `min_delta_rel` for `patience` evaluations, best-val weights kept). The cap must not bind:
+  the tables report steps used against it and flag any run that hit it. No wall-clock cut-off,
+  so a loaded machine changes the run time, not the result;
+* 3 seeds per learned method (mean ± sd over seeds); deterministic fits run once;
+* nothing is tuned on the test split (ridge's window and lambda, all early stopping: val only);
+* every independent training is one `accuracy_runs.run_one(method, seed, fold)` call, cached
+  under --runs, so an interrupted bench resumes where it stopped (`--jobs` processes).
 
-Columns: the FS car (the mission's car, trained per vehicle on its own train split) and the
-five passenger cars (compact, sedan, sports_car, suv, van). On the passenger cars the
-training-free methods run with each car's own vehicle file and lookup table, ridge is fitted
-per car (its raw channels cannot tell cars apart), and one Damper-B-PINN and one deterministic
-PINN are trained on the pooled passenger train splits: their inputs include each car's own
-linkage physics (Fz, damper-axis force, geometry gain), so one network sees the car through
-its physics features and learns a residual on it. The other learned methods are not run on
-the passenger cars (the table says why).
+Columns: the FS car (trained on its own splits) and the five passenger cars (one model on
+their pooled train splits; each car's rows computed with its own vehicle file and table),
+each with and without the upright accelerometers; leave-one-vehicle-out next to each car's
+own model.
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
+import os
 import sys
-import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from fsae_wheelload import metrics
-from fsae_wheelload.backend import PhysicsBackend
-from fsae_wheelload.features import ModelInputs
-from fsae_wheelload.model import OnnxBackend, lut_hash
-from fsae_wheelload.physics.lut import lut_for
-from fsae_wheelload.physics.vehicle import load_vehicle
 from tools.bench.machine import machine_line
-from tools.train import data as D
-from tools.train.export import export_onnx
-from tools.train.train import TrainConfig, data_only_mask, default_config, fit, predict
 
-RAW = ("x_d", "v_d", "x_a", "accel", "gyro", "speed")
-LAGS = (0, 2, 5, 10, 20)  # ridge: causal window, windows back (500 Hz): 0..40 ms
-PASSENGER = ("compact", "sedan", "sports_car", "suv", "van")
-OURS = "**Damper-B-PINN**"
-NOT_RUN_PASSENGER = "not run: run budget (pooled passenger training covers Damper-B-PINN and det. PINN only)"
+from .accuracy_runs import (
+    PASSENGER,
+    VEHICLES,
+    Budget,
+    Env,
+    Fold,
+    FoldTest,
+    RunResult,
+    fold_test,
+    load_cached,
+    run_one,
+)
 
-
-@dataclass
-class Result:
-    name: str
-    mean: np.ndarray  # FS test rows
-    sigma: np.ndarray | None
-    us_per_window: float
-    note: str = ""
-    group: str = "baseline"  # baseline | ours | ablation
-    pmean: np.ndarray | None = None  # passenger test rows (all cars, pooled order)
-    psigma: np.ndarray | None = None
-    pnote: str = NOT_RUN_PASSENGER
-
-
-@dataclass
-class Group:
-    """One vehicle's (or a pool's) data: loader, splits, stacked train/val/test rows."""
-
-    name: str
-    loader: D.Loader | None
-    by: dict
-    tr: dict
-    va: dict
-    te: dict
-    test_segs: list
-    car: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # per test row: index in PASSENGER
+SEEDS = (0, 1, 2)
+SENSORS = ("no_upright", "upright")  # the default FS logger has no upright accelerometers
+ABLATIONS = ("no_bayes", "no_dpc", "std_dropout", "basic_phys", "frac10")
+MAIN = ("basic", "physics", "math", "ridge", "ridge_res", "mlp", "lstm", "det", "ensemble", "ours")
+LOVO = ("physics", "ridge_res", "ours")  # methods that need no labels of the test car
+QUICK = Budget(max_steps=300, eval_every=50, patience=3, train_stride=8, val_stride=16, test_segments=2, ensemble=2)
+# Seconds per run on this machine (2-core Xeon, 1 torch thread per job), used for the estimate
+# until cached runs give measured figures; pooled folds have ~2.5x the val rows of the FS car.
+COST_S = {"basic": 1, "physics": 1, "math": 2, "ridge": 40, "ridge_res": 40, "mlp": 15, "lstm": 45, "det": 20,
+          "ensemble": 1, "ours": 45, "no_bayes": 40, "no_dpc": 30, "std_dropout": 45, "basic_phys": 45,
+          "frac10": 45}
 
 
-def load_group(data: str, vehicle_toml: str | Path, cache: str) -> Group:
-    vehicle = load_vehicle(vehicle_toml)
-    lut = lut_for(vehicle)
-    segs = D.select(D.discover(data), vehicle.path.parent.name)
-    loader = D.Loader(vehicle, lut, cache)
-    for s in segs:
-        loader.load(s)
-    by = {k: [s for s in segs if s.split == k] for k in ("train", "val", "test")}
-    test_segs = [s for s in by["test"] if s.has_truth]
-    return Group(vehicle.path.parent.name, loader, by, D.stack(by["train"], stride=2), D.stack(by["val"], stride=4),
-                 D.stack(test_segs), test_segs)
+@dataclass(frozen=True)
+class Task:
+    method: str
+    seed: int
+    fold: str
 
 
-def pool(groups: list[Group]) -> Group:
-    """Concatenate groups (segment indices offset so `seg` stays unique)."""
-    def cat(ds, nsegs):
-        out, off = {}, 0
-        for d, n in zip(ds, nsegs):
-            for k, v in d.items():
-                out.setdefault(k, []).append(v + off if k == "seg" else v)
-            off += n
-        return {k: np.concatenate(v) for k, v in out.items()}
-    by = {k: [s for g in groups for s in g.by[k]] for k in ("train", "val", "test")}
-    te = cat([g.te for g in groups], [len(g.test_segs) for g in groups])
-    car = np.concatenate([np.full(len(g.te["t"]), i) for i, g in enumerate(groups)])
-    return Group("passenger", None, by, cat([g.tr for g in groups], [len(g.by["train"]) for g in groups]),
-                 cat([g.va for g in groups], [len(g.by["val"]) for g in groups]), te,
-                 [s for g in groups for s in g.test_segs], car)
+def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, ...],
+         sensors: tuple[str, ...] = SENSORS, env: Env | None = None) -> list[Task]:
+    """Every (method, seed, fold) the tables need, dependencies (ensemble members) first."""
+    from .accuracy_methods import METHODS
+    folds = []
+    if "fs_car" in vehicles:
+        folds.append("fs_car")
+    if any(v in PASSENGER for v in vehicles):
+        folds.append("passenger")
+    out: list[Task] = []
+
+    def add(m: str, fold: str):
+        meth = METHODS[m]
+        for s in (seeds if meth.seeded else seeds[:1]):
+            if meth.deps is not None:
+                for dm, ds in meth.deps(s, env or _ENV):
+                    out.append(Task(dm, ds, fold))
+            out.append(Task(m, s, fold))
+    for f in folds:
+        for sens in sensors:
+            for m in methods:
+                if m in ABLATIONS and sens != SENSORS[0]:
+                    continue  # ablations: the default sensor set only (run budget)
+                add(m, f"{f}@{sens}")
+    if len(vehicles) > 1:
+        for v in vehicles:
+            for m in LOVO:
+                if m in methods:
+                    add(m, f"lovo-{v}@{SENSORS[0]}")
+                    if v != "fs_car":
+                        add(m, f"{v}@{SENSORS[0]}")  # the car's own model (fs_car: the main fold)
+    seen, uniq = set(), []
+    for t in out:
+        if t not in seen:
+            seen.add(t)
+            uniq.append(t)
+    return uniq
 
 
-def raw_channels(d: dict) -> np.ndarray:
-    cols = [d[k] if d[k].ndim == 2 else d[k][:, None] for k in RAW]
-    return np.nan_to_num(np.concatenate(cols, 1))
+_ENV = Env()  # set by main(); `plan` reads the ensemble size from it
 
 
-def lagged(segs, stride=1) -> tuple[np.ndarray, np.ndarray]:
-    """Causal window of raw channels per row (rows as in D.stack(segs, stride))."""
-    xs, ys = [], []
-    for s in segs:
-        a = s.arrays
-        x = raw_channels(a)
-        rows = np.flatnonzero(a["valid"].astype(bool))[::stride]
-        cols = [x[np.maximum(rows - lag, 0)] for lag in LAGS]
-        xs.append(np.concatenate(cols, 1))
-        ys.append(a["fz_true"][rows])
-    return np.concatenate(xs), np.concatenate(ys)
+def _work(task: Task, env: Env) -> tuple[Task, dict]:
+    r = run_one(task.method, task.seed, task.fold, env)
+    return task, r.info
 
 
-def ridge_fit(xtr, ytr, xva, yva, lams=(1e-3, 1e-2, 1e-1, 1, 10, 100)):
-    ok = np.isfinite(ytr).all(1)
-    xtr, ytr = xtr[ok], ytr[ok]
-    mu, sd = xtr.mean(0), xtr.std(0) + 1e-9
-    z = (xtr - mu) / sd
-    zz = np.c_[z, np.ones(len(z))]
-    best = None
-    okv = np.isfinite(yva).all(1)
-    zv = np.c_[(xva - mu) / sd, np.ones(len(xva))]
-    for lam in lams:
-        a = zz.T @ zz + lam * len(zz) * 1e-3 * np.diag(np.r_[np.ones(z.shape[1]), 0.0])
-        w = np.linalg.solve(a, zz.T @ ytr)
-        e = np.sqrt(np.mean((zv[okv] @ w - yva[okv]) ** 2))
-        if best is None or e < best[0]:
-            best = (e, lam, w)
-    e, lam, w = best
-    res_sd = np.sqrt(np.mean((zz @ w - ytr) ** 2, 0))
-    return (lambda x: np.c_[(x - mu) / sd, np.ones(len(x))] @ w), lam, res_sd
+def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]:
+    """(estimated wall seconds, the tasks not yet cached) from measured run times where known."""
+    measured: dict[str, list[float]] = {}
+    pending = []
+    for t in tasks:
+        hit = load_cached(env, t.method, t.seed, Fold.parse(t.fold))
+        if hit is None:
+            pending.append(t)
+        else:
+            measured.setdefault(t.method, []).append(float(hit.info.get("seconds", 0.0)))
+    quick = env.budget.max_steps < 1000
+    total = 0.0
+    for t in pending:
+        if t.method in measured:
+            c = float(np.mean(measured[t.method]))
+        else:
+            c = COST_S.get(t.method, 30) * (0.1 if quick else 1.0) * (1.3 if "passenger" in t.fold else 1.0)
+        total += c
+    return total / max(jobs, 1), pending
 
 
-def math_channel(loader, d: dict) -> np.ndarray:
-    """Race engineer's channel: spring+damper+bump force x constant motion ratio + ARB + m_u a_z.
-
-    Ratios are the design-position slopes of the kinematics (dx_d/dz, dphi/dz); no statics.
-    """
-    m = loader.linkage
-    lut = m.lut
-    nd, na = lut.shape
-    i0 = int(np.argmin(np.abs(np.linspace(lut.xd_min[0], lut.xd_max[0], nd))))
-    tab = lut.table[:, :, na // 2]  # (4, nd, F)
-    z = lut.field(tab, "wheel_travel")
-    phi = lut.field(tab, "carrier_angle") * m.k.carrier_sign[:, None]
-    xd = np.stack([np.linspace(lut.xd_min[c], lut.xd_max[c], nd) for c in range(4)])
-    j = np.clip(i0, 1, nd - 2)
-    dz = (z[:, j + 1] - z[:, j - 1]) / (xd[:, j + 1] - xd[:, j - 1])  # dz/dx_d
-    dphi = (phi[:, j + 1] - phi[:, j - 1]) / (xd[:, j + 1] - xd[:, j - 1])
-    mr = 1.0 / dz  # force ratio dx_d/dz
-    f_axis = m.damper_axis_force(d["x_d"], d["v_d"])
-    phic = d["x_d"] * dphi  # linearised carrier angle, compression +
-    twist = phic - phic[:, [1, 0, 3, 2]]
-    arb = m.arb * twist * dphi * mr  # bar force at the wheel
-    return np.maximum(f_axis * mr + arb + m.m_u * np.nan_to_num(d["accel"][:, 2:3]), 0.0)
-
-
-class LSTMNet(torch.nn.Module):
-    def __init__(self, n_in, hidden, mu, sd, ymu, ysd):
-        super().__init__()
-        self.lstm = torch.nn.LSTM(n_in, hidden, batch_first=True)
-        self.head = torch.nn.Linear(hidden, 8)
-        for k, v in (("mu", mu), ("sd", sd), ("ymu", ymu), ("ysd", ysd)):
-            self.register_buffer(k, torch.tensor(v, dtype=torch.float32))
-
-    def forward(self, x):
-        h, _ = self.lstm((x - self.mu) / self.sd)
-        o = self.head(h[:, -1])
-        return self.ymu + self.ysd * o[:, :4], torch.exp(torch.clamp(o[:, 4:], -8, 4)) * self.ysd
-
-
-def seq_windows(segs, T=16, step=3, stride=1):
-    xs, ys = [], []
-    for s in segs:
-        a = s.arrays
-        x = raw_channels(a)
-        rows = np.flatnonzero(a["valid"].astype(bool))[::stride]
-        idx = rows[:, None] - step * np.arange(T - 1, -1, -1)[None, :]
-        xs.append(x[np.maximum(idx, 0)].astype(np.float32))
-        ys.append(a["fz_true"][rows])
-    return np.concatenate(xs), np.concatenate(ys)
-
-
-def train_lstm(tr_segs, va_segs, hidden: int, tc: TrainConfig, lr: float = 3e-3):
-    """Same budget rules as `fit`: tc.max_steps steps of batch tc.batch, cosine LR, val every
-    tc.eval_every steps, stop after tc.patience evaluations without improvement, best weights."""
-    torch.manual_seed(tc.seed)
-    x, y = seq_windows(tr_segs, stride=2)
-    ok = np.isfinite(y).all(1)
-    x, y = x[ok], y[ok]
-    xv, yv = seq_windows(va_segs, stride=4)
-    okv = np.isfinite(yv).all(1)
-    xv, yv = torch.tensor(xv[okv]), yv[okv]
-    flat = x.reshape(-1, x.shape[-1])
-    net = LSTMNet(x.shape[-1], hidden, flat.mean(0), flat.std(0) + 1e-6, y.mean(0), y.std(0) + 1e-6)
-    opt = torch.optim.Adam(net.parameters(), lr=lr)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * min(s / max(tc.max_steps, 1), 1.0))))
-    X, Y = torch.tensor(x), torch.tensor(y, dtype=torch.float32)
-    g = torch.Generator().manual_seed(tc.seed)
-    best, state, bad, stopped = np.inf, None, 0, "max_steps"
-    for step in range(1, tc.max_steps + 1):
-        net.train()
-        idx = torch.randint(0, len(X), (tc.batch,), generator=g)
-        m, s = net(X[idx])
-        var = s ** 2 + tc.sigma_data ** 2
-        loss = (0.5 * ((Y[idx] - m) ** 2 / var + torch.log(var))).mean()
-        opt.zero_grad()
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
-        opt.step()
-        sched.step()
-        if step % tc.eval_every == 0 or step == tc.max_steps:
-            net.eval()
-            with torch.no_grad():
-                mv = np.concatenate([net(xv[i:i + 8192])[0].numpy() for i in range(0, len(xv), 8192)])
-            e = float(np.sqrt(np.mean((mv - yv) ** 2)))
-            if e < best - 1e-3:
-                best, state, bad = e, {k: v.clone() for k, v in net.state_dict().items()}, 0
-            else:
-                bad += 1
-                if bad >= tc.patience:
-                    stopped = "early_stop"
-                    break
-    net.load_state_dict(state)
-    return net.eval(), {"best_val_rmse": best, "steps": step, "stopped": stopped}
-
-
-def lstm_predict(net, segs, sigma_data=5.0):
-    x, _ = seq_windows(segs)
-    ms, ss = [], []
-    with torch.no_grad():
-        for i in range(0, len(x), 8192):
-            m, s = net(torch.tensor(x[i:i + 8192]))
-            ms.append(m.numpy()), ss.append(np.sqrt(s.numpy() ** 2 + sigma_data ** 2))
-    return np.concatenate(ms).astype(float), np.concatenate(ss).astype(float)
-
-
-def timed(fn, n):
-    t = time.perf_counter()
-    out = fn()
-    return out, 1e6 * (time.perf_counter() - t) / max(n, 1)
-
-
-def _budget(hist: dict, seconds: float) -> str:
-    return f"{hist['steps']} steps ({hist['stopped']}), val {hist['best_val_rmse']:.1f} N, {seconds:.0f} s"
-
-
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m tools.bench.accuracy")
-    p.add_argument("--data", default="data/sim")
-    p.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
-    p.add_argument("--models", default="models", help="folder with <car>/vehicle.toml of the passenger cars")
-    p.add_argument("--out", default="docs/results.md")
-    p.add_argument("--img", default="docs/img")
-    p.add_argument("--cache", default="data/cache")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=4000, help="optimisation budget of every learned method")
-    p.add_argument("--eval-every", type=int, default=250)
-    p.add_argument("--patience", type=int, default=6)
-    p.add_argument("--ensemble", type=int, default=5)
-    p.add_argument("--no-passenger", action="store_true", help="FS car only")
-    p.add_argument("--quick", action="store_true", help="smoke run: 300 steps, ensemble of 2")
-    p.add_argument("--threads", type=int, default=2)
-    args = p.parse_args(argv)
-    if args.quick:
-        args.steps, args.eval_every, args.ensemble = 300, 100, 2
-    torch.set_num_threads(args.threads)
-    t_start = time.time()
-    cmd = " ".join(["python -m tools.bench.accuracy", *(sys.argv[1:] if argv is None else argv)])
-    log = lambda msg: print(f"{msg} [{time.time() - t_start:.0f} s]", flush=True)
-
-    fs = load_group(args.data, args.vehicle, args.cache)
-    loader, by, tr, va, te, test_segs = fs.loader, fs.by, fs.tr, fs.va, fs.te, fs.test_segs
-    vehicle, lut = loader.vehicle, loader.lut
-    n_te = len(te["t"])
-    log(f"FS car: {sum(len(v) for v in by.values())} segments; train rows {len(tr['t'])}, val {len(va['t'])}, "
-        f"test {n_te} ({len(test_segs)} segments)")
-    cars: list[Group] = []
-    if not args.no_passenger:
-        for c in PASSENGER:
-            toml = Path(args.models) / c / "vehicle.toml"
-            try:
-                g = load_group(args.data, toml, args.cache)
-            except FileNotFoundError as e:
-                log(f"{c}: skipped ({e})")
-                continue
-            if g.test_segs:
-                cars.append(g)
-        log(f"passenger cars: {', '.join(f'{g.name} {len(g.test_segs)} test' for g in cars) or 'none'}")
-    pas = pool(cars) if cars else None
-
-    tc = TrainConfig(max_steps=args.steps, max_minutes=float("inf"), eval_every=args.eval_every,
-                     patience=args.patience, seed=args.seed)
-    band = PhysicsBackend()
-    res: list[Result] = []
-    te_inputs = ModelInputs(te["features"], te["dpc_now"], te["dpc_prev"], te["fz_phys"], te["valid"])
-
-    # --- training-free baselines (each car with its own vehicle file and table)
-    def per_car(fn):
-        return np.concatenate([fn(g) for g in cars]) if cars else None
-    bandf = lambda m: band.sigma_floor_n + band.sigma_rel * np.abs(m)
-    (m,), us = timed(lambda: (loader.basic.fz(te["accel"], te["speed"]),), n_te)
-    pm = per_car(lambda g: g.loader.basic.fz(g.te["accel"], g.te["speed"]))
-    res.append(Result("Basic whole-vehicle model", m, bandf(m), us,
-                      "load transfer from the IMU; sigma = physics band (40 N + 6 %)",
-                      pmean=pm, psigma=None if pm is None else bandf(pm), pnote="each car's own vehicle file"))
-    res.append(Result("Physics-only linkage", te["fz_phys"], band.predict(te_inputs).sigma, np.nan,
-                      "linkage statics; sigma = PhysicsBackend band; cost: see bench_model",
-                      pmean=None if pas is None else pas.te["fz_phys"],
-                      psigma=None if pas is None else bandf(pas.te["fz_phys"]), pnote="each car's own linkage and table"))
-    m, us = timed(lambda: math_channel(loader, te), n_te)
-    pm = per_car(lambda g: math_channel(g.loader, g.te))
-    res.append(Result("Math channel (spring+damper+ARB+m_u a)", m, bandf(m), us, "constant motion ratios, no statics",
-                      pmean=pm, psigma=None if pm is None else bandf(pm), pnote="each car's own motion ratios"))
-    # --- ridge (per vehicle: raw channels, lambda chosen on that vehicle's val split)
-    def ridge(g: Group):
-        xtr, ytr = lagged(g.by["train"], 2)
-        xva, yva = lagged(g.by["val"], 4)
-        xte, _ = lagged(g.test_segs)
-        f, lam, rsd = ridge_fit(xtr, ytr, xva, yva)
-        m_, us_ = timed(lambda: f(xte), len(xte))
-        return m_, np.broadcast_to(rsd, m_.shape), lam, us_, xtr.shape[1]
-    m, s, lam, us, nx = ridge(fs)
-    pr = [ridge(g) for g in cars]
-    res.append(Result("Ridge, causal window", m, s, us,
-                      f"{len(LAGS)} lags x {nx // len(LAGS)} channels, lambda {lam:g} on val",
-                      pmean=np.concatenate([r[0] for r in pr]) if pr else None,
-                      psigma=np.concatenate([r[1] for r in pr]) if pr else None,
-                      pnote="fitted per car, lambda on each car's val: " + ", ".join(f"{r[2]:g}" for r in pr)))
-    log("training-free baselines and ridge done")
-
-    # --- learned models: same TrainConfig (steps, eval, patience, seed) for all
-    def learned(name, cfg, tcx, group="baseline", note="", passenger=False):
-        t0 = time.time()
-        net, hist = fit(cfg, tr, va, tcx, progress=False, desc=name)
-        dt = time.time() - t0
-        (mm, ss), us_ = timed(lambda: predict(net, te, tcx.base, k=32, seed=args.seed), n_te)
-        r = Result(name, mm, ss, us_, (note + "; " if note else "") + _budget(hist, dt), group)
-        log(f"  {name}: {_budget(hist, dt)}")
-        if passenger and pas is not None:
-            t0 = time.time()
-            pnet, ph = fit(cfg, pas.tr, pas.va, tcx, progress=False, desc=name + " (passenger)")
-            dt = time.time() - t0
-            r.pmean, r.psigma = predict(pnet, pas.te, tcx.base, k=32, seed=args.seed)
-            r.pnote = f"one model on the pooled passenger train splits; {_budget(ph, dt)}"
-            log(f"  {name} (passenger): {_budget(ph, dt)}")
-        res.append(r)
-        return net, r
-
-    base = default_config()
-    learned("Data-only MLP", replace(base, residual=False, dpc=False, bayes=False, dropout="none",
-                                     feature_mask=data_only_mask()), replace(tc, physics_weight=0.0),
-            note="raw channels only, no physics loss")
+def execute(tasks: list[Task], env: Env, jobs: int, log) -> None:
+    _, pending = estimate(tasks, env, jobs)
+    deps = [t for t in pending if t.method == "ensemble"]
+    todo = [t for t in pending if t.method != "ensemble"]
+    done = 0
     t0 = time.time()
-    lnet, lh = train_lstm(by["train"], by["val"], 32, tc)
-    dt = time.time() - t0
-    (m, s), us = timed(lambda: lstm_predict(lnet, test_segs), n_te)
-    res.append(Result("LSTM (16 steps x 6 ms)", m, s, us, f"hidden 32; {_budget(lh, dt)}"))
-    log(f"  LSTM: {_budget(lh, dt)}")
-    det = replace(base, bayes=False, dropout="none", dpc=False)
-    learned("Deterministic PINN", det, tc, note="physics loss, no Bayes, no DPC, no dropout", passenger=True)
-    nets, t0, steps = [], time.time(), []
-    for k in range(args.ensemble):
-        n_, h_ = fit(det, tr, va, replace(tc, seed=args.seed + 100 + k), progress=False)
-        nets.append(n_), steps.append(h_["steps"])
-    dt = time.time() - t0
+    if jobs <= 1 or len(todo) <= 1:
+        for t in todo:
+            _, info = _work(t, env)
+            done += 1
+            log(_line(t, info, done, len(todo)))
+    else:
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=ctx) as ex:
+            futs = [ex.submit(_work, t, env) for t in todo]
+            for f in as_completed(futs):
+                t, info = f.result()
+                done += 1
+                eta = (time.time() - t0) / done * (len(todo) - done)
+                log(_line(t, info, done, len(todo)) + f", ETA {eta / 60:.1f} min")
+    for t in deps:
+        _, info = _work(t, env)
+        log(_line(t, info, 0, 0))
 
-    def ens_pred():
-        outs = [predict(n_, te, "linkage", mc=False) for n_ in nets]
-        mu = np.mean([o[0] for o in outs], 0)
-        var = np.var([o[0] for o in outs], 0) + np.mean([o[1] ** 2 for o in outs], 0)
-        return mu, np.sqrt(var)
-    (m, s), us = timed(ens_pred, n_te)
-    res.append(Result(f"Deep ensemble ({args.ensemble} det. PINNs)", m, s, us,
-                      f"seeds {args.seed + 100}..; steps {'/'.join(map(str, steps))}; {dt:.0f} s"))
-    log(f"  ensemble: steps {steps}, {dt:.0f} s")
 
-    # Damper-B-PINN: FS car through the shipped runtime path (ONNX + OnnxBackend)
-    full, r = learned("_full_torch", base, tc, group="ours", passenger=True)
-    res.pop()
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / "bench.onnx"
-        export_onnx(full, path, n_samples=32, vehicle_hash=vehicle.file_hash, lut_hash=lut_hash(lut),
-                    training_data_hash=D.data_hash(by["train"] + by["val"] + by["test"]))
-        be = OnnxBackend(path, vehicle, lut, seed=args.seed)
+def _line(t: Task, info: dict, i: int, n: int) -> str:
+    st = f"{info.get('steps', '-')}/{info.get('cap', '-')} steps ({info.get('stopped', '-')})" if "steps" in info else ""
+    return f"  [{i}/{n}] {t.fold} {t.method} s{t.seed}: {st} {info.get('seconds', 0):.0f} s"
 
-        def run_be():
-            ms, ss = [], []
-            for i in range(0, n_te, 4096):
-                sl = slice(i, i + 4096)
-                o = be.predict(ModelInputs(te["features"][sl], te["dpc_now"][sl], te["dpc_prev"][sl],
-                                           te["fz_phys"][sl], te["valid"][sl]))
-                ms.append(o.mean), ss.append(o.sigma)
-            return np.concatenate(ms), np.concatenate(ss)
-        (m, s), us = timed(run_be, n_te)
-    ours = Result(OURS, m, s, us, "ONNX + onnxruntime, 32 MC samples; " + r.note, "ours", r.pmean, r.psigma,
-                  r.pnote + "; torch, 32 MC samples (same graph as the export; a pooled model has no single "
-                  "vehicle hash for OnnxBackend)")
-    res.append(ours)
-    learned("w/o Bayesian", replace(base, bayes=False), tc, "ablation", "NS-Dropout MC only")
-    learned("w/o DPC", replace(base, dpc=False), tc, "ablation")
-    learned("w/o NS-Dropout (standard dropout p=0.1)", replace(base, dropout="standard"), tc, "ablation")
-    learned("Basic-model physics instead of linkage", base, replace(tc, base="basic"), "ablation",
-            "residual on / physics loss from the basic model")
-    n_train = sum(s_.labelled for s_ in by["train"])
-    saved = [s_.labelled for s_ in by["train"]]
-    D.apply_labelled_fraction(by["train"], 0.1, args.seed)
-    tr_full, tr = tr, D.stack(by["train"], stride=2)
-    n_lab = sum(s_.labelled for s_ in by["train"])
-    learned("Damper-B-PINN, 10 % labelled", base, tc, "ablation",
-            f"{n_lab} of {n_train} train segments labelled, rest unlabelled collocation")
-    for s_, lab in zip(by["train"], saved):
-        s_.labelled = lab
-    tr = tr_full
+
+# ------------------------------------------------------------------ scoring
+def _score(mean, sigma, y, seg, sel) -> dict:
+    sel = sel & np.isfinite(y).all(1)
+    if mean is None or not sel.any():
+        return {}
+    m, yy = mean[sel], y[sel]
+    out = {"rmse": float(np.sqrt(np.nanmean(metrics.rmse(m, yy) ** 2))),
+           "maxerr": float(np.nanmean(metrics.max_error_mean_over_segments(m, yy, seg[sel])))}
+    if sigma is not None:
+        s = sigma[sel]
+        out.update(cov=float(np.nanmean(metrics.coverage_95(m, s, yy))),
+                   sigma=float(np.nanmean(metrics.mean_sigma(s, yy))),
+                   nll=float(np.nanmean(metrics.gaussian_nll(m, s, yy))))
+    return out
+
+
+@dataclass
+class Agg:
+    """One (method, fold): per-seed results and scores."""
+
+    runs: list[RunResult]
+    ft: FoldTest
+
+    def score(self, sel=None) -> list[dict]:
+        y, seg = self.ft.te["fz_true"], self.ft.te["seg"]
+        sel = np.ones(len(y), bool) if sel is None else sel
+        return [_score(r.mean, r.sigma, y, seg, sel) for r in self.runs]
+
+    def stat(self, key: str, sel=None) -> tuple[float, float, int]:
+        v = [s[key] for s in self.score(sel) if key in s]
+        if not v:
+            return np.nan, np.nan, 0
+        return float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, len(v)
+
+
+def fmt(stat: tuple[float, float, int], digits: int = 1) -> str:
+    m, sd, n = stat
+    if not np.isfinite(m):
+        return "–"
+    return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
+
+
+def styles(ft: FoldTest) -> dict[str, np.ndarray]:
+    st = np.array([ft.test_segs[i].style for i in ft.te["seg"]])
+    return {"all": np.ones(len(st), bool), "smooth": st == "smooth", "aggr.": st != "smooth"}
+
+
+# ------------------------------------------------------------------ main
+def main(argv=None) -> int:
+    global _ENV
+    p = argparse.ArgumentParser(prog="python -m tools.bench.accuracy", description=__doc__.split("\n")[0])
+    p.add_argument("--data", default="data/sim")
+    p.add_argument("--models", default="models", help="folder with <vehicle>/vehicle.toml")
+    p.add_argument("--out", default=None, help="results file (default docs/results.md; --quick: data/bench/quick/)")
+    p.add_argument("--img", default=None)
+    p.add_argument("--cache", default="data/cache", help="decoded-segment cache (tools.train.data.Loader)")
+    p.add_argument("--runs", default=None, help="per-run results (default data/bench/runs, --quick data/bench/quick/runs)")
+    p.add_argument("--quick", action="store_true", help="tiny budgets, 1 seed, 2 test segments per car")
+    p.add_argument("--methods", default=None, help="comma list of method keys (default: all)")
+    p.add_argument("--seeds", default=None, help="comma list of seeds (default 0,1,2; --quick 0)")
+    p.add_argument("--vehicles", default=None, help=f"comma list of {','.join(VEHICLES)}")
+    p.add_argument("--sensors", default=",".join(SENSORS), help="sensor sets (columns)")
+    p.add_argument("--steps", type=int, default=None, help="step cap of every learned method")
+    p.add_argument("--jobs", type=int, default=2, help="trainings in parallel (processes)")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per job")
+    p.add_argument("--estimate", action="store_true", help="print the plan and its estimated duration, run nothing")
+    args = p.parse_args(argv)
+    from .accuracy_methods import METHODS
+    budget = QUICK if args.quick else Budget()
+    if args.steps:
+        budget = replace(budget, max_steps=args.steps)
+    sub = "quick" if args.quick else ""
+    out = Path(args.out or (f"data/bench/{sub}/results.md" if sub else "docs/results.md"))
+    img = Path(args.img or (out.parent / "img" if sub else "docs/img"))
+    runs = args.runs or (f"data/bench/{sub}/runs" if sub else "data/bench/runs")
+    methods = tuple(args.methods.split(",")) if args.methods else tuple(METHODS)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(f"--methods: unknown {unknown}; known: {','.join(METHODS)}")
+    seeds = tuple(int(s) for s in args.seeds.split(",")) if args.seeds else ((0,) if args.quick else SEEDS)
+    vehicles = tuple(args.vehicles.split(",")) if args.vehicles else VEHICLES
+    if [v for v in vehicles if v not in VEHICLES]:
+        p.error(f"--vehicles: one of {','.join(VEHICLES)}")
+    sensors = tuple(args.sensors.split(","))
+    env = Env(args.data, args.models, args.cache, runs, budget, vehicles, args.threads)
+    _ENV = env
+    os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
+    cmd = " ".join(["python -m tools.bench.accuracy", *(sys.argv[1:] if argv is None else argv)])
+    t_start = time.time()
+
+    def log(msg):
+        print(f"{msg} [{time.time() - t_start:.0f} s]", flush=True)
+
+    tasks = plan(methods, seeds, vehicles, sensors, env)
+    est, pending = estimate(tasks, env, args.jobs)
+    log(f"{machine_line()}; plan: {len(tasks)} runs, {len(pending)} not cached under {runs}; estimated "
+        f"{est / 60:.1f} min on {args.jobs} jobs x {args.threads} thread(s)")
+    if args.estimate:
+        return 0
+    execute(tasks, env, args.jobs, log)
+    wall = time.time() - t_start
+    log("all runs done; writing tables")
+    write_results(env, args, cmd, tasks, out, img, wall, methods, seeds, sensors, est)
     total = time.time() - t_start
-    write_results(args, cmd, res, ours, fs, pas, cars, total)
-    plots(args, te, test_segs, ours)
-    print(f"wrote {args.out} in {total / 60:.1f} min")
+    log(f"wrote {out} (whole bench {total / 60:.1f} min, {args.jobs} jobs)")
     return 0
 
 
-def _cols(g: Group, prefix: str) -> dict:
-    seg = g.te["seg"]
-    style = np.array([g.test_segs[i].style for i in seg])
-    return {f"{prefix} all": np.ones(len(seg), bool), f"{prefix} smooth": style == "smooth",
-            f"{prefix} aggr.": style == "aggressive"}
+# ------------------------------------------------------------------ tables
+def collect(env: Env, tasks: list[Task]) -> dict[tuple[str, str], Agg]:
+    fts: dict[str, FoldTest] = {}
+    res: dict[tuple[str, str], Agg] = {}
+    for t in tasks:
+        if t.fold not in fts:
+            fts[t.fold] = fold_test(env, Fold.parse(t.fold))
+        r = load_cached(env, t.method, t.seed, Fold.parse(t.fold))
+        if r is None:
+            continue
+        res.setdefault((t.method, t.fold), Agg([], fts[t.fold])).runs.append(r)
+    return res
 
 
-def _score(mean, y, seg, sel):
-    sel = sel & np.isfinite(y).all(1)
-    if mean is None or not sel.any():
-        return np.nan, np.nan
-    rm = float(np.sqrt(np.nanmean(metrics.rmse(mean[sel], y[sel]) ** 2)))
-    mx = float(np.nanmean(metrics.max_error_mean_over_segments(mean[sel], y[sel], seg[sel])))
-    return rm, mx
-
-
-def _unc(mean, sigma, y):
-    ok = np.isfinite(y).all(1)
-    if mean is None or sigma is None or not ok.any():
-        return np.nan, np.nan, np.nan
-    return (float(np.nanmean(metrics.coverage_95(mean[ok], sigma[ok], y[ok]))),
-            float(np.nanmean(metrics.mean_sigma(sigma[ok], y[ok]))),
-            float(np.nanmean(metrics.gaussian_nll(mean[ok], sigma[ok], y[ok]))))
-
-
-def write_results(args, cmd, res, ours, fs: Group, pas: Group | None, cars: list[Group], total):
-    f = lambda x: "–" if not np.isfinite(x) else f"{x:.1f}"
-    fc = _cols(fs, "FS")
-    pc = _cols(pas, "pass.") if pas is not None else {}
-    score = {}
-    for r in res:
-        sc = {c: _score(r.mean, fs.te["fz_true"], fs.te["seg"], sel) for c, sel in fc.items()}
-        if pas is not None:
-            sc.update({c: _score(r.pmean, pas.te["fz_true"], pas.te["seg"], sel) for c, sel in pc.items()})
-        score[r.name] = sc
-    ok = np.isfinite(fs.te["fz_true"]).all(1)
-    n_smooth = lambda g: sum(s.style == "smooth" for s in g.test_segs)
+def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, methods, seeds, sensors,
+                  est: float = float("nan")) -> None:
+    res = collect(env, tasks)
+    b = env.budget
     lines = [
         "# Wheel-load accuracy on held-out simulated segments", "",
         f"Command: `{cmd}`", "",
-        (f"{machine_line()}; {args.threads} torch threads; whole run {total / 60:.1f} min. Generated by "
-        "tools/bench/accuracy.py; do not edit by hand."), "",
-        f"Data: `{args.data}`. FS-car test split: {len(fs.test_segs)} segments ({n_smooth(fs)} smooth, "
-        f"{len(fs.test_segs) - n_smooth(fs)} aggressive), {int(ok.sum())} windows at 500 Hz."
-        + ("" if pas is None else
-           f" Passenger-car test splits: {len(pas.test_segs)} segments of {len(cars)} cars "
-           f"({', '.join(g.name for g in cars)}; {n_smooth(pas)} smooth, {len(pas.test_segs) - n_smooth(pas)} "
-           f"aggressive), {int(np.isfinite(pas.te['fz_true']).all(1).sum())} windows."), "",
-        (f"Fair budget: every learned method (each ensemble member too) gets the same {args.steps} optimisation "
-        f"steps of batch 512 (cosine LR over {args.steps} steps), is evaluated on the val split every "
-        f"{args.eval_every} steps, keeps its best-val weights and stops after {args.patience} evaluations without "
-        f"improvement; seed {args.seed} for all; no wall-clock cut-off. Nothing is tuned on the test split. "
-        "RMSE over all corners and samples [N]; MaxError = mean over segments of each segment's largest absolute "
-        "error [N] (fsae_wheelload.metrics)."), "",
-        ("Passenger cars: training-free methods with each car's own vehicle file and table; ridge fitted per car; "
-        "Damper-B-PINN and deterministic PINN trained once on the pooled passenger train splits (the inputs carry "
-        "each car's own linkage physics, so one residual network serves all five); the other learned methods are "
-        "not run there (run budget: each would be another full training, ablations and the ensemble 1–5 more)."), "",
-        "## Accuracy, FS car", "",
-        "| Method | RMSE all | MaxErr all | RMSE smooth | MaxErr smooth | RMSE aggr. | MaxErr aggr. | µs/window | note |",
-        "|---|---|---|---|---|---|---|---|---|",
+        (f"{machine_line()}; {args.jobs} jobs x {args.threads} torch thread(s); whole run {wall / 60:.1f} min "
+         f"(estimated beforehand: {est / 60:.1f} min for the runs not yet cached; runs are cached under "
+         f"`{env.runs}`, a rerun only trains what is missing). Generated by tools/bench/accuracy.py; do not "
+         "edit by hand."), "",
+        (f"Budget (every learned method, each ensemble member too): batch {b.batch}, cosine LR over the cap of "
+         f"{b.max_steps} steps, val RMSE every {b.eval_every} steps, stop when it has not improved by more than "
+         f"{100 * b.min_delta_rel:g} % for {b.patience} evaluations ({b.patience * b.eval_every} steps), best-val "
+         f"weights kept; train rows every {b.train_stride}th window, val every {b.val_stride}th; seeds "
+         f"{', '.join(map(str, seeds))} (mean ± sd over seeds; deterministic fits once). No wall-clock cut-off. "
+         "Nothing is tuned on the test split. RMSE over all corners and samples [N]; MaxError = mean over "
+         "segments of each segment's largest absolute error [N] (fsae_wheelload.metrics)."), "",
+        ("Sensor sets: *no upright* = the default FS logger: the UprightAccel frames (0x106, upright_accel_*) are "
+         "treated as absent when the logs are loaded (tools.train.data.Loader(drop=...)), so physics and every "
+         "method run without them; *upright* = all channels. Each method is trained and tested on the sensor "
+         "set of its column. Ablations run on the default set only (run budget)."), "",
     ]
-    for r in res:
-        s = [score[r.name][c] for c in fc]
-        lines.append(f"| {r.name} | " + " | ".join(f"{f(a)} | {f(b)}" for a, b in s)
-                     + f" | {f(r.us_per_window)} | {r.note} |")
-    lines += ["", ("µs/window: offline batched evaluation of the whole test split on this machine (the "
-              "Damper-B-PINN row through OnnxBackend, 32 MC samples); single-window latency: "
-              "`python -m tools.bench.bench_model` (speed section below)."), ""]
-    lines += per_segment_table(res, fs, f)
-    if pas is not None:
-        lines += ["## Accuracy, passenger cars (" + ", ".join(g.name for g in cars) + ")", "",
-                  "| Method | RMSE all | MaxErr all | RMSE smooth | MaxErr smooth | RMSE aggr. | MaxErr aggr. | note |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for r in res:
-            if r.pmean is None:
-                lines.append(f"| {r.name} | not run | | | | | | {r.pnote} |")
-                continue
-            s = [score[r.name][c] for c in pc]
-            lines.append(f"| {r.name} | " + " | ".join(f"{f(a)} | {f(b)}" for a, b in s) + f" | {r.pnote} |")
-        ran = [r for r in res if r.pmean is not None]
-        lines += ["", "Per car, RMSE all [N]:", "",
-                  "| Method | " + " | ".join(g.name for g in cars) + " |", "|---|" + "---|" * len(cars)]
-        for r in ran:
-            vals = [_score(r.pmean, pas.te["fz_true"], pas.te["seg"], pas.car == i)[0] for i in range(len(cars))]
-            lines.append(f"| {r.name} | " + " | ".join(f(v) for v in vals) + " |")
-        lines.append("")
-    lines += ["## Uncertainty", "",
-              ("| Method | FS 95 % coverage | FS mean σ [N] | FS NLL [nats] | pass. 95 % coverage | pass. mean σ [N] | "
-              "pass. NLL [nats] |"), "|---|---|---|---|---|---|---|"]
-    unc = {}
-    for r in res:
-        a = _unc(r.mean, r.sigma, fs.te["fz_true"])
-        b = _unc(r.pmean, r.psigma, pas.te["fz_true"]) if pas is not None else (np.nan,) * 3
-        unc[r.name] = (a, b)
-        g3 = lambda t: "not run | | " if not np.isfinite(t[0]) else f"{t[0]:.3f} | {t[1]:.1f} | {t[2]:.2f}"
-        lines.append(f"| {r.name} | {g3(a)} | {g3(b)} |")
-    # --- targets
-    o = score[ours.name]
-    yes = lambda b: "**met**" if b else "**missed**"
-    lines += ["", "## Targets (issue 5)", "", "| Target | Value | |", "|---|---|---|"]
-    for c in list(fc) + list(pc):
-        cands = [(score[r.name][c][0], r.name) for r in res if r.group == "baseline" and np.isfinite(score[r.name][c][0])]
-        if not cands or not np.isfinite(o[c][0]):
-            continue
-        b, who = min(cands)
-        lines.append(f"| lowest RMSE, column {c} (best baseline: {who.strip('*')}, {f(b)}) | {f(o[c][0])} | "
-                     f"{yes(o[c][0] <= b)} |")
-    for tag, col in (("FS", "FS all"), ("passenger", "pass. all")):
-        if col not in o or not np.isfinite(o[col][0]):
-            continue
-        phys = score["Physics-only linkage"][col][0]
-        det = score["Deterministic PINN"][col][0]
-        v = o[col][0]
-        lines += [f"| {tag}: RMSE ≤ 0.85 × physics-only ({f(0.85 * phys)}) | {f(v)} | {yes(v <= 0.85 * phys)} |",
-                  f"| {tag}: RMSE ≤ 0.9 × deterministic PINN ({f(0.9 * det)}) | {f(v)} | {yes(v <= 0.9 * det)} |"]
-        cov = unc[ours.name][0 if tag == "FS" else 1][0]
-        lines.append(f"| {tag}: 95 % coverage in [0.92, 0.98] | {cov:.3f} | {yes(0.92 <= cov <= 0.98)} |")
-    frac = score.get("Damper-B-PINN, 10 % labelled", {}).get("FS all", (np.nan,))[0]
-    lines += [(f"| FS: 10 % labelled RMSE ≤ 1.2 × fully labelled ({f(1.2 * o['FS all'][0])}) | {f(frac)} | "
-              f"{yes(frac <= 1.2 * o['FS all'][0])} |"), "",
-              ("Plots: docs/img/results_aggressive.png, docs/img/results_smooth.png (FS-car test segments: truth, "
-              "Damper-B-PINN ±2σ, physics-only)."), "",
-              "## Speed", "", SPEED_MARK, "", "## Notes", "",
+    lines += data_lines(res, env)
+    for group, fold in (("FS car", "fs_car"), ("passenger cars (" + ", ".join(PASSENGER) + "; one pooled model)",
+                                                  "passenger")):
+        lines += accuracy_table(res, group, fold, methods, sensors, cmd)
+    lines += per_car_table(res, methods, cmd)
+    lines += uncertainty_table(res, methods, sensors, cmd)
+    lines += group_coverage_table(res, cmd)
+    lines += budget_table(res, methods, cmd, b)
+    for fold in ("fs_car", "passenger"):
+        lines += per_segment_table(res, f"{fold}@{SENSORS[0]}", cmd)
+    lines += lovo_table(res, env.vehicles, cmd)
+    lines += targets_table(res, env.vehicles, cmd)
+    lines += ["", "Plots: " + ", ".join(f"`{img}/results_{s}.png`" for s in ("aggressive", "smooth")) +
+              " (FS-car test segments, no upright accelerometers: truth, Damper-B-PINN ±2σ (seed 0), physics-only).",
+              "", "## Speed", "", SPEED_MARK, "", "## Notes", "",
               "Why targets are missed, and what the numbers mean: end of docs/model.md.", ""]
-    out = Path(args.out)
     speed = _keep_speed(out)
-    text = "\n".join(lines).replace(SPEED_MARK, speed)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(text)
+    out.write_text("\n".join(lines).replace(SPEED_MARK, speed))
+    plots(res, img)
 
 
-PER_SEGMENT_METHODS = ("Physics-only linkage", "Ridge, causal window", "Deterministic PINN",
-                       "Deep ensemble (5 det. PINNs)", "**Damper-B-PINN**", "w/o DPC")
+def data_lines(res, env) -> list[str]:
+    seen, out = set(), []
+    for (m, f), a in res.items():
+        if f in seen or "lovo" in f or not f.endswith(SENSORS[0]):
+            continue
+        seen.add(f)
+        ft = a.ft
+        n_sm = sum(s.style == "smooth" for s in ft.test_segs)
+        out.append(f"* `{f}`: test {len(ft.test_segs)} segments ({n_sm} smooth, {len(ft.test_segs) - n_sm} "
+                   f"aggressive) of {', '.join(ft.vehicles)}, {int(np.isfinite(ft.te['fz_true']).all(1).sum())} "
+                   "windows at 500 Hz")
+    return [f"Data: `{env.data}`.", "", *sorted(out), ""]
 
 
-def per_segment_table(res, fs: Group, f) -> list[str]:
-    """FS-car RMSE per held-out segment: one hard segment can carry a whole column."""
-    rows = [r for r in res if r.name in PER_SEGMENT_METHODS]
-    y, seg = fs.te["fz_true"], fs.te["seg"]
-    out = ["Per FS test segment, RMSE all corners [N] (peak true Fz and lift-off share from the segment's truth):", "",
-           "| segment | peak Fz [N] | lift-off | " + " | ".join(r.name for r in rows) + " |",
-           "|---|---|---|" + "---|" * len(rows)]
-    for i, sg in enumerate(fs.test_segs):
+def _label(key: str) -> str:
+    from .accuracy_methods import METHODS
+    lab = METHODS[key].label
+    return lab.replace("(det. PINNs)", f"({_ENV.budget.ensemble} det. PINNs)") if key == "ensemble" else lab
+
+
+def _cmd(cmd: str) -> str:
+    return f"Command: `{cmd}`"
+
+
+def accuracy_table(res, group, fold, methods, sensors, cmd) -> list[str]:
+    cols = [(s, st) for s in sensors for st in ("all", "smooth", "aggr.")]
+    names = {"no_upright": "no upright", "upright": "upright"}
+    head = "| Method | " + " | ".join(f"RMSE {st} ({names.get(s, s)})" for s, st in cols) + \
+        f" | MaxErr all ({names[SENSORS[0]]}) | µs/window | note |"
+    lines = [f"## Accuracy, {group}", "", _cmd(cmd), "", head, "|---" * (len(cols) + 4) + "|"]
+    for m in methods:
+        cells = []
+        note = ""
+        us = np.nan
+        for s, st in cols:
+            a = res.get((m, f"{fold}@{s}"))
+            if a is None:
+                cells.append("–")
+                continue
+            cells.append(fmt(a.stat("rmse", styles(a.ft)[st])))
+        a0 = res.get((m, f"{fold}@{SENSORS[0]}"))
+        mx = fmt(a0.stat("maxerr")) if a0 else "–"
+        if a0:
+            note = a0.runs[0].info.get("note", "")
+            us = float(np.mean([r.info.get("us_per_window", np.nan) for r in a0.runs]))
+        if all(c == "–" for c in cells):
+            continue
+        lines.append(f"| {_label(m)} | " + " | ".join(cells) + f" | {mx} | {'–' if not np.isfinite(us) else f'{us:.1f}'} "
+                     f"| {note} |")
+    return lines + ["", ("µs/window: offline batched prediction of the fold's whole test split, one thread "
+                    "(Damper-B-PINN FS row: ONNX through OnnxBackend, 32 MC samples); live single-window latency: "
+                    "the speed section."), ""]
+
+
+def per_car_table(res, methods, cmd) -> list[str]:
+    fold = f"passenger@{SENSORS[0]}"
+    any_a = next((a for (m, f), a in res.items() if f == fold), None)
+    if any_a is None:
+        return []
+    ft = any_a.ft
+    lines = ["## Passenger cars per car (pooled model, no upright), RMSE all [N]", "", _cmd(cmd), "",
+             "| Method | " + " | ".join(ft.vehicles) + " |", "|---" * (len(ft.vehicles) + 1) + "|"]
+    for m in methods:
+        a = res.get((m, fold))
+        if a is None:
+            continue
+        lines.append(f"| {_label(m)} | " + " | ".join(fmt(a.stat("rmse", a.ft.te_vehicle == i))
+                                                     for i in range(len(ft.vehicles))) + " |")
+    return lines + [""]
+
+
+def uncertainty_table(res, methods, sensors, cmd) -> list[str]:
+    folds = [f"{f}@{s}" for f in ("fs_car", "passenger") for s in sensors]
+    lines = ["## Uncertainty (95 % coverage / mean σ [N] / NLL [nats])", "", _cmd(cmd), "",
+             "| Method | " + " | ".join(folds) + " |", "|---" * (len(folds) + 1) + "|"]
+    for m in methods:
+        cells = []
+        for f in folds:
+            a = res.get((m, f))
+            cells.append("–" if a is None else
+                         f"{fmt(a.stat('cov'), 3)} / {fmt(a.stat('sigma'))} / {fmt(a.stat('nll'), 2)}")
+        if any(c != "–" for c in cells):
+            lines.append(f"| {_label(m)} | " + " | ".join(cells) + " |")
+    return lines + [""]
+
+
+def group_cov(a: Agg) -> dict[str, tuple]:
+    ft = a.ft
+    st = styles(ft)
+    out = {}
+    for i, v in enumerate(ft.vehicles):
+        for s in ("smooth", "aggr."):
+            sel = (ft.te_vehicle == i) & st[s]
+            if sel.any():
+                out[f"{v} {s}"] = a.stat("cov", sel)
+    return out
+
+
+def group_coverage_table(res, cmd) -> list[str]:
+    lines = ["## 95 % coverage per vehicle × style (no upright)", "", _cmd(cmd), "",
+             "| Method | group | coverage | in [0.90, 0.98] |", "|---|---|---|---|"]
+    for m in ("physics", "ours"):
+        for fold in ("fs_car", "passenger"):
+            a = res.get((m, f"{fold}@{SENSORS[0]}"))
+            if a is None:
+                continue
+            for g, s in group_cov(a).items():
+                ok = 0.90 <= s[0] <= 0.98
+                lines.append(f"| {_label(m)} | {g} | {fmt(s, 3)} | {'yes' if ok else '**no**'} |")
+    return lines + [""]
+
+
+def budget_table(res, methods, cmd, b) -> list[str]:
+    lines = ["## Training budget: steps used against the cap", "", _cmd(cmd), "",
+             (f"Cap {b.max_steps} steps per training. A run that stopped at the cap ('max_steps') has not converged "
+             "by the rule above; the cap must then be raised."), "",
+             "| Method | fold | steps per seed | stopped | best val RMSE [N] | seconds per seed |",
+             "|---|---|---|---|---|---|"]
+    hit = 0
+    for (m, f), a in sorted(res.items(), key=lambda kv: (kv[0][1], list(methods).index(kv[0][0])
+                                                         if kv[0][0] in methods else 99)):
+        if m not in methods or "steps" not in a.runs[0].info:
+            continue
+        st = [r.info["steps"] for r in a.runs]
+        why = [r.info.get("stopped", "?") for r in a.runs]
+        hit += sum("max_steps" in w for w in why)
+        val = "/".join(f"{r.info.get('best_val_rmse', np.nan):.1f}" for r in a.runs)
+        sec = "/".join(f"{r.info.get('seconds', np.nan):.0f}" for r in a.runs)
+        lines.append(f"| {_label(m)} | {f} | {'/'.join(map(str, st))} | {'/'.join(why)} | {val} | {sec} |")
+    lines += ["", f"Runs stopped by the cap: **{hit}**" + (" (the cap binds: raise --steps)" if hit else
+                                                           " (the cap does not bind)."), ""]
+    return lines
+
+
+PER_SEGMENT = ("physics", "ridge", "ridge_res", "det", "ensemble", "ours")
+
+
+def per_segment_table(res, fold, cmd) -> list[str]:
+    a_ours = res.get(("ours", fold))
+    a_phys = res.get(("physics", fold))
+    if a_ours is None or a_phys is None:
+        return []
+    ft = a_ours.ft
+    rows = [m for m in PER_SEGMENT if (m, fold) in res]
+    y, seg = ft.te["fz_true"], ft.te["seg"]
+    lines = [f"## Per test segment, `{fold}`: RMSE all corners [N], mean over seeds", "", _cmd(cmd), "",
+             "**worse** marks a segment where the Damper-B-PINN is worse than physics-only.", "",
+             "| segment | peak Fz [N] | " + " | ".join(_label(m) for m in rows) + " | vs physics |",
+             "|---|---|" + "---|" * len(rows) + "---|"]
+    n_worse = 0
+    for i, sg in enumerate(ft.test_segs):
         sel = seg == i
         if not sel.any():
             continue
-        yi = y[sel]
-        vals = [_score(r.mean, y, seg, sel)[0] for r in rows]
-        lift = float(np.mean(yi <= 0.0))
-        out.append(f"| {sg.name.split('/', 1)[-1]} | {np.nanmax(yi):.0f} | {100 * lift:.1f} % | "
-                   + " | ".join(f(v) for v in vals) + " |")
-    return out + [""]
+        vals = {m: res[(m, fold)].stat("rmse", sel) for m in rows}
+        worse = vals["ours"][0] > vals["physics"][0]
+        n_worse += worse
+        lines.append(f"| {sg.name} | {np.nanmax(y[sel]):.0f} | " + " | ".join(fmt(vals[m]) for m in rows) +
+                     f" | {'**worse**' if worse else 'better'} |")
+    return lines + ["", (f"Segments where the Damper-B-PINN is worse than physics-only: **{n_worse}** of "
+                    f"{len(ft.test_segs)}."), ""]
+
+
+def lovo_rows(res, vehicles) -> list[dict]:
+    out = []
+    for v in vehicles:
+        own_fold = f"{v}@{SENSORS[0]}"
+        lovo = res.get(("ours", f"lovo-{v}@{SENSORS[0]}"))
+        own = res.get(("ours", own_fold))
+        if lovo is None:
+            continue
+        row = {"vehicle": v, "lovo": lovo.stat("rmse"), "own": own.stat("rmse") if own else (np.nan, np.nan, 0),
+               "phys": res[("physics", f"lovo-{v}@{SENSORS[0]}")].stat("rmse")
+               if ("physics", f"lovo-{v}@{SENSORS[0]}") in res else (np.nan, np.nan, 0),
+               "ridge_res": res[("ridge_res", f"lovo-{v}@{SENSORS[0]}")].stat("rmse")
+               if ("ridge_res", f"lovo-{v}@{SENSORS[0]}") in res else (np.nan, np.nan, 0),
+               "ridge_res_own": res[("ridge_res", own_fold)].stat("rmse")
+               if ("ridge_res", own_fold) in res else (np.nan, np.nan, 0),
+               "cov": lovo.stat("cov")}
+        pooled = res.get(("ours", f"passenger@{SENSORS[0]}"))
+        if pooled is not None and v in pooled.ft.vehicles:
+            row["pooled"] = pooled.stat("rmse", pooled.ft.te_vehicle == pooled.ft.vehicles.index(v))
+        row["ratio"] = row["lovo"][0] / row["own"][0] if np.isfinite(row["own"][0]) else np.nan
+        out.append(row)
+    return out
+
+
+def lovo_table(res, vehicles, cmd) -> list[str]:
+    rows = lovo_rows(res, vehicles)
+    if not rows:
+        return []
+    lines = ["## New car, no transducers: leave-one-vehicle-out (no upright)", "", _cmd(cmd), "",
+             ("Damper-B-PINN trained on the train splits of the other vehicles (early stopping on their val splits) "
+              "and tested on the held-out vehicle's test split, its features computed from its own vehicle file and "
+              "lookup table only; next to the car-specific model (trained on that vehicle's own train split) and, "
+              "for a passenger car, the pooled passenger model (which has seen it). Ridge on the physics residual "
+              "the same way. RMSE all [N]; target: LOVO ≤ 1.3 × car-specific."), "",
+             ("| held-out vehicle | physics-only | ridge-residual own | ridge-residual LOVO | Damper-B-PINN own | "
+             "pooled passenger | Damper-B-PINN LOVO | LOVO / own | LOVO coverage | ≤ 1.3 × |"),
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ok = r["ratio"] <= 1.3 if np.isfinite(r["ratio"]) else None
+        lines.append(f"| {r['vehicle']} | {fmt(r['phys'])} | {fmt(r['ridge_res_own'])} | {fmt(r['ridge_res'])} | "
+                     f"{fmt(r['own'])} | {fmt(r.get('pooled', (np.nan, 0, 0)))} | {fmt(r['lovo'])} | "
+                     f"{r['ratio']:.2f} | {fmt(r['cov'], 3)} | "
+                     f"{'–' if ok is None else ('**met**' if ok else '**missed**')} |")
+    return lines + [""]
+
+
+def _rm(res, m, fold, sel_key="all"):
+    a = res.get((m, fold))
+    return (np.nan, np.nan, 0) if a is None else a.stat("rmse", styles(a.ft)[sel_key])
+
+
+def targets_table(res, vehicles, cmd) -> list[str]:
+    """Issue 9's targets, met or missed, with the numbers (no upright unless the row says so)."""
+    yes = lambda b: "–" if b is None else ("**met**" if b else "**missed**")
+    f0 = SENSORS[0]
+    rows = []
+    fs, pa = f"fs_car@{f0}", f"passenger@{f0}"
+    o = _rm(res, "ours", fs)
+    ph = _rm(res, "physics", fs)
+    if np.isfinite(o[0]) and np.isfinite(ph[0]):
+        rows.append(("FS RMSE ≤ 0.5 × physics-only", f"{o[0]:.1f} vs {0.5 * ph[0]:.1f} (ratio {o[0] / ph[0]:.2f})",
+                     o[0] <= 0.5 * ph[0]))
+    others = [m for m in MAIN if m not in ("ours",)]
+    for fold in (fs, "fs_car@upright", pa, "passenger@upright"):
+        for st in ("all", "smooth", "aggr."):
+            oo = _rm(res, "ours", fold, st)
+            cands = [(_rm(res, m, fold, st)[0], m) for m in others if np.isfinite(_rm(res, m, fold, st)[0])]
+            if not cands or not np.isfinite(oo[0]) or not fold.startswith("fs_car"):
+                continue
+            bst, who = min(cands)
+            rows.append((f"FS ≤ 0.85 × best other method, `{fold}` {st} (best: {_label(who).strip('*')} {bst:.1f})",
+                         f"{oo[0]:.1f} vs {0.85 * bst:.1f} (ratio {oo[0] / bst:.2f})", oo[0] <= 0.85 * bst))
+    o, ph = _rm(res, "ours", pa), _rm(res, "physics", pa)
+    if np.isfinite(o[0]) and np.isfinite(ph[0]):
+        rows.append(("Passenger RMSE ≤ 0.7 × physics-only", (f"{o[0]:.1f} vs {0.7 * ph[0]:.1f} "
+                     f"(ratio {o[0] / ph[0]:.2f})"), o[0] <= 0.7 * ph[0]))
+    for fold in (fs, pa):
+        a, p_ = res.get(("ours", fold)), res.get(("physics", fold))
+        if a is None or p_ is None:
+            continue
+        worse = [a.ft.test_segs[i].name for i in range(len(a.ft.test_segs))
+                 if a.stat("rmse", a.ft.te["seg"] == i)[0] > p_.stat("rmse", a.ft.te["seg"] == i)[0]]
+        rows.append((f"every held-out segment RMSE ≤ physics-only, `{fold}`",
+                     f"{len(worse)} of {len(a.ft.test_segs)} worse" + (f" ({', '.join(worse[:4])}"
+                                                                        f"{', …' if len(worse) > 4 else ''})" if worse else ""),
+                     not worse))
+    for fold in (fs, pa):
+        a = res.get(("ours", fold))
+        if a is None:
+            continue
+        c = a.stat("cov")
+        rows.append((f"95 % coverage in [0.93, 0.97], `{fold}`", f"{c[0]:.3f}", 0.93 <= c[0] <= 0.97))
+        g = group_cov(a)
+        bad = [f"{k} {v[0]:.3f}" for k, v in g.items() if not 0.90 <= v[0] <= 0.98]
+        rows.append((f"coverage in [0.90, 0.98] per vehicle × style, `{fold}`",
+                     f"{len(g) - len(bad)} of {len(g)} groups" + (f" (outside: {', '.join(bad)})" if bad else ""),
+                     not bad))
+    for fold in (fs, "fs_car@upright", pa, "passenger@upright"):
+        for st in ("all", "smooth", "aggr."):
+            ph, mc = _rm(res, "physics", fold, st), _rm(res, "math", fold, st)
+            if np.isfinite(ph[0]) and np.isfinite(mc[0]) and st == "all":
+                rows.append((f"physics-only better than the math channel, `{fold}`", f"{ph[0]:.1f} vs {mc[0]:.1f}",
+                             ph[0] < mc[0]))
+        a = res.get(("physics", fold))
+        if a is not None:
+            c = a.stat("cov")
+            rows.append((f"physics band coverage in [0.93, 0.99], `{fold}`", f"{c[0]:.3f}", 0.93 <= c[0] <= 0.99))
+    fr, o = _rm(res, "frac10", fs), _rm(res, "ours", fs)
+    if np.isfinite(fr[0]) and np.isfinite(o[0]):
+        rows.append(("10 % labelled ≤ 1.2 × fully labelled (FS)", (f"{fr[0]:.1f} vs {1.2 * o[0]:.1f} "
+                     f"(ratio {fr[0] / o[0]:.2f})"), fr[0] <= 1.2 * o[0]))
+    for r in lovo_rows(res, vehicles):
+        if np.isfinite(r["ratio"]):
+            rows.append((f"leave-one-vehicle-out ≤ 1.3 × car-specific, {r['vehicle']}",
+                         f"{r['lovo'][0]:.1f} vs {1.3 * r['own'][0]:.1f} (ratio {r['ratio']:.2f})", r["ratio"] <= 1.3))
+    rows.append(("upright accelerometers lost mid-run: never MODEL worse than the no-upright column",
+                 "runtime behaviour, not measured by this bench (see the estimator tests)", None))
+    rows.append(("self-calibration: 2 mm offset recovered to ≤ 0.2 mm within 5 s",
+                 "not measured by this bench (self-calibration tests)", None))
+    n_met = sum(1 for r in rows if r[2] is True)
+    n_miss = sum(1 for r in rows if r[2] is False)
+    return ["## Targets (issue 9)", "", _cmd(cmd), "", f"{n_met} met, {n_miss} missed.", "",
+            "| Target | Value | |", "|---|---|---|", *(f"| {a} | {b} | {yes(c)} |" for a, b, c in rows), ""]
 
 
 SPEED_MARK = "<!-- speed -->"
@@ -597,23 +628,29 @@ def _keep_speed(out: Path) -> str:
     """The speed section is written by hand from `python -m tools.bench.bench_model`; keep it across runs."""
     default = ("`python -m tools.bench.bench_model` (onnxruntime, one window, 32 MC samples, 1 thread); "
                "figures not yet recorded.")
-    if not out.is_file():
+    src = out if out.is_file() else Path("docs/results.md")
+    if not src.is_file():
         return default
-    t = out.read_text()
+    t = src.read_text()
     if "## Speed\n" not in t:
         return default
     body = t.split("## Speed\n", 1)[1].split("\n## ", 1)[0].strip()
     return body or default
 
 
-def plots(args, te, test_segs, ours):
+def plots(res, img: Path) -> None:
+    a = res.get(("ours", f"fs_car@{SENSORS[0]}"))
+    if a is None:
+        return
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    Path(args.img).mkdir(parents=True, exist_ok=True)
+    ft, ours = a.ft, a.runs[0]
+    te = ft.te
+    img.mkdir(parents=True, exist_ok=True)
     for style in ("aggressive", "smooth"):
-        idx = [i for i, s in enumerate(test_segs) if s.style == style]
+        idx = [i for i, s in enumerate(ft.test_segs) if (s.style == "smooth") == (style == "smooth")]
         if not idx:
             continue
         i = idx[0]
@@ -630,9 +667,9 @@ def plots(args, te, test_segs, ours):
             ax.set_ylabel("Fz [N]")
         axs[1, 0].set_xlabel("t [s]"), axs[1, 1].set_xlabel("t [s]")
         axs[0, 0].legend(fontsize=7, loc="upper right")
-        fig.suptitle(f"{style} segment {test_segs[i].name} (test split)")
+        fig.suptitle(f"{style} segment {ft.test_segs[i].name} (test split, no upright accelerometers)")
         fig.tight_layout()
-        fig.savefig(Path(args.img) / f"results_{style}.png", dpi=110)
+        fig.savefig(img / f"results_{style}.png", dpi=110)
         plt.close(fig)
 
 

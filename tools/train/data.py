@@ -29,9 +29,9 @@ from fsae_wheelload.physics.lut import LookupTable
 from fsae_wheelload.physics.vehicle import Vehicle
 from fsae_wheelload.window import windows_from_streams
 
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 ARRAYS = ("t", "features", "dpc_now", "dpc_prev", "fz_phys", "fz_basic", "f_vert", "fz_true", "valid",
-          "accel", "gyro", "speed", "x_d", "v_d", "x_a")
+          "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel")
 
 
 @dataclass
@@ -92,27 +92,49 @@ def file_sha(path: Path) -> str:
     return h.hexdigest()[:16]
 
 
-def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel) -> dict[str, np.ndarray]:
+def drop_channels(decoded: dict, channels: tuple[str, ...]) -> dict:
+    """The decoded log as a logger without `channels` would have recorded it (messages left
+    empty are removed): a sensor set is chosen at load time, not by editing logs."""
+    if not channels:
+        return decoded
+    out = {}
+    for name, msg in decoded.items():
+        kept = {k: v for k, v in msg.channels.items() if k not in channels}
+        if kept:
+            out[name] = msg._replace(channels=kept)
+    return out
+
+
+def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel,
+                   drop: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
     la = read_log(log)
-    dec = decode_bulk(la.t, la.ids, la.data, la.dlc, flags=la.flags)
+    dec = drop_channels(decode_bulk(la.t, la.ids, la.data, la.dlc, flags=la.flags), drop)
     w = windows_from_streams(dec)
     mi = model_inputs(linkage, w)
     fzb = basic.fz(w.accel, w.speed)
     truth = w.fz_true if w.fz_true is not None else np.full((w.n, 4), np.nan)
     return {"t": w.t, "features": mi.features, "dpc_now": mi.dpc_now, "dpc_prev": mi.dpc_prev, "fz_phys": mi.fz_phys,
                 "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid, "accel": w.accel, "gyro": w.gyro,
-                "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a}
+                "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a,
+            "upright_accel": w.upright_accel}
 
 
 class Loader:
-    """Decodes segments once per (log bytes, vehicle, table) and caches them as .npz."""
+    """Decodes segments once per (log bytes, vehicle, table, dropped channels), cached as .npz.
 
-    def __init__(self, vehicle: Vehicle, lut: LookupTable, cache_dir: str | Path | None = "data/cache"):
+    ``drop``: logical channels (e.g. window.UPRIGHT_CHANNELS) treated as absent from every log.
+    """
+
+    def __init__(self, vehicle: Vehicle, lut: LookupTable, cache_dir: str | Path | None = "data/cache",
+                 drop: tuple[str, ...] = ()):
         self.vehicle, self.lut = vehicle, lut
+        self.drop = tuple(sorted(drop))
         self.linkage = LinkageModel(vehicle, lut)
         self._basic: BasicModel | None = None
         self.cache = Path(cache_dir) if cache_dir else None
         self.key = f"{vehicle.file_hash}-{lut_hash(lut)}-v{CACHE_VERSION}"
+        if self.drop:
+            self.key += "-no" + hashlib.sha256(",".join(self.drop).encode()).hexdigest()[:8]
 
     @property
     def basic(self) -> BasicModel:
@@ -128,7 +150,7 @@ class Loader:
             with np.load(path) as z:
                 arrays = {k: z[k] for k in ARRAYS}
         else:
-            arrays = compute_arrays(seg.log, self.linkage, self.basic)
+            arrays = compute_arrays(seg.log, self.linkage, self.basic, self.drop)
             if path is not None:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(".tmp.npz")

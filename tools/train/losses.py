@@ -50,7 +50,10 @@ def elbo_terms(net, batch: dict, n_train: int, phys: PhysicsWeights | None,
         var = net.aleatoric_var(logvar[lab])
         # normalised units (divide by s^2) keep the scale O(1); NLL differs by a constant only
         s2 = net.res_scale ** 2
-        out["data"] = gaussian_nll(y - fz[lab], var).sub(0.5 * torch.log(s2)).mean() * 4
+        # per-row ELBO: the data term is summed over the labelled rows and divided by all rows of the
+        # batch (unlabelled rows contribute 0), like the physics term; fully labelled: a plain mean
+        share = lab.float().mean()
+        out["data"] = gaussian_nll(y - fz[lab], var).sub(0.5 * torch.log(s2)).mean() * 4 * share
     else:
         out["data"] = torch.zeros(())
     if phys is not None and phys.weight > 0:

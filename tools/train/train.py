@@ -30,6 +30,7 @@ class TrainConfig:
     max_minutes: float = 12.0
     eval_every: int = 250
     patience: int = 6  # evaluations without val improvement
+    min_delta_rel: float = 0.0  # an improvement smaller than this share of the val RMSE does not reset patience
     physics_weight: float = 1.0
     sigma_data: float = 5.0
     kl_weight: float = 1.0
@@ -145,7 +146,7 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / max(tc.max_steps, 1), 1.0))))
     gen = torch.Generator().manual_seed(tc.seed)
-    best, best_state, bad = math.inf, None, 0
+    best, ref, best_state, bad = math.inf, math.inf, None, 0
     hist: dict = {"step": [], "loss": [], "val_rmse": [], "data": [], "physics": [], "kl": []}
     t0 = time.time()
     bar = None
@@ -178,13 +179,15 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
             hist["val_rmse"].append(v)
             if bar is not None:
                 bar.set_postfix(loss=f"{run['loss']:.3f}", val_rmse=f"{v:.1f}")
-            if v < best - 1e-3:
-                best, bad = v, 0
+            if v < best - 1e-3:  # best weights: any improvement
+                best = v
                 best_state = {k: x.detach().clone() for k, x in net.state_dict().items()}
                 if checkpoint is not None:
                     Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
                     torch.save({"state": best_state, "cfg": cfg.to_dict(), "norm": norm.to_dict(),
                                 "train": tc.to_dict(), "step": step}, checkpoint)
+            if v < ref * (1.0 - tc.min_delta_rel) - 1e-3:  # convergence: only improvements > min_delta_rel count
+                ref, bad = v, 0
             else:
                 bad += 1
                 if bad >= tc.patience:
