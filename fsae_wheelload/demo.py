@@ -38,7 +38,7 @@ from .physics.vehicle import G
 from .service import EstimatorService, ServiceConfig, make_bus_factory
 from .window import DPC_DIM, SensorWindow
 
-__all__ = ["DemoResult", "run_demo", "shipped_demo_log", "synthetic_messages", "write_log"]
+__all__ = ["DemoResult", "demo_messages", "run_demo", "shipped_demo_log", "synthetic_messages", "write_log"]
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO_LOG = REPO / "models" / "fs_car" / "demo" / "autocross_demo.blf"
@@ -170,6 +170,22 @@ def messages_from_log(path: str | os.PathLike[str]) -> list[can.Message]:
     return arrays_to_messages(read_log(path))
 
 
+def demo_messages(estimator: Estimator, log: str | os.PathLike[str] | None = None, duration: float | None = None
+                  ) -> tuple[list[can.Message], str]:
+    """(frames, where they came from): ``log``, else the shipped demo log, else a synthetic one
+    (at most 120 s, written to a temporary BLF so it can be replayed too)."""
+    import tempfile
+
+    path = log if log is not None else shipped_demo_log()
+    if path is not None:
+        return messages_from_log(path), str(path)
+    dur = min(duration or 30.0, 120.0)
+    msgs = synthetic_messages(estimator, duration=dur)
+    tmp = Path(tempfile.mkdtemp(prefix="fsae-demo-")) / "synthetic_demo.blf"
+    write_log(msgs, tmp)
+    return msgs, f"shipped demo log not found: a {dur:g} s synthetic FS-car log ({tmp})"
+
+
 # ---------------------------------------------------------------------- reader side
 @dataclass
 class DemoResult:
@@ -183,6 +199,33 @@ class DemoResult:
     crc_errors: int = 0
     counter_errors: int = 0
     last_stale: int = 0
+
+    def truth_at_estimates(self) -> np.ndarray | None:
+        """(N,4) transducer Fz interpolated to the estimates' times, or None without truth."""
+        if not self.truth or not self.t:
+            return None
+        t, tt, tv = np.array(self.t), np.array(self.truth_t), np.array(self.truth)
+        return np.stack([np.interp(t, tt, tv[:, i]) for i in range(4)], -1)
+
+    def rmse(self) -> np.ndarray | None:
+        """Per-corner RMSE of the received estimates vs the transducer [N] (None without truth)."""
+        from .metrics import rmse
+
+        truth = self.truth_at_estimates()
+        return None if truth is None else rmse(np.array(self.fz), truth)
+
+    def summary(self, service: EstimatorService | None = None) -> dict[str, Any]:
+        """The demo's figures as one JSON-able dict (what `demo --json` prints)."""
+        e = self.rmse()
+        out: dict[str, Any] = {
+            "estimates_received": len(self.t), "status_frames": self.status_frames,
+            "crc_errors": self.crc_errors, "counter_errors": self.counter_errors,
+            "rmse_n": None if e is None else {c: (None if not np.isfinite(v) else round(float(v), 2))
+                                              for c, v in zip(("fl", "fr", "rl", "rr"), e)},
+        }
+        if service is not None:
+            out["service"] = service.stats.as_dict()
+        return out
 
 
 class _Reader(can.Listener):
@@ -322,11 +365,6 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
     if plot is not None and res.t:
         from .plotting import plot_estimates
 
-        t = np.array(res.t)
-        truth = None
-        if res.truth:
-            tt, tv = np.array(res.truth_t), np.array(res.truth)
-            truth = np.stack([np.interp(t, tt, tv[:, i]) for i in range(4)], -1)
-        plot_estimates(plot, t, np.array(res.fz), np.array(res.sigma), truth,
+        plot_estimates(plot, np.array(res.t), np.array(res.fz), np.array(res.sigma), res.truth_at_estimates(),
                        title=f"fsae-wheelload demo ({estimator.backend_name})")
     return res, service
