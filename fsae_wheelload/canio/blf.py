@@ -53,7 +53,6 @@ CAN_MSG_EXT = 0x80000000
 TIME_ONE_NANS = 2
 MAX_CONTAINER = 128 * 1024  # python-can's BLFWriter.max_container_size
 APPLICATION_ID = 5  # python-can's BLFWriter.application_id
-_FD_DLC2LEN = np.array([0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64], np.int64)
 _PAYLOAD_SIZE = {CAN_MESSAGE: 16, CAN_MESSAGE2: 16, CAN_ERROR_EXT: 32, CAN_FD_MESSAGE: 84, CAN_FD_MESSAGE_64: 40}
 
 
@@ -168,34 +167,98 @@ _REC48 = np.dtype([("sig", "<u4"), ("hsize", "<u2"), ("hver", "<u2"), ("osize", 
 _LOBJ = int.from_bytes(b"LOBJ", "little")
 
 
-def _walk(stream: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """Object starts, types and payload offsets of the inner object chain, python-can's walk.
+class _Pieces:
+    """Frames in file order, as column pieces: numpy runs of 48-byte CAN messages and
+    struct-unpacked single objects (flushed as one piece before the next run)."""
 
-    Runs of 48-byte CAN_MESSAGE v1 objects (the common case) are found with numpy; any other
-    object is stepped over with struct, exactly as ``BLFReader._parse_data`` does."""
+    def __init__(self) -> None:
+        self.cols: list[tuple[np.ndarray, ...]] = []  # (tflags, raw ts, ids, flags, length, data)
+        self.single: list[tuple[int, int, int, int, int, bytes]] = []
+        self.objects = 0
+
+    def run(self, rec: np.ndarray) -> None:
+        self.flush()
+        cid = rec["id"].astype(np.int64)
+        rtr = (rec["flags"] & 0x80) != 0
+        flags = np.where(cid & CAN_MSG_EXT, _EXT, 0) | np.where(rtr, _RTR, 0)
+        length = np.where(rtr, 0, np.minimum(rec["dlc"], 8)).astype(np.int64)
+        data = rec["data"].copy()
+        short = length < 8
+        if short.any():
+            data[np.arange(8)[None, :] >= length[:, None]] = 0
+        self.cols.append((rec["tflags"], rec["ts"], cid & 0x1FFFFFFF, flags, length, data))
+        self.objects += rec.shape[0]
+
+    def flush(self) -> None:
+        if not self.single:
+            return
+        tf, ts, cid, fl, ln, dd = zip(*self.single)
+        data = np.frombuffer(b"".join(d.ljust(8, b"\0") for d in dd), np.uint8).reshape(-1, 8)
+        self.cols.append((np.array(tf, np.uint32), np.array(ts, np.uint64), np.array(cid, np.int64),
+                          np.array(fl, np.int64), np.array(ln, np.int64), data))
+        self.single = []
+
+
+_CAN_MSG = struct.Struct("<HBBL8s")
+_CAN_ERR = struct.Struct("<HHLBBBxLLH2x8s")
+_CAN_FD = struct.Struct("<HBBLLBBB5x64s")
+_CAN_FD64 = struct.Struct("<BBBBLLLLLLLHBBL")
+_HEAD_TS = struct.Struct("<L4xQ")  # object flags (time unit) at +16, time stamp at +24 (v1 and v2)
+
+
+def _single(out: _Pieces, stream: bytes, q: int, hsize: int, osize: int, otype: int, p: int) -> None:
+    """One object, as ``BLFReader._parse_data`` reads it (data cut to the length python-can keeps)."""
+    out.objects += 1
+    if otype not in _PAYLOAD_SIZE:
+        return
+    tflags, ts = _HEAD_TS.unpack_from(stream, q + 16)
+    if otype == CAN_MESSAGE or otype == CAN_MESSAGE2:
+        _ch, fl, dlc, cid, d = _CAN_MSG.unpack_from(stream, p)
+        rtr = bool(fl & 0x80)
+        n = 0 if rtr else min(dlc, 8)
+        flags = _RTR if rtr else 0
+    elif otype == CAN_ERROR_EXT:
+        m = _CAN_ERR.unpack_from(stream, p)
+        cid, d = m[7], m[9]
+        n = min(m[5], 8)
+        flags = _ERR
+    elif otype == CAN_FD_MESSAGE:
+        _ch, fl, _dlc, cid, _fl, _bc, fdf, valid, d = _CAN_FD.unpack_from(stream, p)
+        rtr = bool(fl & 0x80)
+        n = 0 if rtr else min(valid, 64)
+        flags = (_RTR if rtr else 0) | (_FD if fdf & 1 else 0)
+    else:  # CAN_FD_MESSAGE_64; python-can zero-pads valid bytes beyond the data field (issue 1905)
+        m = _CAN_FD64.unpack_from(stream, p)
+        valid, cid, fdf, ext = m[2], m[4], m[6], m[13]
+        fld = min(valid, (ext or osize) - hsize - _CAN_FD64.size)
+        d = stream[p + _CAN_FD64.size: p + _CAN_FD64.size + fld].ljust(valid, b"\0")
+        rtr = bool(fdf & 0x0010)
+        n = 0 if rtr else len(d)
+        flags = (_RTR if rtr else 0) | (_FD if fdf & 0x1000 else 0)
+    flags |= _EXT if cid & CAN_MSG_EXT else 0
+    out.single.append((tflags, ts, cid & 0x1FFFFFFF, flags, n, d[: min(n, 8)]))
+
+
+def _walk(stream: bytes) -> tuple[_Pieces, bool]:
+    """The inner object chain, python-can's walk: runs of 48-byte CAN_MESSAGE v1 objects (the
+    common case) are found and read with numpy views; any other object is stepped over with
+    struct, exactly as ``BLFReader._parse_data`` does. Returns (frames, complete)."""
     n = len(stream)
     u8 = np.frombuffer(stream, np.uint8)
-    starts: list[np.ndarray] = []
-    types: list[np.ndarray] = []
-    payloads: list[np.ndarray] = []
+    out = _Pieces()
     pos = 0
     block = 64
     complete = True
     while True:
-        # a run of 48-byte CAN messages at pos?
         m = (n - pos) // 48
         if m > 0 and stream[pos:pos + 4] == b"LOBJ":
             k = min(m, block)
             rec = u8[pos:pos + 48 * k].view(_REC48)
             good = ((rec["sig"] == _LOBJ) & (rec["hver"] == 1) & (rec["osize"] == 48)
                     & ((rec["otype"] == CAN_MESSAGE) | (rec["otype"] == CAN_MESSAGE2)))
-            bad = np.flatnonzero(~good)
-            run = int(bad[0]) if bad.size else k
+            run = k if good.all() else int(np.argmin(good))
             if run:
-                s = pos + 48 * np.arange(run, dtype=np.int64)
-                starts.append(s)
-                types.append(np.full(run, CAN_MESSAGE, np.int64))
-                payloads.append(s + 32)
+                out.run(rec[:run])
                 pos += 48 * run
                 block = min(block * 4, 1 << 16) if run == k else 64
                 continue
@@ -223,50 +286,31 @@ def _walk(stream: bytes) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
             p = q + 40
         else:
             raise BlfFallback(f"unknown object header version {hver}")
-        if p > nxt:
-            raise BlfFallback("object header runs past the object")
-        if otype in _PAYLOAD_SIZE:
-            if p + _PAYLOAD_SIZE[otype] > nxt:
-                raise BlfFallback(f"object type {otype} shorter than its payload")
-            if otype == CAN_FD_MESSAGE_64:
-                ext = stream[p + 35]
-                fld = min(stream[p + 2], (ext or osize) - hsize - 40)
-                if fld < 0 or p + 40 + fld > n:
-                    raise BlfFallback("CAN_FD_MESSAGE_64 data field outside the stream")
-        starts.append(np.array([q], np.int64))
-        types.append(np.array([otype if otype in _PAYLOAD_SIZE else -1], np.int64))
-        payloads.append(np.array([p], np.int64))
+        if otype in _PAYLOAD_SIZE and p + _PAYLOAD_SIZE[otype] > nxt:
+            raise BlfFallback(f"object type {otype} shorter than its payload")
+        _single(out, stream, q, hsize, osize, otype, p)
         pos = nxt
-    if not starts:
-        e = np.zeros(0, np.int64)
-        return e, e, e, complete
-    return np.concatenate(starts), np.concatenate(types), np.concatenate(payloads), complete
+    out.flush()
+    return out, complete
 
 
-def _gather(u8: np.ndarray, off: np.ndarray, width: int) -> np.ndarray:
-    """(len(off), width) bytes starting at each offset."""
-    return u8[off[:, None] + np.arange(width, dtype=np.int64)]
-
-
-def _u32(u8: np.ndarray, off: np.ndarray) -> np.ndarray:
-    return _gather(u8, off, 4).copy().view("<u4").reshape(-1).astype(np.int64)
-
-
-def _timestamps(u8: np.ndarray, starts: np.ndarray, start_ts: float) -> np.ndarray:
+def _timestamps(tflags: np.ndarray, raw: np.ndarray, start_ts: float) -> np.ndarray:
     """``float(Decimal(ts) * factor) + start``, python-can's formula, as float64 arrays.
 
     ``float(Decimal(n) * Decimal('1e-9'))`` is n / 10**9 correctly rounded, which IEEE division
     ``float(n) / 1e9`` also is while n is exact in a double (n < 2**53, 104 days in ns); larger
     stamps go through Decimal one by one."""
-    tflags = _gather(u8, starts + 16, 4).copy().view("<u4").reshape(-1)
-    raw = _gather(u8, starts + 24, 8).copy().view("<u8").reshape(-1)
     ten_us = tflags == 1
-    t = raw.astype(np.float64) / np.where(ten_us, 1e5, 1e9)
-    big = np.flatnonzero(raw >= np.uint64(1 << 53))
-    for i in big:
+    t = raw.astype(np.float64)
+    if ten_us.any():
+        t /= np.where(ten_us, 1e5, 1e9)
+    else:
+        t /= 1e9
+    for i in np.flatnonzero(raw >= np.uint64(1 << 53)):
         f = Decimal("1e-5") if ten_us[i] else Decimal("1e-9")
         t[i] = float(Decimal(int(raw[i])) * f)
-    return t + start_ts
+    t += start_ts
+    return t
 
 
 def read_blf(path: str | os.PathLike[str]) -> BlfRead:
@@ -278,70 +322,17 @@ def read_blf(path: str | os.PathLike[str]) -> BlfRead:
     if hdr.header_size < FILE_HEADER.size:
         raise BlfFallback("header size field smaller than the header")
     stream, ok = _inflate(raw, hdr.header_size)
-    starts, types, pay, complete = _walk(stream)
-    u8 = np.frombuffer(stream + bytes(80), np.uint8)  # zero tail: fixed-width gathers stay in bounds
-    is_frame = types >= 0
-    objects = int(starts.size)
-    starts, types, pay = starts[is_frame], types[is_frame], pay[is_frame]
-    n = int(starts.size)
-    t = _timestamps(u8, starts, hdr.start_timestamp)
-    ids = np.zeros(n, np.int64)
-    dlc = np.zeros(n, np.int64)
-    flags = np.zeros(n, np.int64)
-    data = np.zeros((n, 8), np.uint8)
-    length = np.zeros(n, np.int64)  # bytes of the payload kept (data[:dlc] etc.)
-
-    classic = np.flatnonzero((types == CAN_MESSAGE) | (types == CAN_MESSAGE2))
-    if classic.size:
-        p = pay[classic]
-        cid = _u32(u8, p + 4)
-        fl = u8[p + 2].astype(np.int64)
-        rtr = (fl & 0x80) != 0
-        ids[classic] = cid & 0x1FFFFFFF
-        flags[classic] = np.where(cid & CAN_MSG_EXT, _EXT, 0) | np.where(rtr, _RTR, 0)
-        length[classic] = np.where(rtr, 0, np.minimum(u8[p + 3], 8))
-        data[classic] = _gather(u8, p + 8, 8)
-    err = np.flatnonzero(types == CAN_ERROR_EXT)
-    if err.size:
-        p = pay[err]
-        cid = _u32(u8, p + 16)
-        ids[err] = cid & 0x1FFFFFFF
-        flags[err] = np.where(cid & CAN_MSG_EXT, _EXT, 0) | _ERR
-        length[err] = np.minimum(u8[p + 10], 8)
-        data[err] = _gather(u8, p + 24, 8)
-    fd = np.flatnonzero(types == CAN_FD_MESSAGE)
-    if fd.size:
-        p = pay[fd]
-        cid = _u32(u8, p + 4)
-        rtr = (u8[p + 2] & 0x80) != 0
-        ids[fd] = cid & 0x1FFFFFFF
-        flags[fd] = (np.where(cid & CAN_MSG_EXT, _EXT, 0) | np.where(rtr, _RTR, 0)
-                     | np.where(u8[p + 13] & 1, _FD, 0))
-        length[fd] = np.where(rtr, 0, np.minimum(u8[p + 14], 64))
-        data[fd] = _gather(u8, p + 20, 8)
-    fd64 = np.flatnonzero(types == CAN_FD_MESSAGE_64)
-    if fd64.size:
-        p = pay[fd64]
-        cid = _u32(u8, p + 4)
-        fdf = _u32(u8, p + 12)
-        rtr = (fdf & 0x0010) != 0
-        ids[fd64] = cid & 0x1FFFFFFF
-        flags[fd64] = (np.where(cid & CAN_MSG_EXT, _EXT, 0) | np.where(rtr, _RTR, 0)
-                       | np.where(fdf & 0x1000, _FD, 0))
-        valid = u8[p + 2].astype(np.int64)
-        # python-can: data[:min(valid, field)] zero-padded (ljust) to valid bytes (issue 1905)
-        q = starts[fd64]
-        osize = _u32(u8, q + 8)
-        hsize = _gather(u8, q + 4, 2).copy().view("<u2").reshape(-1).astype(np.int64)
-        ext = u8[p + 35].astype(np.int64)
-        field = np.minimum(valid, np.where(ext > 0, ext, osize) - hsize - 40)
-        length[fd64] = np.where(rtr, 0, valid)
-        got = _gather(u8, p + 40, 8)
-        data[fd64] = np.where(np.arange(8) < field[:, None], got, 0)
-    keep8 = np.minimum(length, 8)
-    data[np.arange(8)[None, :] >= keep8[:, None]] = 0
-    dlc[:] = length
-    return BlfRead(t, ids, data, dlc, flags, hdr, objects, complete and ok)
+    del raw
+    pieces, complete = _walk(stream)
+    if pieces.cols:
+        tflags, ts, ids, flags, length, data = (np.concatenate(c) if len(pieces.cols) > 1 else c[0]
+                                                for c in zip(*pieces.cols))
+    else:
+        tflags, ts = np.zeros(0, np.uint32), np.zeros(0, np.uint64)
+        ids = flags = length = np.zeros(0, np.int64)
+        data = np.zeros((0, 8), np.uint8)
+    t = _timestamps(tflags, ts, hdr.start_timestamp)
+    return BlfRead(t, ids, data, length, flags, hdr, pieces.objects, complete and ok)
 
 
 # --------------------------------------------------------------------------- writer
