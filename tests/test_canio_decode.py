@@ -276,6 +276,9 @@ def test_bulk_decode_bit_identical_through_logs(db, cmap, generated, suffix):
     frames_, paths = generated
     arr = read_log(paths[suffix])
     assert len(arr.t) == len(frames_)
+    ref = read_log(paths[suffix], reader="python-can")  # the vectorised BLF reader equals python-can's
+    for name, x, y in zip(arr._fields, arr, ref):
+        assert x.dtype == y.dtype and x.tobytes() == y.tobytes(), name
     # payloads survive the log format
     for i in (0, 1, 500, len(frames_) - 1):
         f = frames_[i]

@@ -318,3 +318,17 @@ def test_numpy_blf_writer_ext_remote_short_dlc(tmp_path):
     slow = write_messages(msgs, tmp_path / "slow.blf")
     assert fast.read_bytes() == slow.read_bytes()
     assert_identical(read_log(fast), read_log(slow, reader="python-can"))
+
+
+def test_replay_of_a_truncated_blf_warns_and_stops_early(rt_log, rt_estimator, tmp_path, caplog):
+    from fsae_wheelload.replay import replay_logs
+
+    cut = tmp_path / "half.blf"
+    raw = rt_log.read_bytes()
+    cut.write_bytes(raw[: len(raw) // 2])
+    whole = replay_logs([rt_log], rt_estimator)
+    with caplog.at_level(logging.WARNING, logger="fsae_wheelload.canio.logs"):
+        half = replay_logs([cut], rt_estimator)
+    assert any(f"{cut}: truncated BLF" in r.getMessage() for r in caplog.records)
+    assert 0 < half.n < whole.n
+    np.testing.assert_array_equal(half.estimate.fz[: half.n - 5], whole.estimate.fz[: half.n - 5])

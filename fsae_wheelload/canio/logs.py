@@ -27,7 +27,7 @@ naming the file.
 Writing: :func:`write_messages` writes ``can.Message`` lists through ``can.Logger`` (the
 writer for the file's suffix); :func:`write_frames` writes arrays (the simulator's
 datasets), ``.blf`` with the numpy writer (byte-identical to python-can's ``BLFWriter``,
-~5x faster), other formats through python-can's writers.
+3-5x faster), other formats through python-can's writers.
 """
 
 from __future__ import annotations

@@ -1,11 +1,18 @@
-"""Replay throughput: `fsae-wheelload replay`'s pipeline vs a naive per-frame loop, same run, same log.
+"""Replay throughput by stage, on this machine: the log reader alone (vectorised and python-can's),
+the bulk decode, the physics replay and the model replay (each with both readers: the
+python-can rows are the pipeline before the vectorised reader), and a naive per-frame loop.
 
-    python -m tools.bench.bench_replay [--frames 1000000] [--log out/bench/replay_1M.blf] [--naive-frames N]
+    python -m tools.bench.bench_replay [--frames 1000000] [--log out/bench/replay_1M.blf]
+        [--model-frames 200000] [--no-model] [--naive-frames 20000] [--repeat 2]
 
-Ours: read_log -> decode_bulk (vectorised per ID) -> windows_from_streams -> Estimator in
-20k-row batches -> CSV. Naive: ``for msg in can.LogReader(f): db.decode_message(...)`` with a
-per-sample estimate (one 1-row Estimator call per Dampers frame). The log is the synthetic
-FS-car log (fsae_wheelload.demo.synthetic_messages) looped to >= --frames frames.
+Stages: read_log (``reader="auto"``: canio/blf.py's numpy reader; ``"python-can"``: one
+``can.Message`` per frame) -> decode_bulk (vectorised per ID) -> windows_from_streams ->
+Estimator in 20k-row batches. "replay" is `replay_logs` end to end (no CSV; the CSV write is
+timed on its own). The model replay runs on the first ``--model-frames`` frames (a log of its
+own) because it is ~20x slower. Naive: ``for msg in can.LogReader(f): db.decode_message(...)``
+with a 1-row estimate per Dampers frame, on the first ``--naive-frames`` frames. Each figure is
+the best of ``--repeat`` runs; frames/s is frames of the log per wall second.
+The log is the synthetic FS-car log (fsae_wheelload.demo.synthetic_messages) looped to >= --frames.
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ from pathlib import Path
 import can
 import numpy as np
 
+READERS = ("auto", "python-can")
+
 
 def machine() -> str:
     cpu = platform.processor() or "?"
@@ -33,20 +42,17 @@ def machine() -> str:
     return f"{platform.platform()}; CPU {cpu}; {os.cpu_count()} cores; Python {platform.python_version()}"
 
 
-def make_log(est, path: Path, frames: int) -> Path:
+def make_log(est, path: Path, frames: int, exact: bool = False) -> Path:
+    """The 40 s synthetic log repeated (shifted by 40 s each time) to >= ``frames`` frames
+    (``exact``: its first ``frames`` frames)."""
+    from fsae_wheelload.canio.logs import frames_to_arrays, write_frames
     from fsae_wheelload.demo import synthetic_messages
 
-    base = synthetic_messages(est, duration=40.0, seed=7)
-    period = 40.0
-    with can.Logger(str(path)) as lg:
-        n, k = 0, 0
-        while n < frames:
-            for m in base:
-                lg.on_message_received(can.Message(timestamp=m.timestamp + k * period, arbitration_id=m.arbitration_id,
-                                                   is_extended_id=False, dlc=m.dlc, data=m.data))
-            n += len(base)
-            k += 1
-    return path
+    base = frames_to_arrays(synthetic_messages(est, duration=40.0, seed=7))
+    reps = -(-frames // base.t.size)
+    t = (base.t[None, :] + 40.0 * np.arange(reps)[:, None]).reshape(-1)
+    k = frames if exact else t.size
+    return write_frames(path, t[:k], np.tile(base.ids, reps)[:k], np.tile(base.data, (reps, 1))[:k])
 
 
 def naive(est, db, path: Path, limit: int | None) -> tuple[int, int, float, float]:
@@ -99,41 +105,94 @@ def naive(est, db, path: Path, limit: int | None) -> tuple[int, int, float, floa
     return n, n_est, time.perf_counter() - t0, (t_last - t_first)
 
 
+def best(fn, repeat: int) -> tuple[float, object]:
+    """Best wall time of ``repeat`` calls, and the last result."""
+    wall, out = float("inf"), None
+    for _ in range(max(1, repeat)):
+        t0 = time.perf_counter()
+        out = fn()
+        wall = min(wall, time.perf_counter() - t0)
+    return wall, out
+
+
+def replay_rate(paths, est, reader: str, repeat: int) -> tuple[float, object]:
+    from fsae_wheelload.canio.logs import READER_ENV_VAR
+    from fsae_wheelload.replay import replay_logs
+
+    old = os.environ.get(READER_ENV_VAR)
+    os.environ[READER_ENV_VAR] = reader  # replay_logs -> read_log takes the reader from here
+    try:
+        return best(lambda: replay_logs(paths, est), repeat)
+    finally:
+        if old is None:
+            os.environ.pop(READER_ENV_VAR, None)
+        else:
+            os.environ[READER_ENV_VAR] = old
+
+
+def row(label: str, frames: int, wall: float, log_s: float | None = None) -> str:
+    rt = f", {log_s / wall:7.1f}x real time" if log_s else ""
+    return f"{label:<34}{frames:>9} frames {wall:8.3f} s {frames / wall:>13,.0f} frames/s{rt}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=1_000_000)
     ap.add_argument("--log", type=Path, default=Path("out/bench/replay_1M.blf"))
-    ap.add_argument("--model", action="store_true", help="use the ONNX model if present (default: physics only)")
-    ap.add_argument("--naive-frames", type=int, help="limit the naive loop to the first N frames (extrapolated)")
+    ap.add_argument("--model-frames", type=int, default=200_000)
+    ap.add_argument("--no-model", action="store_true", help="skip the model replay")
+    ap.add_argument("--naive-frames", type=int, default=20_000, help="frames of the naive loop (0: skip)")
+    ap.add_argument("--repeat", type=int, default=2)
     a = ap.parse_args()
     from fsae_wheelload.canio.database import load_database
+    from fsae_wheelload.canio.decode import decode_bulk
+    from fsae_wheelload.canio.logs import read_log
     from fsae_wheelload.estimator import build_estimator
-    from fsae_wheelload.replay import replay_logs, write_csv
+    from fsae_wheelload.replay import write_csv
 
-    est = build_estimator("models/fs_car/vehicle.toml", physics_only=not a.model)
+    est = build_estimator("models/fs_car/vehicle.toml", physics_only=True)
     db = load_database()
     a.log.parent.mkdir(parents=True, exist_ok=True)
-    if not a.log.is_file():
-        t0 = time.perf_counter()
-        make_log(est, a.log, a.frames)
-        print(f"generated {a.log} in {time.perf_counter() - t0:.1f} s")
-    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
-    print(f"backend: {est.backend_name}")
-    t0 = time.perf_counter()
-    r = replay_logs([a.log], est)
-    t_est = time.perf_counter() - t0
+    model_log = a.log.with_name(a.log.stem + f"_first{a.model_frames}.blf")
+    for path, n in ((a.log, a.frames), (model_log, a.model_frames)):
+        if not path.is_file() and not (path is model_log and a.no_model):
+            t0 = time.perf_counter()
+            make_log(est, path, n, exact=path is model_log)
+            print(f"generated {path} in {time.perf_counter() - t0:.1f} s")
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f} (before the runs)")
+    print(f"log: {a.log} ({a.log.stat().st_size / 1e6:.1f} MB); best of {a.repeat}")
+    arr = None
+    for rd in READERS:
+        wall, arr = best(lambda rd=rd: read_log(a.log, reader=rd), a.repeat)
+        print(row(f"read_log ({rd})", arr.t.size, wall))
+    wall, _ = best(lambda: decode_bulk(arr.t, arr.ids, arr.data, arr.dlc, flags=arr.flags, db=db,
+                                       channel_map=est.channel_map), a.repeat)
+    print(row("decode_bulk", arr.t.size, wall))
+    rates = {}
+    for rd in READERS:
+        wall, r = replay_rate([a.log], est, rd, a.repeat)
+        rates[("physics", rd)] = r.frames / wall
+        print(row(f"replay physics ({rd} reader)", r.frames, wall, float(r.t[-1] - r.t[0])))
     with tempfile.TemporaryDirectory() as d:
-        write_csv(r, Path(d) / "est.csv")
-    wall = time.perf_counter() - t0
-    log_s = float(r.t[-1] - r.t[0])
-    print(f"ours : {r.frames} frames, {r.n} estimates in {wall:.2f} s ({t_est:.2f} s without the CSV): "
-          f"{r.frames / wall:,.0f} frames/s, {log_s / wall:.1f}x real time")
-    n, n_est, nwall, nlog = naive(est, db, a.log, a.naive_frames)
-    scale = r.frames / n
-    print(f"naive: {n} frames, {n_est} estimates in {nwall:.2f} s: {n / nwall:,.0f} frames/s, "
-          f"{nlog / nwall:.1f}x real time" + (f" (first {n} frames; whole log extrapolated {nwall * scale:.1f} s)"
-                                              if n < r.frames else ""))
-    print(f"speed-up: {(n / nwall) and (r.frames / wall) / (n / nwall):.1f}x the naive loop")
+        wall, _ = best(lambda: write_csv(r, Path(d) / "est.csv"), 1)
+    print(row(f"  + CSV ({r.n} rows)", r.frames, wall))
+    if not a.no_model:
+        mest = build_estimator("models/fs_car/vehicle.toml")
+        if mest.backend_name == "physics":
+            print("model replay: no model loaded (models/fs_car/damper_b_pinn.onnx missing or unusable)")
+        else:
+            for rd in READERS:
+                wall, r = replay_rate([model_log], mest, rd, a.repeat)
+                rates[("model", rd)] = r.frames / wall
+                print(row(f"replay {mest.backend_name} ({rd} reader)", r.frames, wall, float(r.t[-1] - r.t[0])))
+    for kind in ("physics", "model"):
+        if (kind, "auto") in rates:
+            print(f"{kind} replay: vectorised reader {rates[(kind, 'auto')] / rates[(kind, 'python-can')]:.2f}x "
+                  f"the python-can reader")
+    if a.naive_frames:
+        n, _n_est, nwall, nlog = naive(est, db, a.log, a.naive_frames)
+        print(row("naive per-frame loop (physics)", n, nwall, nlog)
+              + f"; replay physics is {rates[('physics', 'auto')] / (n / nwall):.0f}x it")
 
 
 if __name__ == "__main__":
