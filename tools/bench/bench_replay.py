@@ -132,7 +132,7 @@ def replay_rate(paths, est, reader: str, repeat: int) -> tuple[float, object]:
 
 def row(label: str, frames: int, wall: float, log_s: float | None = None) -> str:
     rt = f", {log_s / wall:7.1f}x real time" if log_s else ""
-    return f"{label:<34}{frames:>9} frames {wall:8.3f} s {frames / wall:>13,.0f} frames/s{rt}"
+    return f"{label:<42}{frames:>9} frames {wall:8.3f} s {frames / wall:>13,.0f} frames/s{rt}"
 
 
 def main() -> None:
