@@ -49,6 +49,7 @@ raised, or non-finite output).
 from __future__ import annotations
 
 import logging
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -75,6 +76,8 @@ _MODE_MODEL = int(EstimatorMode.MODEL)
 _MODE_PHYS = int(EstimatorMode.PHYSICS_FALLBACK)
 _MODE_DEG = int(EstimatorMode.DEGRADED)
 _MODE_NONE = int(EstimatorMode.NO_OUTPUT)
+# Channels the rule's "usable" test reads: a tracker-invalid one sends the row down the reference path.
+_RULE_CHANNELS = frozenset(DAMPER_CHANNELS + ("rack",) + ACCEL_CHANNELS + GYRO_CHANNELS + ("speed",))
 
 
 @dataclass(frozen=True)
@@ -139,7 +142,8 @@ class Estimator:
 
     def __init__(self, vehicle: Vehicle, lut: LookupTable, backend: Backend | None = None,
                  channel_map: ChannelMap | None = None, *, physics: PhysicsBackend | None = None,
-                 degraded_sigma_factor: float = 3.0, model_unavailable_reason: str | None = None) -> None:
+                 degraded_sigma_factor: float = 3.0, model_unavailable_reason: str | None = None,
+                 fused: Any = None) -> None:
         self.vehicle, self.lut = vehicle, lut
         self.channel_map = channel_map if channel_map is not None else ChannelMap.default()
         self.linkage = LinkageModel(vehicle, lut)
@@ -153,6 +157,15 @@ class Estimator:
         self.last_model_error: str | None = None
         self.physics_errors = 0
         self._last_log = -1e9
+        # The fused per-trigger graph (fsae_wheelload.fused): None = look beside the model file,
+        # False = never (the reference path for every row).
+        self.fused, self.fused_reason = (None, "disabled") if fused is False else (
+            (fused, None) if fused is not None else _find_fused(self.model, vehicle, lut))
+        self.fused_rows = 0  # triggers answered by the fused fast path
+        self.fused_errors = 0
+        t = self.lut
+        self._range = ([float(a) for a in t.xd_min], [float(b) for b in t.xd_max], float(t.xa_min[0]),
+                       float(t.xa_max[0]))
 
     @property
     def backend_name(self) -> str:
@@ -194,10 +207,59 @@ class Estimator:
             log.warning(text)
 
     # ------------------------------------------------------------------ estimate
+    def _estimate_fused_row(self, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:
+        """The common live case in one onnxruntime call, or None for the reference path.
+
+        Taken only where the rule's answer is MODEL without a doubt: no rule channel invalid in
+        the tracker, every model input finite and inside the table (the graph's model_valid, then
+        the rule's exact bounds on damper and rack travel), finite output with sigma >= 0. Then
+        mode MODEL and stale bits = the tracker's bitmask, as `estimate` gives; anything else
+        (NaN, stale, out of range, a failing graph) goes through the reference path unchanged.
+        """
+        if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
+            return None
+        f = self.fused
+        b = f.sensors[0]
+        b[0:4] = w.x_d[0]
+        b[4:8] = w.v_d[0]
+        b[8] = w.x_a[0]
+        b[9:12] = w.accel[0]
+        b[12:15] = w.gyro[0]
+        b[15] = w.speed[0]
+        b[16:20] = w.upright_accel[0]
+        b[20:24] = w.wheel_speed[0]
+        f.dpc_prev[0] = w.dpc_prev[0]
+        try:
+            out = f.run_row()
+        except Exception as e:  # noqa: BLE001 - the reference path decides (and logs the model's own failure)
+            self.fused_errors += 1
+            self._log_model(f"fused graph {f.path} raised ({type(e).__name__}: {e}); reference path")
+            return None
+        if not out["model_valid"][0]:
+            return None
+        lo, hi, alo, ahi = self._range
+        x = b[0:4].tolist()
+        xa = float(b[8])
+        if not (lo[0] <= x[0] <= hi[0] and lo[1] <= x[1] <= hi[1] and lo[2] <= x[2] <= hi[2]
+                and lo[3] <= x[3] <= hi[3] and alo <= xa <= ahi):
+            return None
+        mu = out["fz_mean"][0].tolist()
+        sd = out["fz_sigma"][0].tolist()
+        if not (math.isfinite(sum(mu) + sum(sd)) and min(sd) >= 0.0):
+            return None
+        self.fused_rows += 1
+        bits = 0 if status is None else int(status.bitmask)
+        return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
+                              out["fz_phys"].astype(np.float64), self.backend_name, w.t)
+
     def estimate(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None = None
                  ) -> EstimateResult:
         """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
         n = window.n
+        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity):
+            res = self._estimate_fused_row(window, validity_status)
+            if res is not None:
+                return res
         bits, invalid = _invalid_masks(validity_status, n)
         bits = bits.copy()
         nan_bit = int(StaleBits.NAN_INPUT)
@@ -295,7 +357,31 @@ class Estimator:
     def describe(self) -> dict[str, Any]:
         return {"backend": self.backend_name, "model_errors": self.model_errors,
                 "model_bad_output": self.model_bad_output, "last_model_error": self.last_model_error,
-                "model_unavailable_reason": self.model_unavailable_reason}
+                "model_unavailable_reason": self.model_unavailable_reason,
+                "fused": str(self.fused.path) if self.fused is not None else None, "fused_reason": self.fused_reason,
+                "fused_rows": self.fused_rows, "fused_errors": self.fused_errors}
+
+
+def _find_fused(model: Backend | None, vehicle: Vehicle, lut: LookupTable) -> tuple[Any, str | None]:
+    """(FusedGraph, None) for the fused file beside the model's network, or (None, why not).
+
+    The file must have been made from that very network file (``network_sha256``), so a
+    retrained network with a stale fused file keeps the reference path, with a warning."""
+    path = getattr(model, "path", None)
+    if model is None or path is None:
+        return None, "no model file"
+    try:
+        from .fused import FusedGraph, fused_path
+    except ImportError as e:
+        return None, f"fused graph unavailable ({e})"
+    fp = fused_path(path)
+    if not fp.is_file():
+        return None, f"{fp} not found (export it: python -m tools.train.physics_graph --model {path})"
+    try:
+        return FusedGraph(fp, vehicle, lut, network_path=path), None
+    except Exception as e:  # noqa: BLE001 - ModelError or onnxruntime's own: never fatal, the reference path works
+        log.warning("fused graph not used: %s", e)
+        return None, str(e)
 
 
 # ---------------------------------------------------------------------- construction helpers

@@ -22,6 +22,7 @@ vehicle and table, and otherwise the estimator keeps its reference path.
 from __future__ import annotations
 
 import hashlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -54,3 +55,75 @@ def sensor_rows(w) -> np.ndarray:
     return np.concatenate([w.x_d, w.v_d, w.x_a[:, None], w.accel, w.gyro, w.speed[:, None], w.upright_accel,
                            w.wheel_speed],
                           axis=1).astype(np.float64)
+
+
+class FusedGraph:
+    """The fused ONNX file run with onnxruntime: ``run`` for batches, ``run_row`` for one trigger.
+
+    ``run_row`` reads the preallocated float64 buffers ``sensors`` (1, N_SENSORS) and
+    ``dpc_prev`` (1, DPC_DIM) - the caller writes them in place - and writes the outputs
+    into preallocated arrays through an IOBinding: no feed dict, no allocation per trigger.
+    Any mismatch with the runtime (format, sensor layout, feature order, vehicle, table, the
+    network file it was made from) raises `model.ModelError` naming the file.
+    """
+
+    def __init__(self, path: str | Path, vehicle, lut, network_path: str | Path | None = None, threads: int = 1):
+        import onnxruntime as ort
+
+        from .features import FEATURE_NAMES
+        from .model import ModelError, _session, lut_hash
+        from .window import DPC_DIM
+
+        self.path = p = Path(path)
+        self.sess, meta = _session(p, threads)
+        self.meta = meta = dict(meta)
+        need = ("fused_format_version", "sensor_names", "feature_names", "vehicle_hash", "lut_hash", "n_samples")
+        missing = [k for k in need if k not in meta]
+        if missing:
+            raise ModelError(f"{p}: fused-graph metadata lacks {', '.join(missing)} (not a fused fsae-wheelload model?)")
+        if meta["fused_format_version"] != str(FUSED_FORMAT_VERSION):
+            raise ModelError(f"{p}: fused format {meta['fused_format_version']}, this runtime reads {FUSED_FORMAT_VERSION}")
+        if tuple(json.loads(meta["sensor_names"])) != SENSOR_NAMES:
+            raise ModelError(f"{p}: sensor layout differs from this runtime's: re-export it "
+                             f"(`python -m tools.train.physics_graph --model {network_path or '...'}`)")
+        if tuple(json.loads(meta["feature_names"])) != FEATURE_NAMES:
+            raise ModelError(f"{p}: feature names/order differ from this runtime: re-export it")
+        if meta["vehicle_hash"] != vehicle.file_hash:
+            raise ModelError(f"{p}: made for vehicle hash {meta['vehicle_hash']}, {vehicle.path} has {vehicle.file_hash}")
+        if meta["lut_hash"] != lut_hash(lut):
+            raise ModelError(f"{p}: made with lookup-table hash {meta['lut_hash']}, the table has {lut_hash(lut)}")
+        if network_path is not None:
+            h = file_sha256(network_path)
+            if meta.get("network_sha256") != h:
+                raise ModelError(f"{p}: made from a network with sha256 {meta.get('network_sha256')}, but "
+                                 f"{network_path} has {h}: stale, re-export it "
+                                 f"(`python -m tools.train.physics_graph --model {network_path}`)")
+        inputs = {i.name for i in self.sess.get_inputs()}
+        if inputs != {"sensors", "dpc_prev"}:
+            raise ModelError(f"{p}: graph inputs {sorted(inputs)}, this runtime feeds sensors and dpc_prev")
+        outputs = tuple(o.name for o in self.sess.get_outputs())
+        if outputs != FUSED_OUTPUTS:
+            raise ModelError(f"{p}: graph outputs {outputs}, expected {FUSED_OUTPUTS}")
+        self.n_samples = int(meta["n_samples"])
+        self.sensors = np.zeros((1, N_SENSORS))
+        self.dpc_prev = np.zeros((1, DPC_DIM))
+        self.out = {n: np.zeros((1, 4), np.float32) for n in ("fz_mean", "fz_sigma", "fz_phys")}
+        self.out["in_range"] = np.zeros((1, 4), bool)
+        self.out["model_valid"] = np.zeros(1, bool)
+        b = self.sess.io_binding()
+        b.bind_cpu_input("sensors", self.sensors)  # bound by reference: the buffers are written in place
+        b.bind_cpu_input("dpc_prev", self.dpc_prev)
+        for n, a in self.out.items():
+            b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
+        self._binding = b
+
+    def run(self, sensors: np.ndarray, dpc_prev: np.ndarray) -> dict[str, np.ndarray]:
+        """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64 rows."""
+        out = self.sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
+                                   "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64)})
+        return dict(zip(FUSED_OUTPUTS, out))
+
+    def run_row(self) -> dict[str, np.ndarray]:
+        """One row from the bound buffers; the returned arrays are overwritten by the next call."""
+        self.sess.run_with_iobinding(self._binding)
+        return self.out

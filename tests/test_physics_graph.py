@@ -23,13 +23,13 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from fsae_wheelload.features import FEATURE_NAMES, FEATURE_UNITS, model_inputs, sensor_state  # noqa: E402
-from fsae_wheelload.fused import FUSED_OUTPUTS, N_SENSORS, SENSOR_NAMES, sensor_rows  # noqa: E402
-from fsae_wheelload.physics.equilibrium import LinkageModel  # noqa: E402
-from fsae_wheelload.physics.lut import lut_for  # noqa: E402
-from fsae_wheelload.physics.vehicle import load_vehicle  # noqa: E402
-from fsae_wheelload.window import DPC_DIM, SensorWindow  # noqa: E402
-from tools.train.physics_graph import PHYSICS_GRAPH_OUTPUTS, export_fused, export_physics, noise_bank  # noqa: E402
+from fsae_wheelload.features import FEATURE_NAMES, FEATURE_UNITS, model_inputs, sensor_state
+from fsae_wheelload.fused import FUSED_OUTPUTS, N_SENSORS, SENSOR_NAMES, sensor_rows
+from fsae_wheelload.physics.equilibrium import LinkageModel
+from fsae_wheelload.physics.lut import lut_for
+from fsae_wheelload.physics.vehicle import load_vehicle
+from fsae_wheelload.window import DPC_DIM, SensorWindow
+from tools.train.physics_graph import PHYSICS_GRAPH_OUTPUTS, export_fused, export_physics, noise_bank
 
 REPO = Path(__file__).resolve().parent.parent
 MODELS = REPO / "models"

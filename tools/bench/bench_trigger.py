@@ -1,11 +1,17 @@
 """The service's own cost per frame and per trigger, without a bus or other threads.
 
-    python -m tools.bench.bench_trigger [--model]        # physics-only unless --model
+    python -m tools.bench.bench_trigger [--frames N]
 
 Feeds the shipped demo log's frames straight into `EstimatorService.handle` (what the
 Notifier thread calls on a logger) and times each call: the latency floor of the live loop
 on this CPU, free of the in-process virtual bus (which deep-copies every frame per
 receiver) and of feeder/reader threads sharing the GIL (`bench_latency` measures that).
+
+Three services in one run, frame by frame interleaved (so a load change on a shared machine
+hits all of them alike and the ratios hold): physics-only; the model by the reference path
+(`features.model_inputs` + `OnnxBackend`, fused=False); the model by the fused per-trigger
+graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says how many
+triggers the fast path answered (the rest went down the reference path by the rule).
 """
 
 from __future__ import annotations
@@ -16,37 +22,67 @@ import time
 import can
 import numpy as np
 
-from fsae_wheelload.estimator import build_estimator
+from fsae_wheelload.estimator import Estimator, build_estimator
 from fsae_wheelload.service import EstimatorService, ServiceConfig
 from tools.bench.machine import machine_line
 
 DEMO = "models/fs_car/demo/autocross_demo.blf"
+VEHICLE = "models/fs_car/vehicle.toml"
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--model", action="store_true", help="with the shipped ONNX Damper-B-PINN")
+def _stats(us: np.ndarray) -> str:
+    return f"p50 {np.median(us):7.1f} us  p99 {np.percentile(us, 99):7.1f} us  max {us.max():8.1f} us"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30000)
-    a = ap.parse_args()
-    est = build_estimator("models/fs_car/vehicle.toml", physics_only=not a.model)
+    a = ap.parse_args(argv)
+    fused = build_estimator(VEHICLE)
+    if fused.model is None:
+        raise SystemExit(f"no model: {fused.model_unavailable_reason}")
+    ref = Estimator(fused.vehicle, fused.lut, fused.model, fused.channel_map, fused=False)
+    phys = build_estimator(VEHICLE, physics_only=True)
+    runs = {"physics": phys, "model, reference path": ref, "model, fused graph": fused}
+    if fused.fused is None:
+        print(f"fused graph unavailable: {fused.fused_reason}")
+        del runs["model, fused graph"]
     # Log timestamps are not wall-clock: no deadline applies, every trigger is estimated.
-    svc = EstimatorService(est, config=ServiceConfig(stats_interval_s=0))
+    svcs = {k: EstimatorService(e, config=ServiceConfig(stats_interval_s=0)) for k, e in runs.items()}
     msgs = list(can.LogReader(DEMO))[: a.frames]
     warm = len(msgs) // 10
     for m in msgs[:warm]:
-        svc.handle(m)
-    trig_id = svc.db.get_message_by_name(svc.assembler.trigger).frame_id
-    trig, other = [], []
+        for s in svcs.values():
+            s.handle(m)
+    any_svc = next(iter(svcs.values()))
+    trig_id = any_svc.db.get_message_by_name(any_svc.assembler.trigger).frame_id
+    trig = {k: [] for k in svcs}
+    other = {k: [] for k in svcs}
+    rows0 = fused.fused_rows
+    pc = time.perf_counter
     for m in msgs[warm:]:
-        t0 = time.perf_counter()
-        svc.handle(m)
-        (trig if m.arbitration_id == trig_id else other).append(time.perf_counter() - t0)
+        is_trig = m.arbitration_id == trig_id
+        for k, s in svcs.items():
+            t0 = pc()
+            s.handle(m)
+            (trig if is_trig else other)[k].append(pc() - t0)
     print(machine_line())
-    for name, ts in (("trigger frame (decode + window + estimate + encode)", trig), ("other frame", other)):
-        us = np.array(ts) * 1e6
-        print(f"{est.backend_name:>14} {name:52} n={len(us):6d} p50 {np.median(us):7.1f} us  "
-              f"p99 {np.percentile(us, 99):7.1f} us  max {us.max():8.1f} us")
+    print(f"demo log {DEMO}: {len(msgs) - warm} frames timed after {warm} warm-up frames; "
+          f"{len(trig[next(iter(trig))])} triggers")
+    base = {k: np.median(np.array(v)) for k, v in trig.items()}
+    for k in svcs:
+        us = np.array(trig[k]) * 1e6
+        ratio = f"  x{base['model, reference path'] / base[k]:.2f} vs reference model" if k != "physics" else ""
+        print(f"{k:>22}  trigger frame (decode + window + estimate + encode) n={len(us):6d} {_stats(us)}{ratio}")
+    for k in svcs:
+        print(f"{k:>22}  other frame   {_stats(np.array(other[k]) * 1e6)}")
+    if fused.fused is not None:
+        n = len(trig["model, fused graph"])
+        print(f"fused graph {fused.fused.path} ({fused.fused.n_samples} MC samples, constant bank): "
+              f"{fused.fused_rows - rows0} of {n} triggers by the fast path; modes "
+              f"{dict(svcs['model, fused graph'].stats.mode_counts)}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

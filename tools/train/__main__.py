@@ -19,12 +19,15 @@ import torch
 
 from fsae_wheelload import metrics
 from fsae_wheelload.features import ModelInputs
+from fsae_wheelload.fused import file_sha256, fused_path
 from fsae_wheelload.model import OnnxBackend, lut_hash
+from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
 
 from . import data as D
 from .export import export_onnx
+from .physics_graph import export_fused
 from .train import TrainConfig, default_config, fit
 
 
@@ -88,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
                 training_data_hash=dhash, extra={"version": f"damper_b_pinn-{time.strftime('%Y%m%d')}-s{args.seed}",
                                                  "vehicle": vehicle.name})
     size = Path(args.out).stat().st_size
+    # The fused per-trigger graph (physics + this network + a constant noise bank), written beside it.
+    fused = export_fused(args.out, LinkageModel(vehicle, lut), n_samples=args.n_samples, seed=args.seed)
+    print(f"exported {fused} (fused per-trigger graph, network sha256 {file_sha256(args.out)})", flush=True)
     print(f"exported {args.out} ({size / 1024:.0f} KiB), {hist['steps']} steps, {hist['stopped']}, "
           f"best val RMSE {hist['best_val_rmse']:.1f} N [{time.time() - t0:.0f} s]", flush=True)
     test = evaluate_test(args.out, vehicle, lut, by["test"], args.seed)
@@ -176,7 +182,13 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         f"{f(hist.get('sigma_vert'))} N."),
         (f"* Prediction: {args.n_samples} MC samples (NS-Dropout noise + local-reparameterisation noise, drawn "
         "by the caller with a seeded numpy Generator and fed as graph inputs); sigma = sqrt(var of samples + "
-        "mean aleatoric variance + sigma_data^2)."), "",
+        "mean aleatoric variance + sigma_data^2)."),
+        (f"* Live (and fused batch) path: `{fused_path(args.out).name}` is this network wrapped with the linkage "
+         f"physics in one ONNX graph (`tools.train.physics_graph`, parity-tested against the numpy reference), "
+         f"with the MC noise as a constant bank of {args.n_samples} draws (numpy default_rng({args.seed})) fixed "
+         "at export and shared by every row and trigger: the estimate is a deterministic function of the "
+         "inputs (no MC jitter between triggers); its `network_sha256` ties it to this file, and the runtime "
+         "keeps the reference path if they disagree."), "",
         "## Data", "",
         (f"* Source: `{args.data}` ({len(segs)} segments of vehicle `{vehicle.name}`"
         f"{'' if not args.all_vehicles else ', all vehicles'}), read with read_log -> decode_bulk -> "

@@ -1,0 +1,120 @@
+"""The live fast path (one fused onnxruntime call per trigger) keeps the estimator's rule exactly.
+
+Two estimators on the same frames through the live service: the fused one and the reference
+path (``fused=False``) whose ONNX backend is fed the fused file's own constant noise bank, so
+the two differ only by float32 round-off of the physics. Every trigger must give the same
+mode and stale bits, Fz / sigma / physics Fz within 0.5 N + 1e-4 relative, under every
+fault case of tests/test_faults.py (stale, NaN, stuck, out of range, combinations) and
+back; the fast path must answer exactly the MODEL triggers.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("onnxruntime")
+
+from test_faults import CASES, _mutate
+
+from fsae_wheelload.canio.encode import EstimatorMode
+from fsae_wheelload.estimator import Estimator
+from fsae_wheelload.fused import FusedGraph, fused_path
+from fsae_wheelload.model import ModelError, OnnxBackend
+from fsae_wheelload.service import EstimatorService
+
+REPO = Path(__file__).resolve().parent.parent
+NETWORK = REPO / "models" / "fs_car" / "damper_b_pinn.onnx"
+FUSED = fused_path(NETWORK)
+pytestmark = pytest.mark.skipif(not FUSED.is_file(), reason="no shipped fused graph")
+
+
+class _BankRng:
+    """Stands in for OnnxBackend's Generator: hands out the fused file's constant bank."""
+
+    def __init__(self, noise: np.ndarray, wnoise: np.ndarray, sigma: float):
+        self.noise, self.wnoise, self.sigma = noise / np.float32(sigma), wnoise, sigma
+
+    def standard_normal(self, shape, dtype=np.float32):
+        src = self.noise if shape[2] == self.noise.shape[2] else self.wnoise
+        assert src.shape[0] == shape[0]
+        return np.broadcast_to(src, shape).astype(dtype)
+
+
+@pytest.fixture(scope="module")
+def pair(rt_estimator):
+    v, lut = rt_estimator.vehicle, rt_estimator.lut
+    fast = Estimator(v, lut, OnnxBackend(NETWORK, v, lut), rt_estimator.channel_map)
+    assert fast.fused is not None, fast.fused_reason
+    meta = fast.fused.meta
+    from tools.train.physics_graph import noise_bank
+
+    k = int(meta["n_samples"])
+    be = OnnxBackend(NETWORK, v, lut, n_samples=k)
+    noise, wnoise = noise_bank(k, be.noise_dim, be.wnoise_dim, be.noise_sigma, int(meta["noise_bank_seed"]))
+    be.rng = _BankRng(noise, wnoise, be.noise_sigma)
+    ref = Estimator(v, lut, be, rt_estimator.channel_map, fused=False)
+    assert ref.fused is None
+    return fast, ref
+
+
+def _serve(est, db, messages):
+    got = []
+    svc = EstimatorService(est, db=db, on_estimate=lambda res, frames: got.append(res))
+    for m in messages:
+        svc.handle(m)
+    assert svc.stats.handler_errors == 0
+    return got
+
+
+def _compare(fast_res, ref_res):
+    assert len(fast_res) == len(ref_res) > 0
+    for a, b in zip(fast_res, ref_res):
+        assert a.mode.tolist() == b.mode.tolist()
+        assert a.stale_bits.tolist() == b.stale_bits.tolist()
+        for x, y in ((a.fz, b.fz), (a.sigma, b.sigma), (a.physics_fz, b.physics_fz)):
+            np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
+            f = np.isfinite(y)
+            assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all(), (x, y, a.mode)
+        assert a.fz.shape == (1, 4) and a.fz.dtype == np.float64 and a.t is not None
+
+
+FAST_CASES = ("accel stale", "damper NaN", "damper out of range", "dampers NaN, accel stale")
+
+
+@pytest.mark.parametrize("case", ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
+                                              for c in CASES])
+def test_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
+    fast, ref = pair
+    window = [m for m in rt_messages if 0.9 <= m.timestamp < 3.2]
+    msgs = window if case == "clean" else _mutate(rt_db, window, CASES[case][0])
+    before = fast.fused_rows
+    a = _serve(fast, rt_db, msgs)
+    b = _serve(ref, rt_db, msgs)
+    _compare(a, b)
+    n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
+    assert fast.fused_rows - before == n_model > 0
+    if case != "clean":
+        assert any(int(r.mode[0]) != int(EstimatorMode.MODEL) for r in a)
+
+
+def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
+    """A fused file made from another network (or anything unreadable) keeps the reference path."""
+    import shutil
+
+    v, lut = rt_estimator.vehicle, rt_estimator.lut
+    net = tmp_path / "damper_b_pinn.onnx"
+    shutil.copy(NETWORK, net)
+    shutil.copy(FUSED, fused_path(net))
+    FusedGraph(fused_path(net), v, lut, network_path=net)  # same bytes: accepted
+    with open(net, "ab") as fh:  # a retrained network (different bytes), fused file not re-exported
+        fh.write(b"\0")
+    with pytest.raises(ModelError, match="stale"):
+        FusedGraph(fused_path(net), v, lut, network_path=net)
+    fused_path(net).write_bytes(b"not onnx")
+    shutil.copy(NETWORK, net)
+    est = Estimator(v, lut, OnnxBackend(net, v, lut), rt_estimator.channel_map)
+    assert est.fused is None and "not a readable ONNX model" in est.fused_reason
+    assert est.describe()["fused"] is None
