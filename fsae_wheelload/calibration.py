@@ -285,6 +285,7 @@ class SelfCalibration:
         self._ema: float | None = None
         self._ema_t = 0.0
         self._ema_t0 = 0.0
+        self._drift_offsets = list(self.applied.offsets_m) if self.applied.applied else [0.0] * 4
         self._exceed_since: float | None = None
         self._next_report = -math.inf if self.applied.applied else math.inf
         self._pending_events: list[Calibration] = [self.initial] if self.initial.applied else []
@@ -443,8 +444,13 @@ class SelfCalibration:
         t_l, fz_s = win.t.tolist(), fz.sum(1).tolist()
         az_l, sp_l = win.accel[:, 2].tolist(), win.speed.tolist()
         out_d, out_r = rows.drift, rows.drift_residual
+        offs = rows.offsets.tolist()
         for i in range(win.n):
             t, s, az, sp = t_l[i], fz_s[i], az_l[i], sp_l[i]
+            if offs[i] != self._drift_offsets:  # new offsets: the filtered residual of the old ones is moot
+                self._drift_offsets = offs[i]
+                self._ema = None
+                self._exceed_since = None
             if isfinite(s) and isfinite(az) and isfinite(sp):  # no speed, no downforce: not evaluated (held)
                 df = dfc * sp * sp
                 sig = math.hypot(c.drift_sigma_n, c.drift_cla_rel * df)

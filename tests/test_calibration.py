@@ -18,7 +18,7 @@ from fsae_wheelload.calibration import (
 )
 from fsae_wheelload.canio.validity import StaleBits
 from fsae_wheelload.physics.vehicle import G
-from fsae_wheelload.window import DPC_DIM, SensorWindow
+from fsae_wheelload.window import CORNERS, DPC_DIM, SensorWindow
 
 RATE = 500.0
 ACTIVE = int(StaleBits.CAL_ACTIVE)
@@ -249,7 +249,7 @@ def standstill_messages(db, xs, offsets_mm, seconds: float = 4.0, seed: int = 0)
         t = k / RATE
         if k % 2 == 0:
             out.append(encode_sensor_frame(db, "Steering", {"rack": 0.0, "steer_wheel": 0.0}, timestamp=t))
-            out.append(encode_sensor_frame(db, "WheelSpeeds", {f"wheel_speed_{c}": 0.0 for c in "fl fr rl rr".split()},
+            out.append(encode_sensor_frame(db, "WheelSpeeds", {f"wheel_speed_{c}": 0.0 for c in CORNERS},
                                            timestamp=t))
         if k % 5 == 0:
             out.append(encode_sensor_frame(db, "VehicleSpeed", {"speed": abs(rng.normal(0, 0.03))}, timestamp=t))
@@ -258,7 +258,7 @@ def standstill_messages(db, xs, offsets_mm, seconds: float = 4.0, seed: int = 0)
         out.append(encode_sensor_frame(db, "ImuGyro", dict(zip(("roll_rate", "pitch_rate", "yaw_rate"),
                                                                  rng.normal(0, 0.002, 3))), timestamp=t))
         x = xs + np.asarray(offsets_mm) * 1e-3 + rng.normal(0, 2e-5, 4)
-        out.append(encode_sensor_frame(db, "Dampers", {f"damper_{c}": v for c, v in zip("fl fr rl rr".split(), x)},
+        out.append(encode_sensor_frame(db, "Dampers", {f"damper_{c}": v for c, v in zip(CORNERS, x)},
                                        timestamp=t))
     return out
 
@@ -305,3 +305,22 @@ def test_service_and_replay_calibrate_alike(rt_estimator, rt_db, static, tmp_pat
     assert m["selfcal"]["events"][0]["status"] == "ACTIVE" and m["selfcal"]["cal_active_rows"] > 0
     off_r = replay_logs([log_path], rt_estimator, selfcal=SelfCalConfig(enabled=False))
     assert off_r.calibration is None and not (off_r.estimate.stale_bits & ACTIVE).any()
+
+
+def test_drift_alarm_before_calibration_clears_at_the_solve(rt_estimator, static):
+    """A 2 mm heave offset on a moving car: bit 13 after the sustain time; after a standstill
+    calibration the filter restarts from the corrected loads and the bit clears at once."""
+    xs, _ = static
+    lm = rt_estimator.linkage
+    moving = make_window(xs, (2, 2, 2, 2), seconds=6.0, speed=5.0, t0=0.0, seed=7)
+    moving.v_d[:] = 0.0
+    parked = make_window(xs, (2, 2, 2, 2), seconds=4.0, t0=6.0, seed=8)
+    parked.v_d[:] = 0.0
+    cal = SelfCalibration(lm)
+    bits = []
+    for w in (moving, parked):
+        res, _ = estimate_calibrated(rt_estimator, cal, w, None, batch=20_000)
+        bits.append(res.stale_bits)
+    assert (bits[0][-100:] & DRIFT).all()
+    k = int(np.argmax(bits[1] & ACTIVE))
+    assert k > 0 and not (bits[1][k:] & DRIFT).any()
