@@ -88,8 +88,8 @@ def test_motion_ratio_equals_force_ratio_by_virtual_work(veh):
     """Kinematic motion ratio dx_d/dz_cp (contact point as a point of the upright) equals the
     statics' Fz per unit damper force (no gravity, no inertia, no ARB) to 0.1 %."""
     from fsae_wheelload.physics.equilibrium import LinkageModel
+    from fsae_wheelload.physics.geometry import contact_point_velocity
     from fsae_wheelload.physics.lut import build_lut
-    from fsae_wheelload.physics.report import contact_point_velocity
 
     model = LinkageModel(veh, build_lut(veh, n_xd=31, n_xa=11))
     for i, c in enumerate(veh.corners):

@@ -35,10 +35,10 @@ def H_RC(lm):
 
 
 def test_kinematic_roll_centres_agree_with_the_force_based_ones(lm, H_RC):
-    """Two derivations of one thing: the front-view force line of report.corner_geometry_figures
+    """Two derivations of one thing: the front-view force line of geometry.corner_geometry_figures
     (kinematics: the contact point's path) and the statics' lateral-force coefficient."""
+    from fsae_wheelload.physics.geometry import corner_geometry_figures
     from fsae_wheelload.physics.load_transfer import roll_centre_heights
-    from fsae_wheelload.physics.report import corner_geometry_figures
 
     kin = roll_centre_heights(corner_geometry_figures(lm.vehicle))
     np.testing.assert_allclose(kin, H_RC, atol=0.5e-3)
@@ -70,7 +70,7 @@ def test_roll_stiffness_matches_wheel_rates(lm):
     """Without the ARB, K = k_spring MR^2 t^2 / 2 (MR = damper / wheel travel) within 4 %: the
     rest is the preloaded spring's force times the rocker's changing motion ratio (measured +2.1 %
     front), which the constant-MR formula has no term for."""
-    from fsae_wheelload.physics.report import corner_geometry_figures
+    from fsae_wheelload.physics.geometry import corner_geometry_figures
     no_arb = copy.copy(lm)
     no_arb.arb = np.zeros(4)
     k = suspension_roll_stiffness(no_arb)

@@ -86,7 +86,7 @@ def axle_roll_stiffness(lm: LinkageModel, tyre_stiffness: float | None = None) -
 
 
 def roll_centre_heights(corner_figures: dict[str, dict[str, float]]) -> np.ndarray:
-    """(front, rear) kinematic roll-centre heights [m] from `report.corner_geometry_figures`."""
+    """(front, rear) kinematic roll-centre heights [m] from `geometry.corner_geometry_figures`."""
     return np.array([corner_figures["fl"]["roll_centre_height_mm"], corner_figures["rl"]["roll_centre_height_mm"]]) / 1e3
 
 
@@ -94,7 +94,7 @@ def lateral_load_transfer(lm: LinkageModel, accel_y: float, roll_centre_heights:
                           tyre_stiffness: float | None = None) -> LateralTransfer:
     """The formula of the module docstring at lateral acceleration `accel_y` [m/s^2].
 
-    roll_centre_heights (front, rear) [m] (`report.corner_geometry_figures`); tyre_stiffness
+    roll_centre_heights (front, rear) [m] (`geometry.corner_geometry_figures`); tyre_stiffness
     [N/m] puts the tyres in series with the suspension (None: rigid tyres).
     """
     v = lm.vehicle

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from fsae_wheelload.physics.forces import peak_lateral
+from fsae_wheelload.physics.geometry import corner_geometry_figures
 from fsae_wheelload.physics.load_transfer import (
     axle_roll_stiffness,
     lateral_load_transfer,
     roll_centre_heights,
 )
-from fsae_wheelload.physics.report import corner_geometry_figures
 from fsae_wheelload.physics.vehicle import G, load_vehicle
 
 from .model import SimConfig, Simulator, StaticAsymmetry
