@@ -1,11 +1,15 @@
 # Two entry points that work on a fresh machine: `make demo` and `make test`.
+# `make logger-venv`: the lean runtime-only install for the car's logger (.venv-logger, no torch, no dev tools).
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TORCH_PIN := torch==2.13.0
 
-.PHONY: demo test test-all venv train-extra dataset lint clean
+LOGGER_VENV := .venv-logger
+LOGGER_STAMP := $(LOGGER_VENV)/.installed
+
+.PHONY: demo test test-all venv logger-venv train-extra dataset lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -14,6 +18,17 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 venv: $(STAMP)
+
+# Runtime only: numpy, python-can, cantools, onnxruntime (pyproject's [project] dependencies), no extras.
+# Editable, like .venv: the package finds dbc/ and models/ in this checkout (the deployment is the checkout).
+$(LOGGER_STAMP): pyproject.toml
+	test -x $(LOGGER_VENV)/bin/python || $(PY) -m venv $(LOGGER_VENV)
+	$(LOGGER_VENV)/bin/python -m pip install -q --upgrade pip
+	$(LOGGER_VENV)/bin/python -m pip install -q -e .
+	touch $(LOGGER_STAMP)
+
+logger-venv: $(LOGGER_STAMP)
+	@du -sh $(LOGGER_VENV)
 
 demo: $(STAMP)
 	$(BIN)/fsae-wheelload demo
@@ -31,4 +46,4 @@ lint: $(STAMP)
 	$(BIN)/ruff check fsae_wheelload tools tests
 
 clean:
-	rm -rf $(VENV) build *.egg-info
+	rm -rf $(VENV) $(LOGGER_VENV) build *.egg-info

@@ -46,7 +46,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tools.bench.machine import machine_line
+from tools.bench.machine import load_line, machine_line
 
 GROUP = "239.74.163.2"
 DEMO = "models/fs_car/demo/autocross_demo.blf"
@@ -344,7 +344,7 @@ def main() -> None:
         record(a.port, a.out)
         return
     print(machine_line())
-    print(f"load average at start {' '.join(f'{x:.2f}' for x in os.getloadavg())}; {a.seconds:g} s per run "
+    print(f"{load_line()} at start; {a.seconds:g} s per run "
           f"({a.warmup:g} s warm-up not counted), background {a.background:g} frames/s, "
           f"udp_multicast {GROUP} TTL 0")
     args = [x for s in a.service_arg for x in re.split(r"\s+", s.strip()) if x]

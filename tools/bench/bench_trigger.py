@@ -24,7 +24,7 @@ import numpy as np
 
 from fsae_wheelload.estimator import Estimator, build_estimator
 from fsae_wheelload.service import EstimatorService, ServiceConfig
-from tools.bench.machine import machine_line
+from tools.bench.machine import load_line, machine_line
 
 DEMO = "models/fs_car/demo/autocross_demo.blf"
 VEHICLE = "models/fs_car/vehicle.toml"
@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = pc()
             s.handle(m)
             (trig if is_trig else other)[k].append(pc() - t0)
-    print(machine_line())
+    print(f"{machine_line()}; {load_line()}")
     print(f"demo log {DEMO}: {len(msgs) - warm} frames timed after {warm} warm-up frames; "
           f"{len(trig[next(iter(trig))])} triggers")
     base = {k: np.median(np.array(v)) for k, v in trig.items()}
