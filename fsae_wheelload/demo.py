@@ -309,7 +309,8 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
     # preserve_timestamps: each output frame carries its trigger's (Dampers frame's) time, so the
     # truth comparison below is not smeared by the service's queueing delay
     service = EstimatorService(estimator, make_bus_factory("virtual", chan, preserve_timestamps=True), db=db,
-                               config=ServiceConfig(stats_interval_s=0, deadline_s=deadline_s))
+                               config=ServiceConfig(stats_interval_s=0, deadline_s=deadline_s,
+                                                    clock_max_rate=max(4.0, 2.0 * speed)))  # log stamps at speed
     reader_bus = can.Bus(interface="virtual", channel=chan)
     reader = _Reader(db)
     notifier = can.Notifier(reader_bus, [reader], timeout=0.1)

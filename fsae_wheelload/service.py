@@ -23,8 +23,8 @@ Design for a small logger that must run for hours whatever the bus throws at it:
   NO_OUTPUT at the DBC's nominal ``EstimatorStatus`` rate (GenMsgCycleTime, 2 ms) whenever
   no trigger has been handled for the Dampers stale timeout (10 ms).
 * **The clock is not latched by one bad stamp.** A frame stamped outside
-  [latest stamp - ``clock_tolerance_s``, service clock + ``clock_tolerance_s``] (a clock
-  glitch: +1 h, NaN) is re-stamped with the service clock and counted; only
+  [latest stamp - ``clock_tolerance_s``, latest stamp + ``clock_tolerance_s`` +
+  ``clock_max_rate`` x monotonic time since] (a clock glitch: +1 h, NaN) is re-stamped with the service clock and counted; only
   ``clock_resync_frames`` consecutive frames that agree on the new clock move it (a real
   clock step, e.g. NTP at boot).
 * **Never raises on bus input.** Unknown IDs, wrong DLC, error/remote/FD frames are
@@ -87,6 +87,9 @@ class ServiceConfig:
     watchdog_period_s: float | None = None
     # A stamp further than this from the service clock is a glitch (re-stamped, counted) ...
     clock_tolerance_s: float = 0.1
+    # ... where the frames' clock may run up to this many times faster than the monotonic one
+    # (a log played at speed, as `demo --speed` does, across a stall of its feeder) ...
+    clock_max_rate: float = 4.0
     # ... unless this many consecutive frames agree on the new clock (then the clock steps to it).
     clock_resync_frames: int = 10
     # Damper-zero self-calibration at standstill (fsae_wheelload/calibration.py); state file: the
@@ -247,7 +250,7 @@ class EstimatorService:
     def _clock(self, ts: float) -> float:
         """The stamp to use for a frame; moves the service clock (see the module doc).
 
-        In band: ``latest stamp - tol <= ts <= service clock + tol``; a newer in-band stamp
+        In band: ``latest - tol <= ts <= latest + tol + max_rate * (monotonic time since)``; a newer in-band stamp
         moves the clock. Out of band (or not finite): a glitch, re-stamped with the service
         clock, unless ``clock_resync_frames`` consecutive out-of-band frames agree on one
         offset to the monotonic clock: then the clock steps to them."""
@@ -265,8 +268,9 @@ class EstimatorService:
             self._last_ts, self._last_mono = ts, mono
             return ts
         tol = self.config.clock_tolerance_s
-        predicted = last + (mono - self._last_mono)
-        if finite and last - tol <= ts <= predicted + tol:
+        since = mono - self._last_mono
+        predicted = last + since
+        if finite and last - tol <= ts <= last + tol + self.config.clock_max_rate * since:
             self._jump_n = 0
             if ts >= last:
                 self._last_ts, self._last_mono = ts, mono

@@ -25,7 +25,7 @@ import pytest
 from conftest import crc8_j1850
 
 from fsae_wheelload.canio.encode import EstimatorMode
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StaleBits, ValidityConfig
 from fsae_wheelload.service import EstimatorService, ServiceConfig
 
 DAMPERS, IMU_ACCEL, STATUS = 256, 258, 770
@@ -77,7 +77,10 @@ def test_skipped_triggers_still_send_status(rt_estimator, rt_db, rt_messages):
     msgs = rt_messages[:3000]
     half = len(msgs) // 2
     for i, m in enumerate(msgs):
-        late = 0.050 if i >= half else 0.0  # on the wall clock, as a live interface stamps them
+        # on the wall clock, as a live interface stamps them; the first half can never be late (a
+        # preempted test process), the second half always is (50 ms > 4 ms)
+        svc.config.deadline_s = 10.0 if i < half else 0.004
+        late = 0.050 if i >= half else 0.0
         svc.handle(_restamp(m, time.time() - late))
     st = svc.stats
     n_trig = sum(1 for m in msgs if m.arbitration_id == DAMPERS)
@@ -158,7 +161,8 @@ def test_watchdog_status_while_dampers_missing(rt_estimator, rt_db, rt_messages)
 
 
 def _rate_service(est, db, msgs):
-    svc = EstimatorService(est, db=db, config=ServiceConfig(rate_hz=100))
+    # stale after 2 s: a preempted test process (a loaded CI box) between feed and tick changes nothing
+    svc = EstimatorService(est, db=db, config=ServiceConfig(rate_hz=100), validity_config=ValidityConfig(min_timeout_s=2.0))
     bus = QueueBus()
     svc.bus = bus
     for m in msgs:
@@ -183,7 +187,7 @@ def test_future_stamped_frame_does_not_latch_the_clock(rt_estimator, rt_db, rt_m
     # the glitch frame was re-stamped, so it does not keep ImuAccel "fresh" for an hour either
     t_end = msgs[-1].timestamp
     for m in rt_messages:
-        if t_end < m.timestamp < t_end + 0.1 and m.arbitration_id != IMU_ACCEL:
+        if t_end < m.timestamp < t_end + 2.5 and m.arbitration_id != IMU_ACCEL:
             svc.handle(m)
     svc.tick()
     assert _status(rt_db, [m for _, m in bus.sent])[-1]["StaleInputs"] & int(StaleBits.IMU_ACCEL)
