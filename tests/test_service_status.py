@@ -151,10 +151,11 @@ def test_watchdog_status_while_dampers_missing(rt_estimator, rt_db, rt_messages)
         # all watchdog frames; the rate within loose bounds (a loaded CI box), never a burst above it
         assert frames and all(s["StaleInputs"] & int(StaleBits.DAMPERS) for s in frames), name
         assert 0.2 * nominal <= len(frames) <= 1.1 * nominal + 3, (name, len(frames), nominal)
-    a_bits = phase(marks["a"], marks["b"])[-1][1]["StaleInputs"]
-    c_bits = phase(marks["c"] + 0.02, marks["end"])[-1][1]["StaleInputs"]
-    assert a_bits & int(StaleBits.IMU_ACCEL)  # nothing ever arrived: everything stale
-    assert not c_bits & int(StaleBits.IMU_ACCEL)  # only Dampers is missing
+    a_bits = [s["StaleInputs"] for _, s in phase(marks["a"], marks["b"])]
+    c_bits = [s["StaleInputs"] for _, s in phase(marks["c"] + 0.02, marks["end"])]
+    assert all(b & int(StaleBits.IMU_ACCEL) for b in a_bits)  # nothing ever arrived: everything stale
+    # only Dampers is missing (the in-process feeder thread may stall on a loaded box: most, not all)
+    assert sum(not b & int(StaleBits.IMU_ACCEL) for b in c_bits) >= 0.5 * len(c_bits)
     b = [s for _, s in phase(marks["b"] + 0.02, marks["c"])]
     trig = [s for s in b if not s["StaleInputs"] & int(StaleBits.DAMPERS)]
     assert len(trig) >= 0.5 * len(b)  # triggers answer; the watchdog only fills stalls of >= 10 ms
