@@ -343,6 +343,8 @@ class Estimator:
 
         bits |= np.where(nan_seen, nan_bit, 0) | np.where(rng_bad, rng_bit, 0)
         bits |= np.where(model_bit, int(StaleBits.MODEL), 0)
+        if window.time_gap is not None:  # the trigger stream's own time base saw samples missing
+            bits |= np.where(window.time_gap, int(StaleBits.TIME_GAP), 0)
         return EstimateResult(fz, sigma, mode, bits, phys_fz, self.backend_name, window.t)
 
     def estimate_batched(self, window: SensorWindow, validity: RowValidity | None = None,

@@ -3,12 +3,14 @@
 The offline path (`window.windows_from_streams`) sees a whole log at once; the live
 service sees one frame at a time. `WindowAssembler` keeps exactly the state the offline
 path reads back from the log - the latest value of every channel (sample-and-hold), the
-last `window.RATE_SAMPLES` damper samples with their timestamps, and the DPC state of the
-previous trigger - and builds the row with the same `damper_rate` and `dpc_state`, so the
-two agree to round-off (tests/test_replay_live_equivalence.py proves it row by row).
+trigger stream's time base (`timebase.SampleClock`: sample index x the DBC period, real
+gaps from the stamps), the damper rate on it (`timebase.DamperRateFilter`, the same
+Savitzky-Golay weights and summation order as offline) and the DPC state of the previous
+*sample* - so the two agree bit for bit (tests/test_estimator.py, tests/test_timebase.py).
 
-`update` is on the per-frame hot path (~2 kHz): dict stores only, no numpy. The numpy
-work happens once per trigger in `window`.
+`update` is on the per-frame hot path (~2 kHz): dict stores and, for a damper sample, a
+few dozen float multiply-adds, no numpy. The numpy work happens once per trigger in
+`window`.
 
 One difference by design: the transducer truth (``fz_true``), a label and not an input, is
 interpolated offline but held live (live cannot see the next sample).
@@ -16,11 +18,12 @@ interpolated offline but held live (live cannot see the next sample).
 
 from __future__ import annotations
 
-from collections import deque
+from typing import Any
 
 import numpy as np
 
 from .canio.decode import DecodedFrame
+from .timebase import RATE_ORDER, DamperRateFilter, SampleClock, TimeBaseConfig
 from .window import (
     ACCEL_CHANNELS,
     DPC_DIM,
@@ -30,8 +33,7 @@ from .window import (
     UPRIGHT_CHANNELS,
     WHEEL_SPEED_CHANNELS,
     SensorWindow,
-    damper_rate,
-    dpc_state,
+    trigger_timebase,
 )
 
 __all__ = ["WindowAssembler"]
@@ -43,23 +45,35 @@ class WindowAssembler:
     """Per-frame state of the estimator inputs; ``window()`` gives the 1-row window.
 
     ``trigger`` is the message whose frames are damper samples (and, in the default
-    trigger mode, the estimator triggers). Call :meth:`window` once per trigger: it also
-    advances the DPC state (x_{t-1} of the next row is x_t of this one).
+    trigger mode, the estimator triggers). Its period comes from ``timebase`` or else the
+    DBC ``db`` (default: the project DBC). ``window`` may be called any number of times:
+    the DPC state advances per damper sample in `update`, not per call.
     """
 
-    def __init__(self, trigger: str = "Dampers", rate_samples: int = RATE_SAMPLES) -> None:
+    def __init__(self, trigger: str = "Dampers", rate_samples: int = RATE_SAMPLES, *, rate_order: int = RATE_ORDER,
+                 timebase: TimeBaseConfig | None = None, db: Any = None) -> None:
         self.trigger = trigger
         self.k = int(rate_samples)
+        self.order = int(rate_order)
+        self.timebase = timebase if timebase is not None else trigger_timebase(db, trigger)
         self.values: dict[str, float] = {}  # channel -> latest SI value (NaN = SNA)
         self.stamps: dict[str, float] = {}  # channel -> timestamp of that value
-        self._ring: deque[tuple[float, tuple[float, float, float, float]]] = deque(maxlen=self.k)
-        self._prev_state: np.ndarray | None = None
+        self.clock = SampleClock(self.timebase)
+        self.rate = DamperRateFilter(self.k, self.order, self.timebase.period_s)
+        self._x: tuple[float, ...] = (_NAN,) * 4
+        self._v: tuple[float, ...] = (0.0,) * 4
+        self._state: tuple[float, ...] | None = None  # x_t of the latest sample (DPC layout)
+        self._prev: tuple[float, ...] | None = None  # x_{t-1}: the sample before it in the run
+        self.run_index = -1
+        self.time_gap = False
+        self.gaps = 0  # real gaps seen
         self.last_trigger_t: float = _NAN
         self.frames = 0
         self.triggers = 0
 
     def reset(self) -> None:
-        self.__init__(self.trigger, self.k)  # type: ignore[misc]
+        tb, k, order, trig = self.timebase, self.k, self.order, self.trigger
+        self.__init__(trig, k, rate_order=order, timebase=tb)  # type: ignore[misc]
 
     def update(self, frame: DecodedFrame) -> bool:
         """Store a decoded frame; True if it is a damper sample (a trigger in trigger mode)."""
@@ -73,10 +87,25 @@ class WindowAssembler:
         if frame.message != self.trigger:
             return False
         g = ch.get
-        self._ring.append((ts, (g("damper_fl", _NAN), g("damper_fr", _NAN), g("damper_rl", _NAN), g("damper_rr", _NAN))))
+        x = (g("damper_fl", _NAN), g("damper_fr", _NAN), g("damper_rl", _NAN), g("damper_rr", _NAN))
+        run, gap = self.clock.step(ts)
+        if run == 0 and self.triggers:
+            self.gaps += 1
+        v = self.rate.push(x, run)
+        self._x, self._v = x, v
+        gv = vals.get
+        state = (gv("rack", _NAN),) + x + v + (gv("accel_x", _NAN), gv("accel_y", _NAN), gv("accel_z", _NAN))
+        self._prev = state if run == 0 else self._state
+        self._state = state
+        self.run_index, self.time_gap = run, gap
         self.last_trigger_t = ts
         self.triggers += 1
         return True
+
+    @property
+    def clock_lag(self) -> float:
+        """Backlog of the trigger stream [s] (arrival - sensor clock of the latest sample)."""
+        return self.clock.lag_s
 
     def age(self, channel: str, now: float) -> float:
         """Seconds since ``channel`` last arrived (inf if never)."""
@@ -89,19 +118,13 @@ class WindowAssembler:
 
     def window(self, t: float | None = None) -> SensorWindow:
         """The window at the latest damper sample (or at time ``t``, fixed-rate mode)."""
-        k = self.k
-        ring = list(self._ring)
-        pad = k - len(ring)
-        t_hist = np.array([[_NAN] * pad + [r[0] for r in ring]])
-        x_hist = np.array([[(_NAN,) * 4] * pad + [r[1] for r in ring]]).reshape(1, k, 4)
-        x_d = x_hist[:, -1, :] if ring else np.full((1, 4), np.nan)
-        v_d = damper_rate(x_hist, t_hist)
         v = self.values.get
         x_a = np.array([v("rack", _NAN)])
         accel = np.array([self._held(ACCEL_CHANNELS)])
-        state = dpc_state(x_d, v_d, x_a, accel)
-        prev = state if self._prev_state is None else self._prev_state
-        self._prev_state = state
+        x_d = np.array([self._x])
+        v_d = np.array([self._v])
+        now = (x_a[0],) + self._x + self._v + tuple(accel[0])
+        prev = np.array([now if self._prev is None else self._prev])
         truth = None
         if all(c in self.values for c in TRUTH_CHANNELS):
             truth = np.array([self._held(TRUTH_CHANNELS)])
@@ -111,4 +134,6 @@ class WindowAssembler:
             t=np.array([tt]), x_d=x_d, v_d=v_d, x_a=x_a, steer_wheel=np.array([v("steer_wheel", _NAN)]),
             accel=accel, gyro=np.array([self._held(GYRO_CHANNELS)]), speed=np.array([v("speed", _NAN)]),
             wheel_speed=np.array([self._held(WHEEL_SPEED_CHANNELS)]),
-            upright_accel=np.array([self._held(UPRIGHT_CHANNELS)]), dpc_prev=prev, fz_true=truth)
+            upright_accel=np.array([self._held(UPRIGHT_CHANNELS)]), dpc_prev=prev, fz_true=truth,
+            run_index=np.array([max(self.run_index, 0)]), time_gap=np.array([self.time_gap]),
+            clock_lag=np.array([self.clock.lag_s]))

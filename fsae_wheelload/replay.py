@@ -31,7 +31,7 @@ from .canio.encode import EstimatorMode
 from .canio.validity import StaleBits, ValidityConfig, ValidityTracker, channel_bit
 from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
-from .window import CORNERS, SensorWindow, windows_from_streams
+from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
 __all__ = ["ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
 
@@ -68,8 +68,9 @@ def needed_messages(estimator: Estimator) -> list[str]:
 
 
 def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: ValidityTracker,
-                 estimator: Estimator, db: Any) -> RowValidity:
-    """Vectorised staleness / range flags at the trigger times ``t``."""
+                 estimator: Estimator, db: Any, lag: np.ndarray | None = None) -> RowValidity:
+    """Vectorised staleness / range flags at the trigger times ``t``; ``lag`` (the trigger
+    stream's backlog, `SensorWindow.clock_lag`) is taken off message ages, as live."""
     cm = estimator.channel_map
     bits = np.zeros(t.shape, np.int64)
     invalid: dict[str, np.ndarray] = {}
@@ -89,7 +90,7 @@ def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: Val
             continue
         idx = np.searchsorted(msg.t, t, side="right") - 1
         last = np.where(idx >= 0, msg.t[np.clip(idx, 0, None)], -np.inf)
-        stale = (t - last) > timeout
+        stale = ((t if lag is None else t - lag) - last) > timeout
         stale &= idx >= 0 if not required else np.ones(t.shape, bool)
         bit = 0
         for s in specs:
@@ -127,9 +128,9 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
                           channel_map=estimator.channel_map, counters=counters)
     require_messages(decoded, needed_messages(estimator), source=source)
     trigger = estimator.channel_map["damper_fl"].message
-    win = windows_from_streams(decoded, trigger=trigger)
+    win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger))
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
-    val = row_validity(decoded, win.t, tracker, estimator, db)
+    val = row_validity(decoded, win.t, tracker, estimator, db, win.clock_lag)
     return win, estimate_calibrated(estimator, selfcal, win, val, batch)[0]
 
 

@@ -188,7 +188,7 @@ class EstimatorService:
         cmap = estimator.channel_map
         self.decoder = FrameDecoder(self.db, cmap)
         self.tracker = ValidityTracker(self.db, cmap, validity_config)
-        self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message)
+        self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message, db=self.db)
         self.encoder = OutputEncoder(self.db)
         sc = self.config
         self.selfcal = SelfCalibration(estimator.linkage, sc.selfcal, sc.selfcal_state_path) if sc.selfcal.enabled else None
@@ -327,13 +327,13 @@ class EstimatorService:
                 if late > self.config.deadline_s:
                     st.dropped += 1
                     self.assembler.window()  # keep x_{t-1} in step; the estimate is skipped
-                    bits = int(self.tracker.status(ts).bitmask) | (self._last_bits & ~self._tracker_bits)
+                    bits = int(self.tracker.status(ts, self.assembler.clock_lag).bitmask) | (self._last_bits & ~self._tracker_bits)
                     self.rlog("late", f"service behind: trigger {late * 1e3:.1f} ms late, "
                               f"estimate skipped, status sent (dropped so far: {st.dropped})")
                     skipped = True
                 else:
                     win = self.assembler.window()
-                    status = self.tracker.status(ts)
+                    status = self.tracker.status(ts, self.assembler.clock_lag)  # ages in sensor time
                     skipped = False
             if skipped:
                 self._send_status(self._last_mode, bits, ts)

@@ -1,23 +1,35 @@
 """Sensor window: what the estimator sees at one trigger, the same live and offline.
 
 A trigger is a `Dampers` frame. At each trigger the window holds the latest value of
-every input channel (sample-and-hold, with its age), the last K damper samples and their
-timestamps (for the rate), and the DPC state of the previous trigger (x_{t-1}, paper
-Sec. III-D). Live, `live.WindowAssembler` fills one row per frame; offline,
-`windows_from_streams` fills all rows of a log at once. Both end in the same functions
-below (`damper_rate`, `dpc_state`), so the features cannot drift apart.
+every input channel (sample-and-hold), the damper rate from the trigger stream's own
+time base (`timebase`: sample index x the DBC period, a causal Savitzky-Golay fit over
+the current contiguous run, never arrival stamps), and the DPC state of the previous
+*sample* of the run (x_{t-1}, paper Sec. III-D; x_t itself at a run start). Live,
+`live.WindowAssembler` fills one row per frame; offline, `windows_from_streams` fills all
+rows of a log at once. Both use the same rule (`timebase.SampleClock` / `sample_clock`,
+`DamperRateFilter` / `damper_rate_offline`, bit-identical) and `dpc_state`, so the
+features cannot drift apart.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from functools import lru_cache
+from typing import Any
 
 import numpy as np
 
 from .canio.decode import DecodedMessage
+from .timebase import (
+    RATE_ORDER,
+    RATE_SAMPLES,
+    TimeBaseConfig,
+    damper_rate_offline,
+    message_period_s,
+    sample_clock,
+)
 
 CORNERS = ("fl", "fr", "rl", "rr")
-RATE_SAMPLES = 5  # damper samples in the least-squares rate (8 ms at 500 Hz)
 
 # Logical channels (fsae_wheelload.canio.signals) grouped the way the estimator uses them.
 DAMPER_CHANNELS = tuple(f"damper_{c}" for c in CORNERS)
@@ -34,9 +46,9 @@ HELD_CHANNELS = ("rack", "steer_wheel", "speed") + ACCEL_CHANNELS + GYRO_CHANNEL
 class SensorWindow:
     """Estimator input, one row per trigger, SI units, NaN where a channel has no value."""
 
-    t: np.ndarray  # (N,) trigger time [s]
+    t: np.ndarray  # (N,) trigger time [s] (its frame's arrival stamp)
     x_d: np.ndarray  # (N,4) damper travel [m], compression +
-    v_d: np.ndarray  # (N,4) damper velocity [m/s] from timestamps
+    v_d: np.ndarray  # (N,4) damper velocity [m/s] on the sensor's time base (timebase.py)
     x_a: np.ndarray  # (N,) rack [m], + left
     steer_wheel: np.ndarray  # (N,) [rad]
     accel: np.ndarray  # (N,3) chassis specific force [m/s^2]
@@ -46,6 +58,9 @@ class SensorWindow:
     upright_accel: np.ndarray  # (N,4) [m/s^2], NaN where not fitted
     dpc_prev: np.ndarray  # (N, DPC_DIM) DPC state at the previous trigger
     fz_true: np.ndarray | None = None  # (N,4) transducer truth where logged
+    run_index: np.ndarray | None = None  # (N,) samples since the contiguous run began (0 = start/break)
+    time_gap: np.ndarray | None = None  # (N,) bool: a real gap in the trigger stream within hold_s
+    clock_lag: np.ndarray | None = None  # (N,) [s] arrival - sensor-clock estimate (the stream's backlog)
 
     @property
     def n(self) -> int:
@@ -68,34 +83,6 @@ def dpc_state(x_d: np.ndarray, v_d: np.ndarray, x_a: np.ndarray, accel: np.ndarr
 DPC_DIM = 1 + 4 + 4 + 3
 
 
-def damper_rate(x_hist: np.ndarray, t_hist: np.ndarray) -> np.ndarray:
-    """Least-squares slope of the last K damper samples against their timestamps.
-
-    x_hist (N,K,4), t_hist (N,K), oldest first. From timestamps, not sample counts: a
-    dropped or late frame changes the spacing, not the answer. With fewer than two valid
-    samples the rate is 0 (the damper force then falls back to its static part).
-    """
-    t = t_hist - t_hist[:, -1:]
-    if np.isfinite(t).all() and np.isfinite(x_hist).all():
-        # Every sample present (the normal case): the plain least-squares slope.
-        tc = t - t.mean(1, keepdims=True)
-        stt = (tc * tc).sum(1)[:, None]
-        slope = (tc[..., None] * x_hist).sum(1) / np.where(stt > 1e-12, stt, 1.0)
-        return np.where(stt > 1e-12, slope, 0.0)
-    ok = np.isfinite(t)[..., None] & np.isfinite(x_hist)
-    w = ok.astype(float)
-    n = w.sum(1)
-    tt = np.where(np.isfinite(t), t, 0.0)[..., None]
-    xx = np.where(ok, x_hist, 0.0)
-    sw_t = (w * tt).sum(1)
-    sw_x = (w * xx).sum(1)
-    sw_tt = (w * tt * tt).sum(1)
-    sw_tx = (w * tt * xx).sum(1)
-    den = n * sw_tt - sw_t**2
-    good = (n >= 2) & (den > 1e-12)
-    return np.where(good, (n * sw_tx - sw_t * sw_x) / np.where(good, den, 1.0), 0.0)
-
-
 def _held(msg: DecodedMessage | None, channel: str, t: np.ndarray) -> np.ndarray:
     """Latest value of `channel` at or before each t (NaN before its first frame)."""
     if msg is None or channel not in msg.channels:
@@ -106,19 +93,31 @@ def _held(msg: DecodedMessage | None, channel: str, t: np.ndarray) -> np.ndarray
     return np.where(idx >= 0, out, np.nan)
 
 
-def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dampers") -> SensorWindow:
-    """Every trigger of a bulk-decoded log as one SensorWindow (the offline path)."""
+def trigger_timebase(db: Any = None, trigger: str = "Dampers", **overrides: Any) -> TimeBaseConfig:
+    """The trigger message's time base: its DBC GenMsgCycleTime (default: the project DBC)."""
+    period = _default_period(trigger) if db is None else message_period_s(db, trigger)
+    return TimeBaseConfig(period_s=period, **overrides)
+
+
+@lru_cache(maxsize=8)
+def _default_period(trigger: str) -> float:
+    from .canio.database import load_database
+
+    return message_period_s(load_database(), trigger)
+
+
+def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dampers", *,
+                         timebase: TimeBaseConfig | None = None, rate_samples: int = RATE_SAMPLES,
+                         rate_order: int = RATE_ORDER) -> SensorWindow:
+    """Every trigger of a bulk-decoded log as one SensorWindow (the offline path).
+
+    ``timebase`` defaults to the project DBC's period of ``trigger``."""
     trig = decoded[trigger]
     t = trig.t
+    tb = timebase if timebase is not None else trigger_timebase(None, trigger)
     x_d = np.stack([trig.channels[c] for c in DAMPER_CHANNELS], -1)
-    # Damper history (N, K, 4): row i holds samples i-K+1 .. i (NaN before the log starts).
-    k = RATE_SAMPLES
-    idx = np.arange(len(t))[:, None] + np.arange(-k + 1, 1)[None, :]
-    valid = idx >= 0
-    idx = np.clip(idx, 0, None)
-    x_hist = np.where(valid[..., None], x_d[idx], np.nan)
-    t_hist = np.where(valid, t[idx], np.nan)
-    v_d = damper_rate(x_hist, t_hist)
+    run_index, time_gap, lag = sample_clock(t, tb)
+    v_d = damper_rate_offline(x_d, run_index, rate_samples, rate_order, tb.period_s)
 
     by_channel: dict[str, DecodedMessage] = {}
     for msg in decoded.values():
@@ -132,6 +131,7 @@ def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dam
     accel = np.stack([held(c) for c in ACCEL_CHANNELS], -1)
     state = dpc_state(x_d, v_d, x_a, accel)
     prev = np.concatenate([state[:1], state[:-1]], 0)
+    prev[run_index == 0] = state[run_index == 0]  # x_{t-1} of a run's first sample is x_t
     truth = None
     if all(c in by_channel for c in TRUTH_CHANNELS):
         # The label, not an input: interpolated to the trigger time rather than held.
@@ -144,4 +144,5 @@ def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dam
         gyro=np.stack([held(c) for c in GYRO_CHANNELS], -1), speed=held("speed"),
         wheel_speed=np.stack([held(c) for c in WHEEL_SPEED_CHANNELS], -1),
         upright_accel=np.stack([held(c) for c in UPRIGHT_CHANNELS], -1),
-        dpc_prev=prev, fz_true=truth)
+        dpc_prev=prev, fz_true=truth, run_index=run_index, time_gap=time_gap,
+        clock_lag=lag)

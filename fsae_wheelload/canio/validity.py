@@ -19,7 +19,10 @@ clears NaN/range, a changed value clears stuck.  :meth:`ValidityTracker.update`
 and :meth:`ValidityTracker.status` never raise.
 
 Timestamps: ``status(now)`` must use the same clock as the frames'
-``timestamp`` (python-can uses ``time.time()`` for live buses).
+``timestamp`` (python-can uses ``time.time()`` for live buses). ``lag`` (the trigger
+stream's backlog, `timebase.SampleClock.lag_s`) is subtracted from message ages: after a
+stall the first frames of the burst are judged in sensor time, so a frame that was
+only delayed together with everything else is not called stale.
 """
 from __future__ import annotations
 
@@ -53,6 +56,7 @@ class StaleBits(IntFlag):
     BUS_ERROR = 1 << 11
     CAL_DRIFT = 1 << 13  # sum Fz disagrees with m (g + a_z) + downforce beyond its sigma, sustained
     CAL_ACTIVE = 1 << 14  # damper zero offsets from a standstill self-calibration applied
+    TIME_GAP = 1 << 15  # a real gap (samples missing) in the Dampers stream in the last ~1 s (timebase.py)
 
 
 def channel_bit(channel: str) -> StaleBits:
@@ -228,10 +232,11 @@ class ValidityTracker:
         except Exception:  # noqa: BLE001 - never let a malformed frame stop the estimator
             self.errors += 1
 
-    def status(self, now: float) -> ValidityStatus:
-        """Validity at time ``now`` (same clock as frame timestamps)."""
+    def status(self, now: float, lag: float = 0.0) -> ValidityStatus:
+        """Validity at time ``now`` (same clock as frame timestamps); ``lag`` >= 0 [s] is
+        taken off message ages (staleness only)."""
         try:
-            return self._status(float(now))
+            return self._status(float(now), float(lag))
         except Exception:  # noqa: BLE001 - fail safe: everything stale
             self.errors += 1
             all_ch = frozenset(self._chan_msg)
@@ -240,7 +245,7 @@ class ValidityTracker:
                 bits |= m.bit
             return ValidityStatus(bits, frozenset(self._msgs), frozenset(), frozenset(), frozenset(), frozenset(), all_ch)
 
-    def _status(self, now: float) -> ValidityStatus:
+    def _status(self, now: float, lag: float = 0.0) -> ValidityStatus:
         bits = 0
         stale: set[str] = set()
         absent: set[str] = set()
@@ -256,7 +261,7 @@ class ValidityTracker:
                 else:
                     absent.add(name)
                 continue
-            if now - m.last_seen > m.timeout:
+            if now - lag - m.last_seen > m.timeout:
                 stale.add(name)
                 bits |= m.bit
                 invalid.update(m.channels)

@@ -57,12 +57,14 @@ def make_log(est, path: Path, frames: int, exact: bool = False) -> Path:
 
 def naive(est, db, path: Path, limit: int | None) -> tuple[int, int, float, float]:
     """Per-frame cantools decode + per-sample estimate; returns (frames, estimates, wall, log seconds)."""
-    from fsae_wheelload.window import DPC_DIM, SensorWindow, damper_rate, dpc_state
+    from fsae_wheelload.timebase import DamperRateFilter, SampleClock
+    from fsae_wheelload.window import DPC_DIM, SensorWindow, dpc_state, trigger_timebase
 
     cm = est.channel_map
     by_sig = cm.by_signal()
     vals: dict[str, float] = {}
-    hist: list[tuple[float, list[float]]] = []
+    tb = trigger_timebase(db)
+    clock, rate = SampleClock(tb), DamperRateFilter(period_s=tb.period_s)
     prev = None
     n = n_est = 0
     t_first = t_last = None
@@ -84,10 +86,8 @@ def naive(est, db, path: Path, limit: int | None) -> tuple[int, int, float, floa
                 vals[spec.name] = spec.to_si(float(v))
         if dbm.name == "Dampers":
             x = [vals.get(f"damper_{c}", np.nan) for c in ("fl", "fr", "rl", "rr")]
-            hist = (hist + [(msg.timestamp, x)])[-5:]
-            th = np.array([[h[0] for h in hist]])
-            xh = np.array([[h[1] for h in hist]])
-            v_d = damper_rate(xh, th)
+            run, _ = clock.step(msg.timestamp)
+            v_d = np.array([rate.push(tuple(x), run)])
             xd = np.array([x])
             xa = np.array([vals.get("rack", np.nan)])
             acc = np.array([[vals.get(c, np.nan) for c in ("accel_x", "accel_y", "accel_z")]])

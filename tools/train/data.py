@@ -29,7 +29,7 @@ from fsae_wheelload.physics.lut import LookupTable
 from fsae_wheelload.physics.vehicle import Vehicle
 from fsae_wheelload.window import windows_from_streams
 
-CACHE_VERSION = 2
+CACHE_VERSION = 3  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py)
 ARRAYS = ("t", "features", "dpc_now", "dpc_prev", "fz_phys", "fz_basic", "f_vert", "fz_true", "valid",
           "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel")
 
