@@ -182,7 +182,8 @@ def test_live_equals_offline(rt_estimator, static):
     xs, fz_static = static
     parts = [make_window(xs, (2, -1, 0.5, 0), seconds=3.0, t0=0.0, seed=5, fz_true=fz_static),
              make_window(xs, (2, -1, 0.5, 0), seconds=1.0, speed=4.0, t0=3.0, seed=6, fz_true=fz_static)]
-    win = SensorWindow(**{k: np.concatenate([getattr(p, k) for p in parts]) for k in parts[0].__dataclass_fields__})
+    win = SensorWindow(**{k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
+                          for k in parts[0].__dataclass_fields__})
     off_cal = SelfCalibration(rt_estimator.linkage)
     res_off, rows_off = estimate_calibrated(rt_estimator, off_cal, win, None, batch=700)
     live_cal = SelfCalibration(rt_estimator.linkage)
