@@ -249,6 +249,8 @@ class Estimator:
             return None
         self.fused_rows += 1
         bits = 0 if status is None else int(status.bitmask)
+        if w.time_gap is not None and w.time_gap[0]:  # as `estimate`: the time base saw samples missing
+            bits |= int(StaleBits.TIME_GAP)
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
 
