@@ -332,3 +332,15 @@ def test_replay_of_a_truncated_blf_warns_and_stops_early(rt_log, rt_estimator, t
     assert any(f"{cut}: truncated BLF" in r.getMessage() for r in caplog.records)
     assert 0 < half.n < whole.n
     np.testing.assert_array_equal(half.estimate.fz[: half.n - 5], whole.estimate.fz[: half.n - 5])
+
+
+def test_corrupt_container_is_python_cans_error(mixed_blf, tmp_path):
+    raw = bytearray(mixed_blf.read_bytes())
+    osize = struct.unpack_from("<L", raw, 144 + 8)[0]
+    second = 144 + osize + osize % 4
+    raw[second + 32 + 10: second + 32 + 60] = b"\xff" * 50  # inside the 2nd container's deflate stream
+    p = tmp_path / "corrupt.blf"
+    p.write_bytes(bytes(raw))
+    for reader in ("auto", "python-can"):
+        with pytest.raises(LogReadError, match=r"corrupt\.blf: corrupt or unreadable CAN log \(after \d+ frames\)"):
+            read_log(p, reader=reader)

@@ -124,6 +124,28 @@ def read_blf_header(path: str | os.PathLike[str]) -> BlfHeader:
         return _parse_header(fh.read(FILE_HEADER.size))
 
 
+try:  # ISA-L's inflate (installed with asammdf) is ~2x zlib's; the output of a whole stream is the same bytes
+    from isal import isal_zlib as _fast_zlib
+except ImportError:  # pragma: no cover - depends on the environment
+    _fast_zlib = None
+
+
+def _inflate_one(body: bytes, *, whole: bool) -> bytes:
+    """``zlib.decompressobj().decompress(body)``, python-can's call (a cut stream gives what it can).
+
+    A whole container may go through ISA-L (deflate output is unique); a cut one, or one
+    ISA-L rejects, goes through zlib itself; zlib's error is python-can's to report."""
+    if whole and _fast_zlib is not None:
+        try:
+            return _fast_zlib.decompressobj().decompress(body)
+        except Exception:  # noqa: BLE001, S110 - zlib below decides, as python-can would
+            pass
+    try:
+        return zlib.decompressobj().decompress(body)
+    except zlib.error as exc:
+        raise BlfFallback(f"zlib: {exc}") from exc
+
+
 def _inflate(raw: bytes, pos: int) -> tuple[bytes, bool]:
     """All top-level containers' data as one stream, as python-can's reader walks them.
 
@@ -153,7 +175,7 @@ def _inflate(raw: bytes, pos: int) -> tuple[bytes, bool]:
             if method == NO_COMPRESSION:
                 parts.append(body[CONTAINER.size:])
             elif method == ZLIB_DEFLATE:
-                parts.append(zlib.decompressobj().decompress(body[CONTAINER.size:]))
+                parts.append(_inflate_one(body[CONTAINER.size:], whole=pos + osize <= n))
             else:
                 raise BlfFallback(f"unknown compression method {method}")
         pos = end
