@@ -674,4 +674,6 @@ def plots(res, img: Path) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.accuracy", main))

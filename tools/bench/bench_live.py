@@ -358,4 +358,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.bench_live", main))

@@ -8,6 +8,7 @@ Prints per-call times measured here, with the machine; compare ratios within one
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import numpy as np
@@ -58,4 +59,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.bench_lut", main))

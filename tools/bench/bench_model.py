@@ -64,4 +64,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.bench_model", main))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import os
 import platform
+import sys
 import tempfile
 import time
 
@@ -53,4 +54,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.bench_sim", main))

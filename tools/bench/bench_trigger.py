@@ -17,6 +17,7 @@ triggers the fast path answered (the rest went down the reference path by the ru
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import can
@@ -85,4 +86,6 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from fsae_wheelload.cli.common import guard  # user errors: one line, exit 3 (README)
+
+    sys.exit(guard("python -m tools.bench.bench_trigger", main))

@@ -7,39 +7,69 @@ import sys
 import time
 from pathlib import Path
 
+from fsae_wheelload.cli.common import fraction, guard, non_negative_float, positive_float, positive_int
+
 from .scenarios import EXTRA_SCENARIOS, SCENARIOS, STYLES
 from .sensors import SensorConfig
 
+PROG = "python -m tools.sim"
+
+
+def _offsets_mm(text: str) -> tuple[float, ...]:
+    """argparse type of --damper-offset-mm: four numbers FL,FR,RL,RR in mm (|x| <= 50) -> metres."""
+    try:
+        vals = tuple(float(x) * 1e-3 for x in text.split(","))
+    except ValueError:
+        vals = ()
+    if len(vals) != 4 or not all(abs(x) <= 0.05 for x in vals):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected four numbers FL,FR,RL,RR in mm (|x| <= 50)")
+    return vals
+
+
+def _rate(text: str) -> float:
+    v = positive_float(text)
+    if v < 1000:
+        raise argparse.ArgumentTypeError(f"{text}: expected an internal rate >= 1000 Hz")
+    return v
+
+
+def _wft_noise(text: str) -> float:
+    v = non_negative_float(text)
+    if v > 1e4:
+        raise argparse.ArgumentTypeError(f"{text}: expected 0..10000 N")
+    return v
+
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m tools.sim", description="fsae-wheelload vehicle simulator")
+    """Parse (every option value is checked here, before anything is simulated), then run."""
+    ap = argparse.ArgumentParser(prog=PROG, description="fsae-wheelload vehicle simulator")
     sub = ap.add_subparsers(dest="cmd", required=True)
     g = sub.add_parser("generate", help="simulate one segment: CAN log + truth.npz + manifest.json")
     g.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
     g.add_argument("--scenario", default="skidpad", choices=SCENARIOS + EXTRA_SCENARIOS)
     g.add_argument("--style", default="aggressive", choices=STYLES)
-    g.add_argument("--duration", type=float, default=20.0)
+    g.add_argument("--duration", type=positive_float, default=20.0)
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--out", required=True)
     g.add_argument("--format", default="blf", choices=("blf", "asc", "log"))
     g.add_argument("--clean", action="store_true", help="no sensor noise/bias/lag (DBC quantisation only)")
     g.add_argument("--no-wft", action="store_true", help="leave out the WheelForceTransducer frames (unlabelled)")
-    g.add_argument("--rate", type=float, default=1000.0, help="internal rate [Hz] (>= 1000)")
-    g.add_argument("--dropout-prob", type=float, default=0.0, help="per frame: chance a 5-frame dropout burst starts")
-    g.add_argument("--stuck-prob", type=float, default=0.0, help="per channel: chance of one 0.5 s stuck value")
-    g.add_argument("--wft-noise", type=float, default=0.0, help="1-sigma noise on the transducer frames [N]")
-    g.add_argument("--damper-offset-mm", default=None, metavar="FL,FR,RL,RR",
+    g.add_argument("--rate", type=_rate, default=1000.0, help="internal rate [Hz] (>= 1000)")
+    g.add_argument("--dropout-prob", type=fraction, default=0.0, help="per frame: chance a 5-frame dropout burst starts")
+    g.add_argument("--stuck-prob", type=fraction, default=0.0, help="per channel: chance of one 0.5 s stuck value")
+    g.add_argument("--wft-noise", type=_wft_noise, default=0.0, help="1-sigma noise on the transducer frames [N]")
+    g.add_argument("--damper-offset-mm", type=_offsets_mm, default=None, metavar="FL,FR,RL,RR",
                    help="known damper pot zero offsets [mm] added to the readings (also with --clean)")
     g.add_argument("--symmetric", action="store_true",
                    help="no static load asymmetry (CG offset, spring-perch / corner-weight errors)")
     d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
     d.add_argument("--preset", default="default", choices=("default", "small"))
     d.add_argument("--out", default="data/sim")
-    d.add_argument("--jobs", type=int, default=2)
+    d.add_argument("--jobs", type=positive_int, default=2)
     d.add_argument("--vehicles", default=None, help="comma-separated model names, e.g. fs_car")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--format", default="blf", choices=("blf", "asc", "log"))
-    d.add_argument("--rate", type=float, default=1000.0)
+    d.add_argument("--rate", type=_rate, default=1000.0)
     dm = sub.add_parser("demo-log", help="write models/fs_car/demo/autocross_demo.blf (+ manifest)")
     dm.add_argument("--out", default=None)
     sub.add_parser("validate", help="run the physical validations (FS car) and print the docs/simulator.md table")
@@ -50,27 +80,22 @@ def main(argv: list[str] | None = None) -> int:
     pl.add_argument("--out", default="docs/img")
     pl.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
     a = ap.parse_args(argv)
+    return guard(f"{PROG} {a.cmd}", _run, a)
 
+
+def _run(a: argparse.Namespace) -> int:
     from . import generate as gen
 
     if a.cmd == "generate":
-        if a.rate < 1000:
-            ap.error("--rate must be >= 1000 Hz")
+        from fsae_wheelload.errors import check_output_path
+        from fsae_wheelload.physics.vehicle import load_vehicle
+
+        load_vehicle(a.vehicle)  # a bad vehicle file: one line before anything is simulated
+        check_output_path(Path(a.out) / "manifest.json", "--out")
         seg = gen.Segment(a.vehicle, a.scenario, a.style, a.seed, a.duration)
         t0 = time.time()
         sim, tr = gen.simulate([seg], a.rate, asymmetry=not a.symmetric)
-        for name in ("dropout_prob", "stuck_prob", "wft_noise"):
-            if not 0.0 <= getattr(a, name) <= (1.0 if name != "wft_noise" else 1e4):
-                ap.error(f"--{name.replace('_', '-')} {getattr(a, name)}: expected a probability in [0, 1]"
-                         if name != "wft_noise" else f"--wft-noise {a.wft_noise}: expected 0..10000 N")
-        offset = (0.0,) * 4
-        if a.damper_offset_mm is not None:
-            try:
-                offset = tuple(float(x) * 1e-3 for x in a.damper_offset_mm.split(","))
-            except ValueError:
-                offset = ()
-            if len(offset) != 4 or not all(abs(x) <= 0.05 for x in offset):
-                ap.error(f"--damper-offset-mm {a.damper_offset_mm!r}: expected four numbers FL,FR,RL,RR in mm (|x| <= 50)")
+        offset = a.damper_offset_mm if a.damper_offset_mm is not None else (0.0,) * 4
         sensors = SensorConfig(clean=a.clean, dropout_prob=a.dropout_prob, stuck_prob=a.stuck_prob,
                                wft_noise=a.wft_noise, damper_offset=offset)
         man = gen.write_segment(Path(a.out), seg, sim, tr[0], a.format, sensors=sensors, include_wft=not a.no_wft)

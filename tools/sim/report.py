@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fsae_wheelload.errors import ConfigError
+
 SLOW_MPS = 2.0  # a non-acceleration segment below this after the first 2 s: the car spun or slid to a stop
 
 
@@ -21,7 +23,7 @@ def dataset_report(root: Path) -> dict:
     try:
         idx = json.loads(idx_path.read_text())
     except (OSError, ValueError) as e:
-        raise SystemExit(f"{idx_path}: not a dataset index ({e}); build one with `python -m tools.sim dataset`")
+        raise ConfigError(f"{idx_path}: not a dataset index ({e}); build one with `python -m tools.sim dataset`") from None
     rows, problems, slow = [], [], []
     for s in idx["segments"]:
         with np.load(root / s["path"] / "truth.npz") as z:
