@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from fsae_wheelload import metrics
+from fsae_wheelload.cli.common import fraction, guard, positive_int
 from fsae_wheelload.features import ModelInputs
 from fsae_wheelload.fused import file_sha256, fused_path
 from fsae_wheelload.model import OnnxBackend, lut_hash
@@ -30,42 +31,71 @@ from .export import export_onnx
 from .physics_graph import export_fused
 from .train import TrainConfig, default_config, fit
 
+PROG = "python -m tools.train"
+
 
 def parse(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(prog="python -m tools.train", description=__doc__.splitlines()[0])
-    p.add_argument("--data", default="data/sim")
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
+                                epilog="Training data layout, manifest keys and split rules: docs/training_data.md")
+    p.add_argument("--data", default="data/sim",
+                   help="folder of segments: manifest.json + CAN log (the simulator's), or plain CAN logs "
+                        "(optionally under train/ val/ test/)")
+    p.add_argument("--train", action="append", metavar="GLOB",
+                   help="logs (glob on the path relative to --data, repeatable) of the train split")
+    p.add_argument("--val", action="append", metavar="GLOB", help="logs of the validation split")
+    p.add_argument("--test", action="append", metavar="GLOB", help="logs of the test split")
+    p.add_argument("--split", action="append", metavar="FILE=SPLIT",
+                   help="one log's split (train, val or test); repeatable")
     p.add_argument("--vehicle", default="models/fs_car/vehicle.toml")
     p.add_argument("--lut", default=None, help="lookup table (default: beside vehicle.toml)")
     p.add_argument("--out", default="models/fs_car/damper_b_pinn.onnx")
     p.add_argument("--card", default=None, help="model card path (default: model_card.md beside --out)")
-    p.add_argument("--labelled-fraction", type=float, default=None)
+    p.add_argument("--labelled-fraction", type=fraction, default=None)
     p.add_argument("--epochs", type=float, default=None, help="passes over the training rows (default: step budget)")
-    p.add_argument("--max-steps", type=int, default=8000)
+    p.add_argument("--max-steps", type=positive_int, default=8000)
     p.add_argument("--max-minutes", type=float, default=12.0)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--stride", type=int, default=2, help="use every n-th 500 Hz window for training")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--stride", type=positive_int, default=2, help="use every n-th 500 Hz window for training")
+    p.add_argument("--threads", type=positive_int, default=2)
     p.add_argument("--hidden", default="64,64")
     p.add_argument("--noise-sigma", type=float, default=1.0)
-    p.add_argument("--n-samples", type=int, default=32)
+    p.add_argument("--n-samples", type=positive_int, default=32)
     p.add_argument("--all-vehicles", action="store_true", help="also train on segments of other vehicles")
-    p.add_argument("--cache", default="data/cache")
-    p.add_argument("--checkpoint", default="checkpoints/damper_b_pinn.pt")
+    p.add_argument("--cache", default=None, help="decoded-segment cache (default: train_cache/ beside --out)")
+    p.add_argument("--checkpoint", default=None, help="training checkpoint (default: <--out>.pt beside --out)")
     p.add_argument("--no-progress", action="store_true")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    try:
+        a.hidden_sizes = tuple(int(h) for h in a.hidden.split(","))
+    except ValueError:
+        a.hidden_sizes = ()
+    if not a.hidden_sizes or min(a.hidden_sizes) < 1:
+        p.error(f"argument --hidden: expected comma-separated positive layer widths, got {a.hidden!r}")
+    out = Path(a.out)
+    a.cache = a.cache if a.cache is not None else str(out.parent / "train_cache")
+    a.checkpoint = a.checkpoint if a.checkpoint is not None else str(out.with_suffix(".pt"))
+    return a
 
 
 def load_splits(args, vehicle, lut) -> tuple[list, dict]:
-    segs = D.discover(args.data)
+    rules = D.SplitRules.from_args(args.train, args.val, args.test, args.split)
+    segs = D.discover(args.data, rules)
     if not args.all_vehicles:
         segs = D.select(segs, vehicle.path.parent.name)
     if not segs:
-        raise SystemExit(f"{args.data}: no segments of vehicle {vehicle.path.parent.name}")
+        raise D.DataError(f"{args.data}: no segments of vehicle {vehicle.path.parent.name} "
+                          "(manifest 'vehicle'; --all-vehicles trains on every vehicle)")
+    by = {k: [s for s in segs if s.split == k] for k in D.SPLITS}
+    for k in ("train", "val"):
+        if not by[k]:
+            raise D.DataError(f"{args.data}: no {k} segments ({', '.join(f'{n} {len(v)}' for n, v in by.items())}); "
+                              "training needs train and val (early stopping)")
     loader = D.Loader(vehicle, lut, args.cache)
     for s in segs:
         loader.load(s)
+    if not any(s.has_truth for s in by["train"]):
+        raise D.DataError(f"{args.data}: no train segment has WheelForceTransducer frames (labels)")
     segs = D.apply_labelled_fraction(segs, args.labelled_fraction, args.seed)
-    by = {k: [s for s in segs if s.split == k] for k in ("train", "val", "test")}
     return segs, by
 
 
@@ -81,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"data: {len(segs)} segments ({', '.join(f'{k} {len(v)}' for k, v in by.items())}); "
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
-    hidden = tuple(int(h) for h in args.hidden.split(","))
+    hidden = args.hidden_sizes
     cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed)
@@ -238,5 +268,10 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
     card.write_text("\n".join(lines))
 
 
+def cli(argv: list[str] | None = None) -> int:
+    """`main` with the project's error handling: a user error is one line and exit 3 (README)."""
+    return guard(PROG, main, argv)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(cli())

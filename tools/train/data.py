@@ -13,6 +13,7 @@ which has that sum by construction).
 
 from __future__ import annotations
 
+import fnmatch
 import hashlib
 import json
 from dataclasses import dataclass, field
@@ -21,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fsae_wheelload.canio.decode import decode_bulk, read_log
+from fsae_wheelload.errors import ConfigError
 from fsae_wheelload.features import model_inputs
 from fsae_wheelload.model import lut_hash
 from fsae_wheelload.physics.basic import BasicModel
@@ -51,37 +53,161 @@ class Segment:
         return int(self.arrays["t"].shape[0]) if self.arrays else 0
 
 
-def _style(m: dict) -> str:
-    for k in ("style", "driving", "driving_style", "kind", "scenario"):
-        v = str(m.get(k, "")).lower()
-        if "aggress" in v:
-            return "aggressive"
-        if "smooth" in v:
-            return "smooth"
-    return str(m.get("style", "unknown"))
+SPLITS = ("train", "val", "test")
+LOG_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv", ".mf4")
+MANIFEST = "manifest.json"
 
 
-def discover(data_dir: str | Path) -> list[Segment]:
-    """Every segment under data_dir (a manifest.json beside a CAN log), sorted by name."""
+class DataError(ConfigError):
+    """The training data cannot be used as given (folder, manifest, split rule); names the file."""
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The keys of a segment's ``manifest.json`` that training reads (docs/training_data.md).
+
+    Every other key (the simulator writes many: stats, seeds, sensor faults, ...) is kept in
+    `Segment.manifest` for reports and ignored here.
+    """
+
+    split: str | None  # "train" | "val" | "test"; None: the command line must give it
+    log: str | None = None  # the CAN log, relative to the manifest; None: the folder's only log
+    segment: str | None = None  # segment name; None: folder path relative to the data folder
+    labelled: bool = True  # may the transducer frames be used as labels (the data term)?
+    vehicle: str = ""  # vehicle folder name (models/<vehicle>/); "" = any vehicle
+    style: str = "unknown"  # driving style, for reports (smooth | aggressive | ...)
+
+    @classmethod
+    def from_dict(cls, d: object, path: Path) -> Manifest:
+        if not isinstance(d, dict):
+            raise DataError(f"{path}: expected a JSON object, got {type(d).__name__}")
+
+        def get(key: str, types: tuple[type, ...], what: str, default=None):
+            if key not in d or d[key] is None and default is None:
+                return default
+            v = d[key]
+            if not isinstance(v, types) or (bool not in types and isinstance(v, bool)):
+                raise DataError(f"{path}: key '{key}': expected {what}, got {v!r}")
+            return v
+
+        split = get("split", (str,), "one of " + ", ".join(repr(x) for x in SPLITS))
+        if split is not None and split not in SPLITS:
+            split = None  # e.g. "unassigned" (tools.sim generate) or "demo": the command line must say
+        name = get("name", (str,), "a string") or get("segment", (str,), "a string")
+        return cls(split=split, log=get("log", (str,), "a file name"), segment=name,
+                   labelled=get("labelled", (bool,), "true or false", True),
+                   vehicle=get("vehicle", (str,), "a string", ""), style=get("style", (str,), "a string", "unknown"))
+
+
+@dataclass(frozen=True)
+class SplitRules:
+    """Splits given on the command line: ``--train/--val/--test GLOB`` and ``--split FILE=SPLIT``.
+
+    Globs (fnmatch, ``*`` crosses folders) match a log's path relative to the data folder; a
+    ``--split`` file is a path relative to the data folder (or absolute). These win over a
+    manifest's split and over train/ val/ test/ folders.
+    """
+
+    globs: tuple[tuple[str, str], ...] = ()  # (split, pattern)
+    files: tuple[tuple[str, str], ...] = ()  # (file, split)
+
+    @classmethod
+    def from_args(cls, train=(), val=(), test=(), split=()) -> SplitRules:
+        globs = tuple((sp, g) for sp, gs in (("train", train), ("val", val), ("test", test)) for g in (gs or ()))
+        files = []
+        for item in split or ():
+            f, sep, sp = str(item).rpartition("=")
+            if not sep or not f or sp not in SPLITS:
+                raise DataError(f"--split {item!r}: expected FILE=SPLIT with SPLIT one of {', '.join(SPLITS)}")
+            files.append((f, sp))
+        return cls(globs, tuple(files))
+
+    def __bool__(self) -> bool:
+        return bool(self.globs or self.files)
+
+    def split_of(self, rel: str, path: Path, data_dir: Path) -> str | None:
+        """The split the command line gives ``rel`` (a log's path relative to the data folder)."""
+        hits = {sp for sp, g in self.globs if fnmatch.fnmatch(rel, g)}
+        for f, sp in self.files:
+            fp = Path(f)
+            if (fp if fp.is_absolute() else data_dir / fp).resolve() == path.resolve():
+                hits.add(sp)
+        if len(hits) > 1:
+            raise DataError(f"{path}: given more than one split on the command line ({', '.join(sorted(hits))})")
+        return hits.pop() if hits else None
+
+    def check_all_used(self, rels: list[str], paths: list[Path], data_dir: Path) -> None:
+        """A rule that matches no log is a typo: say so instead of training without it."""
+        for sp, g in self.globs:
+            if not any(fnmatch.fnmatch(r, g) for r in rels):
+                raise DataError(f"--{sp} {g!r}: matches no CAN log under {data_dir}")
+        resolved = {p.resolve() for p in paths}
+        for f, _ in self.files:
+            fp = Path(f)
+            if (fp if fp.is_absolute() else data_dir / fp).resolve() not in resolved:
+                raise DataError(f"--split {f}: not a CAN log under {data_dir}")
+
+
+def _folder_split(rel: Path) -> str | None:
+    """train/ val/ test/ folder layout: the first folder of the log's relative path."""
+    return rel.parts[0] if len(rel.parts) > 1 and rel.parts[0] in SPLITS else None
+
+
+def discover(data_dir: str | Path, rules: SplitRules | None = None) -> list[Segment]:
+    """Every segment under ``data_dir``, sorted by log path; docs/training_data.md is the contract.
+
+    A segment is a folder with a ``manifest.json`` beside its CAN log (the simulator's layout),
+    or a plain CAN log anywhere else in the tree (a team's own logs; transducer frames give the
+    labels). Its split comes from, in order: the command line (``rules``), the manifest's
+    ``split``, a ``train/`` ``val/`` ``test/`` first folder. A segment without one is an error,
+    never "train".
+    """
+    rules = rules or SplitRules()
     data_dir = Path(data_dir)
     if not data_dir.is_dir():
-        raise FileNotFoundError(f"{data_dir}: dataset folder not found (make it with `make dataset`)")
-    out = []
-    for mf in sorted(data_dir.rglob("manifest.json")):
-        m = json.loads(mf.read_text())
-        log = m.get("log") or m.get("log_file") or m.get("file")
-        logp = (mf.parent / log) if log else None
-        if logp is None or not logp.is_file():
-            cands = sorted(p for p in mf.parent.iterdir() if p.suffix.lower() in (".blf", ".asc", ".log", ".mf4"))
-            if not cands:
-                continue
+        raise DataError(f"{data_dir}: training data folder not found (make one with `make dataset`, or "
+                        "point --data at a folder of CAN logs)")
+    out: list[Segment] = []
+    manifest_dirs = set()
+    for mf in sorted(data_dir.rglob(MANIFEST)):
+        manifest_dirs.add(mf.parent)
+        try:
+            raw = json.loads(mf.read_text())
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            raise DataError(f"{mf}: not a readable JSON manifest ({e})") from None
+        m = Manifest.from_dict(raw, mf)
+        if m.log is not None:
+            logp = mf.parent / m.log
+            if not logp.is_file():
+                raise DataError(f"{mf}: key 'log': {logp} is not a file")
+        else:
+            cands = sorted(p for p in mf.parent.iterdir() if p.is_file() and p.suffix.lower() in LOG_SUFFIXES)
+            if len(cands) != 1:
+                raise DataError(f"{mf}: key 'log' missing and the folder holds {len(cands)} CAN logs; "
+                                "name the log with \"log\"")
             logp = cands[0]
-        out.append(Segment(name=str(m.get("name", m.get("segment", mf.parent.name))), split=str(m.get("split", "train")),
-                           labelled=bool(m.get("labelled", True)), vehicle=str(m.get("vehicle", "")),
-                           style=_style(m), log=logp, manifest=m))
+        out.append(Segment(name=m.segment or mf.parent.relative_to(data_dir).as_posix(), split=m.split or "",
+                           labelled=m.labelled, vehicle=m.vehicle, style=m.style, log=logp, manifest=raw))
+    for p in sorted(data_dir.rglob("*")):
+        if p.suffix.lower() not in LOG_SUFFIXES or not p.is_file() or p.parent in manifest_dirs:
+            continue
+        rel = p.relative_to(data_dir)
+        out.append(Segment(name=rel.with_suffix("").as_posix(), split=_folder_split(rel) or "", labelled=True,
+                           vehicle="", style="unknown", log=p, manifest={"source": "plain log"}))
     if not out:
-        raise FileNotFoundError(f"{data_dir}: no segments (manifest.json + CAN log) found")
-    return out
+        raise DataError(f"{data_dir}: no segments: no CAN log ({' '.join(LOG_SUFFIXES)}) and no manifest.json")
+    rels = [s.log.relative_to(data_dir).as_posix() for s in out]
+    if rules:
+        rules.check_all_used(rels, [s.log for s in out], data_dir)
+        for s, rel in zip(out, rels):
+            s.split = rules.split_of(rel, s.log, data_dir) or s.split
+    missing = [s for s in out if s.split not in SPLITS]
+    if missing:
+        names = ", ".join(str(s.log) for s in missing[:3]) + (f" and {len(missing) - 3} more" if len(missing) > 3
+                                                                 else "")
+        raise DataError(f"{names}: no split; give --train/--val/--test GLOB or --split FILE=SPLIT, put the logs "
+                        "under train/ val/ test/, or write \"split\" in a manifest.json (docs/training_data.md)")
+    return sorted(out, key=lambda s: s.log.relative_to(data_dir).as_posix())
 
 
 def file_sha(path: Path) -> str:
