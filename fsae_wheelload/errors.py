@@ -1,13 +1,14 @@
 """Exit codes and the user-facing error classes shared by every command line of the project.
 
-One code per class of failure (README "Exit codes" and docs/runtime.md list the same table):
+One code per class of failure (README "Exit codes" is the same table; a test keeps them equal):
 
 ====  ==========  ==================================================================
 code  name        meaning
 ====  ==========  ==================================================================
 0     OK          the command did what it was asked
-1     FAILURE     it ran but failed at run time (no estimate produced, an unexpected
-                  internal error: that one prints a traceback, please report it)
+1     FAILURE     it ran but failed at run time (no estimate produced, a validation or
+                  dataset check that fails, an unexpected internal error: that one
+                  prints a traceback, please report it)
 2     USAGE       bad command line: unknown option, a value out of its range
                   (argparse's own code; the message shows the usage)
 3     CONFIG      a file or path the user named cannot be used: vehicle file, lookup

@@ -131,3 +131,28 @@ def test_run_rejects_negative_values_as_usage_errors(opt, capsys):
         main(["run", "--interface", "virtual", "--vehicle", str(FS_CAR), *opt])
     assert ei.value.code == ExitCode.USAGE
     assert opt[0] in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------ the documented codes
+def test_readme_exit_code_table_is_the_code():
+    import re
+
+    readme = (REPO / "README.md").read_text()
+    sec = readme.split("## Exit codes", 1)[1].split("\n## ", 1)[0]
+    codes = [int(c) for c in re.findall(r"^\| (\d) \|", sec, re.MULTILINE)]
+    assert codes == sorted(int(c) for c in ExitCode)
+    unit = (REPO / "deploy" / "fsae-wheelload.service").read_text()
+    assert f"RestartPreventExitStatus={int(ExitCode.USAGE)} {int(ExitCode.CONFIG)}" in unit
+
+
+def test_demo_with_no_estimates_is_a_runtime_failure(tmp_path, rt_messages, capsys):
+    from fsae_wheelload.demo import write_log
+
+    imu_only = write_log([m for m in rt_messages if m.arbitration_id == 258][:200], tmp_path / "imu.blf")
+    assert main(["demo", "--log", str(imu_only), "--vehicle", str(FS_CAR), "--speed", "4", "--duration", "1",
+                 "--no-plot", "--json"]) == ExitCode.FAILURE
+
+
+def test_lut_build_out_that_is_a_directory(tmp_path, capsys):
+    assert main(["lut", "build", str(FS_CAR), "-o", str(tmp_path), "--n-xd", "5", "--n-xa", "3"]) == ExitCode.CONFIG
+    _one_line_error(capsys, "--out", "is a directory")
