@@ -115,3 +115,59 @@ def test_service_over_can_remote(rt_log, rt_db):
                     p.wait(10)
                 except subprocess.TimeoutExpired:
                     p.kill()
+
+
+def _wait_text(path, text: str, count: int, proc: subprocess.Popen, timeout: float) -> str:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        s = path.read_text(errors="replace")
+        if s.count(text) >= count:
+            return s
+        if proc.poll() is not None:
+            raise AssertionError(f"service exited early: {s}")
+        time.sleep(0.1)
+    raise AssertionError(f"{text!r} x{count} not seen: {path.read_text(errors='replace')}")
+
+
+def test_clean_shutdown_after_reconnect_over_can_remote(tmp_path):
+    """The server goes away and comes back; the service reconnects; SIGTERM. Before the fix the
+    journal got 'RemoteBus was not properly shut down' + 'Exception ignored ... OSError 107' from
+    BusABC.__del__ retrying the failed shutdown of the first connection."""
+    port = free_port()
+    chan = f"remote-rc-{os.getpid()}"
+    url = f"ws://127.0.0.1:{port}/"
+    server_cmd = [sys.executable, "-m", "can_remote", "-i", "virtual", "-c", chan, "-H", "127.0.0.1", "-p", str(port)]
+    err = tmp_path / "service.err"
+    procs: list[subprocess.Popen] = []
+    try:
+        server = subprocess.Popen(server_cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        procs.append(server)
+        _wait_port(port, server)
+        with open(err, "w") as fh:
+            svc = subprocess.Popen(CLI + ["run", "--interface", "remote", "--channel", url, "--vehicle", str(FS_CAR),
+                                          "--physics-only", "--duration", "90"],
+                                   cwd=REPO, stdout=subprocess.PIPE, stderr=fh, text=True)
+        procs.append(svc)
+        _wait_text(err, "listening on", 1, svc, 40)
+        server.terminate()
+        server.wait(10)
+        _wait_text(err, "reconnecting", 1, svc, 20)
+        server = subprocess.Popen(server_cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        procs.append(server)
+        _wait_port(port, server)
+        _wait_text(err, "listening on", 2, svc, 30)
+        svc.terminate()
+        out = svc.communicate(timeout=20)[0]
+        assert svc.returncode == 0
+    finally:
+        for p in reversed(procs):
+            if p.poll() is None:
+                p.terminate()
+                try:
+                    p.wait(10)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+    log = err.read_text(errors="replace")
+    assert "Exception ignored" not in log and "not properly shut down" not in log, log
+    assert "Traceback" not in log, log
+    assert "reconnects 1 ok of" in out, out
