@@ -254,6 +254,21 @@ class Estimator:
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
 
+    def _fused_batch(self, w: SensorWindow, chunk: int = 4096) -> dict[str, np.ndarray] | None:
+        """FUSED_OUTPUTS for every row of ``w`` (chunks keep the K x rows activations in cache),
+        or None if the graph raised (then the reference path answers)."""
+        from .fused import sensor_rows
+
+        try:
+            x = sensor_rows(w)
+            p = np.asarray(w.dpc_prev, np.float64)
+            parts = [self.fused.run(x[i:i + chunk], p[i:i + chunk]) for i in range(0, w.n, chunk)]
+            return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+        except Exception as e:  # noqa: BLE001 - never fatal: the reference path is still there
+            self.fused_errors += 1
+            self._log_model(f"fused graph {self.fused.path} raised ({type(e).__name__}: {e}); reference path")
+            return None
+
     def estimate(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None = None
                  ) -> EstimateResult:
         """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
@@ -297,8 +312,13 @@ class Estimator:
         all_ok = corner_ok.all(1)
 
         # physics (never sees NaN: features.sensor_state substitutes them)
+        fused_out = self._fused_batch(window) if n > 1 and self.fused is not None and self.model is not None else None
         try:
-            inputs = model_inputs(self.linkage, window)
+            if fused_out is not None:  # the same graph in large batches: physics and model in one pass
+                inputs = ModelInputs(np.empty((n, 0)), np.empty((n, 0)), window.dpc_prev,
+                                     fused_out["fz_phys"].astype(np.float64), fused_out["model_valid"])
+            else:
+                inputs = model_inputs(self.linkage, window)
             phys = self.physics.predict(inputs)
             phys_fz, phys_sig = np.asarray(phys.mean, float), np.asarray(phys.sigma, float)
         except Exception as e:  # noqa: BLE001 - treat as "no physics": basic model / NO_OUTPUT
@@ -322,7 +342,16 @@ class Estimator:
         elif inputs is not None:
             want = all_ok & accel_ok & gyro_ok & speed_ok & inputs.valid
             if want.any():
-                mu, sd, ok = self._model_predict(inputs, want)
+                if fused_out is not None:
+                    mu = fused_out["fz_mean"][want].astype(np.float64)
+                    sd = fused_out["fz_sigma"][want].astype(np.float64)
+                    ok = np.isfinite(mu).all(1) & np.isfinite(sd).all(1) & (sd >= 0).all(1)
+                    if not ok.all():
+                        self.model_bad_output += int((~ok).sum())
+                        self._log_model(f"fused graph returned non-finite output on {int((~ok).sum())} row(s); "
+                                        "physics fallback")
+                else:
+                    mu, sd, ok = self._model_predict(inputs, want)
                 idx = np.flatnonzero(want)
                 good = idx[ok]
                 fz[good] = mu[ok]

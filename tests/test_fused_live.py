@@ -118,3 +118,37 @@ def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
     est = Estimator(v, lut, OnnxBackend(net, v, lut), rt_estimator.channel_map)
     assert est.fused is None and "not a readable ONNX model" in est.fused_reason
     assert est.describe()["fused"] is None
+
+
+def test_batch_path_keeps_the_rule(pair):
+    """Replay-sized batches through the same graph: rule and numbers as the reference path."""
+    from fsae_wheelload.canio.database import load_database
+    from fsae_wheelload.canio.decode import decode_bulk
+    from fsae_wheelload.canio.logs import read_log
+    from fsae_wheelload.canio.validity import StaleBits
+    from fsae_wheelload.estimator import RowValidity
+    from fsae_wheelload.window import windows_from_streams
+
+    fast, ref = pair
+    a = read_log(REPO / "models" / "fs_car" / "demo" / "autocross_demo.blf")
+    w = windows_from_streams(decode_bulk(a.t, a.ids, a.data, a.dlc, flags=a.flags, db=load_database()))
+    w = w.rows(slice(0, 6000))
+    rng = np.random.default_rng(0)
+    n = w.n
+    w.x_d[rng.random((n, 4)) < 0.01] = np.nan
+    w.x_d[rng.random((n, 4)) < 0.01] = 0.2  # beyond the table
+    w.accel[rng.random((n, 3)) < 0.005] = np.nan
+    invalid = {"accel_y": rng.random(n) < 0.02, "damper_rl": rng.random(n) < 0.02, "rack": rng.random(n) < 0.01}
+    val = RowValidity(np.where(invalid["accel_y"], int(StaleBits.IMU_ACCEL), 0), invalid)
+    for v in (None, val):
+        errs0 = fast.fused_errors
+        a_res = fast.estimate_batched(w, v, batch=2500)
+        b_res = ref.estimate_batched(w, v, batch=2500)
+        assert fast.fused_errors == errs0
+        np.testing.assert_array_equal(a_res.mode, b_res.mode)
+        np.testing.assert_array_equal(a_res.stale_bits, b_res.stale_bits)
+        assert len(set(a_res.mode.tolist())) >= 3
+        for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma), (a_res.physics_fz, b_res.physics_fz)):
+            np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
+            f = np.isfinite(y)
+            assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all()

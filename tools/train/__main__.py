@@ -28,7 +28,7 @@ from fsae_wheelload.physics.vehicle import load_vehicle
 
 from . import data as D
 from .export import export_onnx
-from .physics_graph import export_fused
+from .physics_graph import BANK_SAMPLES, export_fused
 from .train import TrainConfig, default_config, fit
 
 PROG = "python -m tools.train"
@@ -122,7 +122,8 @@ def main(argv: list[str] | None = None) -> int:
                                                  "vehicle": vehicle.name})
     size = Path(args.out).stat().st_size
     # The fused per-trigger graph (physics + this network + a constant noise bank), written beside it.
-    fused = export_fused(args.out, LinkageModel(vehicle, lut), n_samples=args.n_samples, seed=args.seed)
+    fused = export_fused(args.out, LinkageModel(vehicle, lut), n_samples=min(BANK_SAMPLES, args.n_samples),
+                         seed=args.seed)
     print(f"exported {fused} (fused per-trigger graph, network sha256 {file_sha256(args.out)})", flush=True)
     print(f"exported {args.out} ({size / 1024:.0f} KiB), {hist['steps']} steps, {hist['stopped']}, "
           f"best val RMSE {hist['best_val_rmse']:.1f} N [{time.time() - t0:.0f} s]", flush=True)
@@ -215,7 +216,7 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "mean aleatoric variance + sigma_data^2)."),
         (f"* Live (and fused batch) path: `{fused_path(args.out).name}` is this network wrapped with the linkage "
          f"physics in one ONNX graph (`tools.train.physics_graph`, parity-tested against the numpy reference), "
-         f"with the MC noise as a constant bank of {args.n_samples} draws (numpy default_rng({args.seed})) fixed "
+         f"with the MC noise as a constant bank of {min(BANK_SAMPLES, args.n_samples)} draws (numpy default_rng({args.seed})) fixed "
          "at export and shared by every row and trigger: the estimate is a deterministic function of the "
          "inputs (no MC jitter between triggers); its `network_sha256` ties it to this file, and the runtime "
          "keeps the reference path if they disagree."), "",

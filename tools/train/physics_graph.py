@@ -47,6 +47,10 @@ from fsae_wheelload.physics.lut import FIELDS
 from fsae_wheelload.window import CORNERS, DPC_DIM
 
 OPSET = 17
+# MC draws in the constant bank: `python -m tools.bench.bench_bank` on the shipped model's test split gives
+# the same 95 % coverage (0.9533) and mean sigma (24.8 vs 24.7 N) at 16 as at 32 and as fresh draws (0.9531);
+# 8 starts to drop (0.9524), 4 clearly (0.9479). Half the network's work per row for the same calibration.
+BANK_SAMPLES = 16
 # Table fields the statics and the features read (the rest of the 44 stay out of the constant).
 _GEO = ("carrier_angle", "wheel_travel")
 _COEF = ("l_fx", "l_fy", "l_fz", "g_axis", "g_torque", "l_x_contact", "l_x_centre", "l_y")
@@ -70,7 +74,7 @@ class PhysicsGraph(nn.Module):
     def __init__(self, model: LinkageModel):
         super().__init__()
         m, lut, k, v = model, model.table, model.k, model.vehicle
-        nd, na = lut.shape
+        na = lut.shape[1]
         cols = [FIELDS[f].start for f in _GEO] + [m.n_geo + INFLUENCE_FIELDS.index(f) for f in _COEF]
         reg = self.register_buffer
         reg("table", _f32(lut._flat[:, cols].T))  # (10, 4*nd*na): fields first, one Gather each
@@ -271,7 +275,7 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
     out = fused_path(network_path) if out is None else Path(out)
     net = onnx.load(str(network_path))
     meta = {p.key: p.value for p in net.metadata_props}
-    k = int(n_samples if n_samples is not None else meta.get("n_samples", 32))
+    k = int(n_samples if n_samples is not None else BANK_SAMPLES)
     noise, wnoise = noise_bank(k, int(meta["noise_dim"]), int(meta.get("wnoise_dim", "0")),
                                float(meta["noise_sigma"]), seed)
     # Noise inputs -> constants (removed from the inputs: not overridable, no per-call feed).
@@ -339,7 +343,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--model", default="models/fs_car/damper_b_pinn.onnx", help="the exported network")
     p.add_argument("--vehicle", default=None, help="vehicle.toml (default: beside the model)")
     p.add_argument("--out", default=None, help="default: <model>_fused.onnx")
-    p.add_argument("--samples", type=int, default=None, help="MC samples in the bank (default: the model's)")
+    p.add_argument("--samples", type=int, default=None, help=f"MC draws in the constant bank (default {BANK_SAMPLES})")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     vpath = Path(a.vehicle) if a.vehicle else Path(a.model).parent / "vehicle.toml"
