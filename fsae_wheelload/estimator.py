@@ -480,4 +480,5 @@ def build_estimator(vehicle_path: str | Path, *, lut_path: str | Path | None = N
         backend, reason = None, "physics only (requested)"
     else:
         backend, reason = load_model_backend(model_path, vehicle, lut, strict=strict_model)
-    return Estimator(vehicle, lut, backend, cmap, model_unavailable_reason=reason)
+    return Estimator(vehicle, lut, backend, cmap, physics=PhysicsBackend.for_vehicle(vehicle.path),
+                     model_unavailable_reason=reason)
