@@ -11,7 +11,8 @@ Estimator in 20k-row batches. "replay" is `replay_logs` end to end (no CSV; the 
 timed on its own). The model replay runs on the first ``--model-frames`` frames (a log of its
 own) because it is ~20x slower. Naive: ``for msg in can.LogReader(f): db.decode_message(...)``
 with a 1-row estimate per Dampers frame, on the first ``--naive-frames`` frames. Each figure is
-the best of ``--repeat`` runs; frames/s is frames of the log per wall second.
+the best of ``--repeat`` runs; frames/s is frames of the log per wall second. ``--mf4-frames``:
+both readers also on an .mf4 of the log's first frames (asammdf vs python-can's MF4Reader).
 The log is the synthetic FS-car log (fsae_wheelload.demo.synthetic_messages) looped to >= --frames.
 """
 
@@ -143,6 +144,8 @@ def main() -> None:
     ap.add_argument("--model-frames", type=int, default=200_000)
     ap.add_argument("--no-model", action="store_true", help="skip the model replay")
     ap.add_argument("--naive-frames", type=int, default=20_000, help="frames of the naive loop (0: skip)")
+    ap.add_argument("--mf4-frames", type=int, default=100_000,
+                    help="also time both readers on an .mf4 of the first N frames (0: skip)")
     ap.add_argument("--repeat", type=int, default=2)
     a = ap.parse_args()
     from fsae_wheelload.canio.database import load_database
@@ -166,6 +169,15 @@ def main() -> None:
     for rd in READERS:
         wall, arr = best(lambda rd=rd: read_log(a.log, reader=rd), a.repeat)
         print(row(f"read_log ({rd})", arr.t.size, wall))
+    if a.mf4_frames:
+        from fsae_wheelload.canio.logs import arrays_to_messages, write_messages
+
+        mf4 = a.log.with_name(a.log.stem + f"_first{a.mf4_frames}.mf4")
+        if not mf4.is_file():
+            write_messages(arrays_to_messages(arr._make(c[: a.mf4_frames] for c in arr)), mf4)
+        for rd in READERS:
+            wall, m = best(lambda rd=rd: read_log(mf4, reader=rd), a.repeat)
+            print(row(f"read_log .mf4 ({rd})", m.t.size, wall))
     wall, _ = best(lambda: decode_bulk(arr.t, arr.ids, arr.data, arr.dlc, flags=arr.flags, db=db,
                                        channel_map=est.channel_map), a.repeat)
     print(row("decode_bulk", arr.t.size, wall))
