@@ -117,14 +117,14 @@ def best(fn, repeat: int) -> tuple[float, object]:
     return wall, out
 
 
-def replay_rate(paths, est, reader: str, repeat: int) -> tuple[float, object]:
+def replay_rate(paths, est, reader: str, repeat: int, **kwargs) -> tuple[float, object]:
     from fsae_wheelload.canio.logs import READER_ENV_VAR
     from fsae_wheelload.replay import replay_logs
 
     old = os.environ.get(READER_ENV_VAR)
     os.environ[READER_ENV_VAR] = reader  # replay_logs -> read_log takes the reader from here
     try:
-        return best(lambda: replay_logs(paths, est), repeat)
+        return best(lambda: replay_logs(paths, est, **kwargs), repeat)
     finally:
         if old is None:
             os.environ.pop(READER_ENV_VAR, None)
@@ -148,6 +148,7 @@ def main() -> None:
                     help="also time both readers on an .mf4 of the first N frames (0: skip)")
     ap.add_argument("--repeat", type=int, default=2)
     a = ap.parse_args()
+    from fsae_wheelload.calibration import SelfCalConfig
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.canio.decode import decode_bulk
     from fsae_wheelload.canio.logs import read_log
@@ -186,6 +187,9 @@ def main() -> None:
         wall, r = replay_rate([a.log], est, rd, a.repeat)
         rates[("physics", rd)] = r.frames / wall
         print(row(f"replay physics ({rd} reader)", r.frames, wall, float(r.t[-1] - r.t[0])))
+    # the share of the damper self-calibration (on by default in replay)
+    wall, r = replay_rate([a.log], est, "auto", a.repeat, selfcal=SelfCalConfig(enabled=False))
+    print(row("replay physics (auto, --no-selfcal)", r.frames, wall, float(r.t[-1] - r.t[0])))
     with tempfile.TemporaryDirectory() as d:
         wall, _ = best(lambda: write_csv(r, Path(d) / "est.csv"), 1)
     print(row(f"  + CSV ({r.n} rows)", r.frames, wall))
