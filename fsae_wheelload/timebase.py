@@ -47,6 +47,7 @@ import math
 from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
+from itertools import islice
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -267,6 +268,18 @@ class DamperRateFilter:
             cnt[0] = cnt[1] = cnt[2] = cnt[3] = 0
         ring.append(x)
         m = len(ring)
+        c0 = cnt[0]
+        if c0 == cnt[1] == cnt[2] == cnt[3] and x[0] == x[0] and x[1] == x[1] and x[2] == x[2] and x[3] == x[3]:
+            # the common case (no SNA in the window): one pass, same per-corner summation order
+            n = c0 + 1 if c0 < k else k
+            cnt[0] = cnt[1] = cnt[2] = cnt[3] = n
+            a0 = a1 = a2 = a3 = 0.0
+            for wi, r in zip(self._w[n], islice(ring, m - n, m)):
+                a0 = a0 + wi * r[0]
+                a1 = a1 + wi * r[1]
+                a2 = a2 + wi * r[2]
+                a3 = a3 + wi * r[3]
+            return a0, a1, a2, a3
         out = [0.0, 0.0, 0.0, 0.0]
         for c in range(4):
             xc = x[c]

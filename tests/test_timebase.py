@@ -222,3 +222,22 @@ def _window_rows(msgs, db):
 
     arr = frames_to_arrays(msgs)
     return windows_from_streams(decode_bulk(arr.t, arr.ids, arr.data, arr.dlc, flags=arr.flags, db=db))
+
+
+def test_real_gap_bit_with_the_model_fused_path(demo, rt_db):
+    """The shipped model's one-call fused path reports bit 15 too (MODEL rows after a gap)."""
+    from fsae_wheelload.estimator import build_estimator
+
+    est = build_estimator(FS_CAR)
+    if est.model is None:
+        pytest.skip(est.model_unavailable_reason or "no model")
+    _, msgs = demo
+    t0 = msgs[0].timestamp
+    cut = [m for m in msgs if m.timestamp - t0 < 2.6 and not (m.arbitration_id == 256 and 2.0 <= m.timestamp - t0 < 2.3)]
+    svc, live = _live(est, rt_db, cut)
+    assert svc.assembler.gaps == 1
+    bit = (live["stale_bits"] & GAP_BIT) != 0
+    n_before = sum(1 for m in cut if m.arbitration_id == 256 and m.timestamp - t0 < 2.0)
+    assert not bit[:n_before].any() and bit[n_before:].all()
+    assert (live["mode"][n_before + 5:] == 0).all()  # MODEL: the gap is flagged, not a fallback
+    assert est.fused is None or est.fused_rows > 0
