@@ -116,49 +116,71 @@ def _work(task: Task, env: Env) -> tuple[Task, dict]:
 
 
 def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]:
-    """(estimated wall seconds, the tasks not yet cached) from measured run times where known."""
-    measured: dict[str, list[float]] = {}
+    """(estimated wall seconds on idle cores, the tasks not yet cached): the CPU time of cached runs of the
+    same method where known (one torch thread per job: CPU time ~ wall time on an idle core), else COST_S."""
+    measured: dict[tuple, list[float]] = {}
     pending = []
     for t in tasks:
         hit = load_cached(env, t.method, t.seed, Fold.parse(t.fold))
         if hit is None:
             pending.append(t)
-        else:
-            measured.setdefault(t.method, []).append(float(hit.info.get("seconds", 0.0)))
+            continue
+        c = float(hit.info.get("cpu_seconds", hit.info.get("seconds", 0.0)))
+        for key in ((t.method, Fold.parse(t.fold).kind), (t.method,)):
+            measured.setdefault(key, []).append(c)
     quick = env.budget.max_steps < 1000
     total = 0.0
     for t in pending:
-        if t.method in measured:
-            c = float(np.mean(measured[t.method]))
+        key = (t.method, Fold.parse(t.fold).kind)
+        if key in measured or (t.method,) in measured:
+            c = float(np.mean(measured.get(key) or measured[(t.method,)]))
         else:
             c = COST_S.get(t.method, 30) * (0.1 if quick else 1.0) * (1.3 if "passenger" in t.fold else 1.0)
         total += c
     return total / max(jobs, 1), pending
 
 
-def execute(tasks: list[Task], env: Env, jobs: int, log) -> None:
+def execute(tasks: list[Task], env: Env, jobs: int, log) -> list[tuple[Task, str]]:
+    """Run what is not cached; a failing run is logged and listed, the others go on (resume later)."""
     _, pending = estimate(tasks, env, jobs)
     deps = [t for t in pending if t.method == "ensemble"]
     todo = [t for t in pending if t.method != "ensemble"]
-    done = 0
-    t0 = time.time()
+    failed: list[tuple[Task, str]] = []
+    done: list[Task] = []
+
+    def finished(t: Task, info: dict | None, err: str | None) -> None:
+        done.append(t)
+        if err is not None:
+            failed.append((t, err))
+            log(f"  [{len(done)}/{len(todo)}] {t.fold} {t.method} s{t.seed}: FAILED {err}")
+            return
+        left = [x for x in todo if x not in done]
+        eta = estimate(left, env, jobs)[0] if left else 0.0
+        log(_line(t, info, len(done), len(todo)) + f", ETA {eta / 60:.1f} min")
+
     if jobs <= 1 or len(todo) <= 1:
         for t in todo:
-            _, info = _work(t, env)
-            done += 1
-            log(_line(t, info, done, len(todo)))
+            try:
+                finished(*_work(t, env), None)
+            except Exception as e:  # noqa: BLE001 - one broken run must not lose the others
+                finished(t, None, f"{type(e).__name__}: {e}")
     else:
         ctx = mp.get_context("spawn")
         with ProcessPoolExecutor(jobs, mp_context=ctx) as ex:
-            futs = [ex.submit(_work, t, env) for t in todo]
+            futs = {ex.submit(_work, t, env): t for t in todo}
             for f in as_completed(futs):
-                t, info = f.result()
-                done += 1
-                eta = (time.time() - t0) / done * (len(todo) - done)
-                log(_line(t, info, done, len(todo)) + f", ETA {eta / 60:.1f} min")
+                try:
+                    finished(*f.result(), None)
+                except Exception as e:  # noqa: BLE001
+                    finished(futs[f], None, f"{type(e).__name__}: {e}")
     for t in deps:
-        _, info = _work(t, env)
-        log(_line(t, info, 0, 0))
+        try:
+            _, info = _work(t, env)
+            log(_line(t, info, 0, 0))
+        except Exception as e:  # noqa: BLE001
+            failed.append((t, f"{type(e).__name__}: {e}"))
+            log(f"  {t.fold} {t.method} s{t.seed}: FAILED {e}")
+    return failed
 
 
 def _line(t: Task, info: dict, i: int, n: int) -> str:
@@ -265,13 +287,14 @@ def main(argv=None) -> int:
         f"{est / 60:.1f} min on {args.jobs} jobs x {args.threads} thread(s)")
     if args.estimate:
         return 0
-    execute(tasks, env, args.jobs, log)
+    failed = execute(tasks, env, args.jobs, log)
     wall = time.time() - t_start
     log("all runs done; writing tables")
-    write_results(env, args, cmd, tasks, out, img, wall, methods, seeds, sensors, est)
+    write_results(env, args, cmd, tasks, out, img, wall, methods, seeds, sensors, est, failed)
     total = time.time() - t_start
-    log(f"wrote {out} (whole bench {total / 60:.1f} min, {args.jobs} jobs)")
-    return 0
+    log(f"wrote {out} (whole bench {total / 60:.1f} min, {args.jobs} jobs)"
+        + (f"; {len(failed)} runs FAILED" if failed else ""))
+    return 1 if failed else 0
 
 
 # ------------------------------------------------------------------ tables
@@ -289,7 +312,7 @@ def collect(env: Env, tasks: list[Task]) -> dict[tuple[str, str], Agg]:
 
 
 def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, methods, seeds, sensors,
-                  est: float = float("nan")) -> None:
+                  est: float = float("nan"), failed: list | None = None) -> None:
     res = collect(env, tasks)
     b = env.budget
     lines = [
@@ -311,6 +334,24 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
          "method run without them; *upright* = all channels. Each method is trained and tested on the sensor "
          "set of its column. Ablations run on the default set only (run budget)."), "",
     ]
+    missing = [t for t in tasks if (t.method, t.fold) not in res or
+               t.seed not in {r.seed for r in res[(t.method, t.fold)].runs}]
+    if missing:
+        lines += [f"**Incomplete: {len(missing)} of {len(tasks)} runs missing** (failed or not yet run; rerun the "
+                  "command to resume): " + ", ".join(f"{t.fold} {t.method} s{t.seed}" for t in missing[:20])
+                  + (" …" if len(missing) > 20 else ""), ""]
+        for t, err in (failed or [])[:10]:
+            lines.append(f"* failed: {t.fold} {t.method} s{t.seed}: {err[:200]}")
+        lines.append("")
+    cpu = sum(float(r.info.get("cpu_seconds", r.info.get("seconds", 0.0))) for a in res.values() for r in a.runs)
+    n_runs = sum(len(a.runs) for a in res.values())
+    lines += [(f"Run budget: {n_runs} runs, {cpu / 60:.0f} CPU-minutes in all (one torch thread per run, data "
+               f"loading included), i.e. about {cpu / 120:.0f} min on 2 idle cores with `--jobs 2`. To keep the full "
+               "run near 40 min on 2 cores: train rows at stride "
+               f"{b.train_stride} and val rows at stride {b.val_stride}, ablations on the default sensor set only, "
+               "leave-one-vehicle-out with the methods that need no labels of the held-out car (physics-only, "
+               "ridge on the physics residual, Damper-B-PINN), the ensemble built from deterministic-PINN runs "
+               "(its first member is the deterministic-PINN row of the same seed)."), ""]
     lines += data_lines(res, env)
     for group, fold in (("FS car", "fs_car"), ("passenger cars (" + ", ".join(PASSENGER) + "; one pooled model)",
                                                   "passenger")):

@@ -15,7 +15,7 @@ import math
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -295,13 +295,18 @@ def run_ours(fd, seed, env):
             ms, ss = [], []
             for i in range(0, len(te["t"]), 4096):
                 sl = slice(i, i + 4096)
-                o = be.predict(ModelInputs(te["features"][sl], te["dpc_now"][sl], te["dpc_prev"][sl],
-                                           te["fz_phys"][sl], te["valid"][sl]))
+                o = be.predict(model_inputs_of(te, sl))
                 ms.append(o.mean), ss.append(o.sigma)
             return np.concatenate(ms), np.concatenate(ss)
         (m, s), us = _timed(run_be, len(te["t"]))
     return m, s, {**_hist_info(h, tc.max_steps), "us_per_window": us,
                   "note": f"ONNX + onnxruntime, {env.budget.mc_samples} MC samples"}
+
+
+def model_inputs_of(d: dict, sl: slice) -> ModelInputs:
+    """ModelInputs of stacked rows (whichever optional fields - presence mask, history - this runtime has)."""
+    names = [f.name for f in fields(ModelInputs)]
+    return ModelInputs(**{k: d[k][sl] for k in names if k in d})
 
 
 def _ablation(**cfg_kw):

@@ -25,6 +25,7 @@ Nothing here looks at the test split except to predict it.
 from __future__ import annotations
 
 import hashlib
+import inspect
 import json
 import math
 import os
@@ -131,7 +132,7 @@ def vehicle_segments(env: Env, vehicle: str, sensors: str, splits: tuple[str, ..
         if env.data not in _DISCOVERED:
             _DISCOVERED[env.data] = D.discover(env.data)
         v = load_vehicle(Path(env.models) / vehicle / "vehicle.toml")
-        loader = D.Loader(v, lut_for(v), env.cache, drop=SENSOR_SETS[sensors])
+        loader = make_loader(v, env.cache, sensors)
         segs = [replace(s, manifest=dict(s.manifest), arrays={}) for s in D.select(_DISCOVERED[env.data], vehicle)]
         _SEGS[key] = (loader, segs)
     loader, segs = _SEGS[key]
@@ -140,6 +141,21 @@ def vehicle_segments(env: Env, vehicle: str, sensors: str, splits: tuple[str, ..
             loader.load(s)
             s.arrays = {k: (a.astype(np.float32) if k in FLOAT32 else a) for k, a in s.arrays.items()}
     return loader, [s for s in segs if s.split in splits]
+
+
+def make_loader(vehicle, cache: str, sensors: str) -> D.Loader:
+    """A Loader that treats the sensor set's absent channels as never logged."""
+    params = inspect.signature(D.Loader).parameters
+    if "drop" in params:
+        return D.Loader(vehicle, lut_for(vehicle), cache, drop=SENSOR_SETS[sensors])
+    if "sensor_set" in params:  # sensor sets as data (fsae_wheelload.sensor_set)
+        from fsae_wheelload import sensor_set as S
+        base = S.from_vehicle(vehicle)
+        keep = lambda cs: tuple(c for c in cs if c not in UPRIGHT_CHANNELS)
+        ss = replace(base, required=keep(base.required), optional=keep(base.optional)
+                     + (() if sensors == "no_upright" else UPRIGHT_CHANNELS))
+        return D.Loader(vehicle, lut_for(vehicle), cache, sensor_set=ss)
+    raise TypeError("tools.train.data.Loader takes neither drop= nor sensor_set=: cannot choose a sensor set")
 
 
 def _release(keep: set) -> None:
@@ -240,8 +256,15 @@ def has_upright(fold: Fold) -> bool:
 
 
 def raw_channels(d: dict, upright: bool) -> np.ndarray:
-    keys = RAW + (("upright_accel",) if upright else ())
-    cols = [d[k] if d[k].ndim == 2 else d[k][:, None] for k in keys]
+    """The logger's raw channels per row (+ the upright accelerometers where the sensor set has them)."""
+    cols = [d[k] if d[k].ndim == 2 else d[k][:, None] for k in RAW]
+    if upright:
+        if "upright_accel" in d:
+            cols.append(d["upright_accel"])
+        else:  # only as model features
+            from fsae_wheelload.features import FEATURE_NAMES
+            idx = [i for i, n in enumerate(FEATURE_NAMES) if n.startswith("upright_accel")]
+            cols.append(d["features"][:, idx])
     return np.nan_to_num(np.concatenate(cols, 1))
 
 
@@ -304,11 +327,12 @@ def run_one(method: str, seed: int, fold: Fold | str, env: Env = Env()) -> RunRe
     import torch
     torch.set_num_threads(env.threads)
     from . import accuracy_methods as M
+    t0, c0 = time.time(), time.process_time()
     fd = fold_data(env, fold)
-    t0 = time.time()
     mean, sigma, info = M.METHODS[method].run(fd, seed, env)
-    info = {"seconds": time.time() - t0, "cap": env.budget.max_steps, **info, "cached": False,
-            "rows": len(fd.te["t"])}
+    # cpu_seconds (this process, data loading included): what the run costs on an idle core
+    info = {"seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0, "cap": env.budget.max_steps,
+            **info, "cached": False, "rows": len(fd.te["t"])}
     r = RunResult(method, seed, fold.name, np.asarray(mean, float), np.asarray(sigma, float), info)
     save(env, r, fold)
     return r
