@@ -70,37 +70,40 @@ class Task:
 
 def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, ...],
          sensors: tuple[str, ...] = SENSORS, env: Env | None = None) -> list[Task]:
-    """Every (method, seed, fold) the tables need, dependencies (ensemble members) first."""
+    """Every (method, seed, fold) the tables need, dependencies (ensemble members) first, in the
+    order that makes a partial run most useful: the first seed of everything before the next seed;
+    within a seed the default sensor set's main methods, then leave-one-vehicle-out, then the
+    ablations, then the other sensor sets."""
     from .accuracy_methods import METHODS
     folds = []
     if "fs_car" in vehicles:
         folds.append("fs_car")
     if any(v in PASSENGER for v in vehicles):
         folds.append("passenger")
-    out: list[Task] = []
+    out: list[tuple[tuple, Task]] = []
 
-    def add(m: str, fold: str):
+    def add(m: str, fold: str, block: int):
         meth = METHODS[m]
-        for s in (seeds if meth.seeded else seeds[:1]):
+        for rank, s in enumerate(seeds if meth.seeded else seeds[:1]):
             if meth.deps is not None:
                 for dm, ds in meth.deps(s, env or _ENV):
-                    out.append(Task(dm, ds, fold))
-            out.append(Task(m, s, fold))
+                    out.append(((rank, block), Task(dm, ds, fold)))
+            out.append(((rank, block), Task(m, s, fold)))
     for f in folds:
-        for sens in sensors:
+        for i, sens in enumerate(sensors):
             for m in methods:
                 if m in ABLATIONS and sens != SENSORS[0]:
                     continue  # ablations: the default sensor set only (run budget)
-                add(m, f"{f}@{sens}")
+                add(m, f"{f}@{sens}", 0 if i == 0 and m not in ABLATIONS else (2 if i == 0 else 3))
     if len(vehicles) > 1:
         for v in vehicles:
             for m in LOVO:
                 if m in methods:
-                    add(m, f"lovo-{v}@{SENSORS[0]}")
+                    add(m, f"lovo-{v}@{SENSORS[0]}", 1)
                     if v != "fs_car":
-                        add(m, f"{v}@{SENSORS[0]}")  # the car's own model (fs_car: the main fold)
+                        add(m, f"{v}@{SENSORS[0]}", 1)  # the car's own model (fs_car: the main fold)
     seen, uniq = set(), []
-    for t in out:
+    for _, t in sorted(out, key=lambda kv: kv[0]):  # stable: dependencies stay before their user
         if t not in seen:
             seen.add(t)
             uniq.append(t)
@@ -108,6 +111,12 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
 
 
 _ENV = Env()  # set by main(); `plan` reads the ensemble size from it
+
+
+def plan_deps(t: Task, env: Env) -> list[Task]:
+    from .accuracy_methods import METHODS
+    deps = METHODS[t.method].deps
+    return [] if deps is None else [Task(m, s, t.fold) for m, s in deps(t.seed, env)]
 
 
 def _work(task: Task, env: Env) -> tuple[Task, dict]:
@@ -148,6 +157,21 @@ def execute(tasks: list[Task], env: Env, jobs: int, log) -> list[tuple[Task, str
     failed: list[tuple[Task, str]] = []
     done: list[Task] = []
 
+    members = {t: set(plan_deps(t, env)) for t in deps}
+
+    def combine(ready: set) -> None:
+        """Ensembles whose members are all done: combined at once (a partial bench keeps them)."""
+        for t in [t for t in deps if t in members and members[t] <= ready]:
+            del members[t]
+            try:
+                _, info = _work(t, env)
+                log(_line(t, info, 0, 0))
+            except Exception as e:  # noqa: BLE001
+                failed.append((t, f"{type(e).__name__}: {e}"))
+                log(f"  {t.fold} {t.method} s{t.seed}: FAILED {e}")
+
+    cached = set(tasks) - set(pending)
+
     def finished(t: Task, info: dict | None, err: str | None) -> None:
         done.append(t)
         if err is not None:
@@ -157,6 +181,7 @@ def execute(tasks: list[Task], env: Env, jobs: int, log) -> list[tuple[Task, str
         left = [x for x in todo if x not in done]
         eta = estimate(left, env, jobs)[0] if left else 0.0
         log(_line(t, info, len(done), len(todo)) + f", ETA {eta / 60:.1f} min")
+        combine(cached | set(done))
 
     if jobs <= 1 or len(todo) <= 1:
         for t in todo:
@@ -173,13 +198,8 @@ def execute(tasks: list[Task], env: Env, jobs: int, log) -> list[tuple[Task, str
                     finished(*f.result(), None)
                 except Exception as e:  # noqa: BLE001
                     finished(futs[f], None, f"{type(e).__name__}: {e}")
-    for t in deps:
-        try:
-            _, info = _work(t, env)
-            log(_line(t, info, 0, 0))
-        except Exception as e:  # noqa: BLE001
-            failed.append((t, f"{type(e).__name__}: {e}"))
-            log(f"  {t.fold} {t.method} s{t.seed}: FAILED {e}")
+    combine(cached | set(done))
+    failed += [(t, "members missing") for t in members]
     return failed
 
 

@@ -44,6 +44,7 @@ class Method:
     seeded: bool = True  # False: deterministic, one run serves every seed
     lovo: bool = False  # can run on a car it has no labels of
     deps: Callable | None = None  # (seed, env) -> [(method, seed)] to run first
+    needs_train: bool = True  # False: a combiner of other runs, needs only the fold's test rows
 
 
 def _band(m: np.ndarray) -> np.ndarray:
@@ -447,7 +448,7 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("lstm", "LSTM (16 steps x 6 ms)", "learned", run_lstm),
     Method("det", "Deterministic PINN", "learned", run_det, lovo=True),
     Method("ensemble", "Deep ensemble (det. PINNs)", "learned", run_ensemble,
-           deps=lambda seed, env: [("det", s) for s in ensemble_seeds(seed, env)]),
+           deps=lambda seed, env: [("det", s) for s in ensemble_seeds(seed, env)], needs_train=False),
     Method("ours", "**Damper-B-PINN**", "ours", run_ours, lovo=True),
     Method("no_bayes", "w/o Bayesian", "ablation", _ablation(bayes=False)),
     Method("no_dpc", "w/o DPC", "ablation", _ablation(dpc=False)),

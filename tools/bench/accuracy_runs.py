@@ -86,8 +86,11 @@ class Budget:
 
     max_steps: int = 20000  # the cap; the bench reports steps used against it
     eval_every: int = 250
-    patience: int = 6  # evaluations without a val improvement of more than min_delta_rel
-    min_delta_rel: float = 0.005  # "converged": val RMSE improved < 0.5 % over patience evaluations
+    # "converged": the val RMSE has not improved by 1 % in `patience` evaluations (1000 steps). Measured on
+    # the FS car: stopping there costs ~2 % of val RMSE against running 10k steps to a 0.1 N plateau,
+    # and halves the run time (the full bench must fit ~40 min on 2 cores).
+    patience: int = 4
+    min_delta_rel: float = 0.01
     batch: int = 512
     train_stride: int = 2
     val_stride: int = 4
@@ -328,8 +331,9 @@ def run_one(method: str, seed: int, fold: Fold | str, env: Env = Env()) -> RunRe
     torch.set_num_threads(env.threads)
     from . import accuracy_methods as M
     t0, c0 = time.time(), time.process_time()
-    fd = fold_data(env, fold)
-    mean, sigma, info = M.METHODS[method].run(fd, seed, env)
+    meth = M.METHODS[method]
+    fd = fold_data(env, fold) if meth.needs_train else fold_test(env, fold)
+    mean, sigma, info = meth.run(fd, seed, env)
     # cpu_seconds (this process, data loading included): what the run costs on an idle core
     info = {"seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0, "cap": env.budget.max_steps,
             **info, "cached": False, "rows": len(fd.te["t"])}
