@@ -54,11 +54,12 @@ ABLATIONS = ("no_bayes", "no_dpc", "std_dropout", "basic_phys", "frac10")
 MAIN = ("basic", "physics", "math", "ridge", "ridge_res", "mlp", "lstm", "det", "ensemble", "ours")
 LOVO = ("physics", "ridge_res", "ours")  # methods that need no labels of the test car
 QUICK = Budget(max_steps=300, eval_every=50, patience=3, train_stride=8, val_stride=16, test_segments=2, ensemble=2)
-# Seconds per run on this machine (2-core Xeon, 1 torch thread per job), used for the estimate
-# until cached runs give measured figures; pooled folds have ~2.5x the val rows of the FS car.
-COST_S = {"basic": 1, "physics": 1, "math": 2, "ridge": 40, "ridge_res": 40, "mlp": 15, "lstm": 45, "det": 20,
-          "ensemble": 1, "ours": 45, "no_bayes": 40, "no_dpc": 30, "std_dropout": 45, "basic_phys": 45,
-          "frac10": 45}
+# CPU seconds per run on this machine (2-core Xeon, 1 torch thread, FS car, ~4500 steps to converge:
+# Damper-B-PINN ~6 ms/step, det. PINN/MLP ~2.5-3 ms, LSTM ~15 ms; fold loading ~10 s), used for the
+# estimate until cached runs give measured figures; pooled folds cost ~1.3x (more val rows).
+COST_S = {"basic": 10, "physics": 10, "math": 10, "ridge": 8, "ridge_res": 8, "mlp": 20, "lstm": 75, "det": 20,
+          "ensemble": 2, "ours": 40, "no_bayes": 35, "no_dpc": 30, "std_dropout": 40, "basic_phys": 40,
+          "frac10": 35}
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,7 @@ def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]
         if key in measured or (t.method,) in measured:
             c = float(np.mean(measured.get(key) or measured[(t.method,)]))
         else:
-            c = COST_S.get(t.method, 30) * (0.1 if quick else 1.0) * (1.3 if "passenger" in t.fold else 1.0)
+            c = COST_S.get(t.method, 30) * (0.1 if quick else 1.0) * (1.0 if t.fold.startswith("fs_car") else 1.3)
         total += c
     return total / max(jobs, 1), pending
 
