@@ -77,7 +77,7 @@ def run_basic(fd, seed, env):
 def run_physics(fd, seed, env):
     m, s = physics_band(fd)
     return m, s, {"us_per_window": float("nan"), "note": "linkage statics, each car's own linkage and table; "
-                  "sigma = PhysicsBackend band; cost: see bench_model"}
+                  "sigma = each car's PhysicsBackend band (physics_band.json); cost: see bench_model"}
 
 
 def math_channel(loader, d: dict) -> np.ndarray:
@@ -439,9 +439,12 @@ def run_lstm(fd, seed, env):
 
 
 METHODS: dict[str, Method] = {m.key: m for m in (
-    Method("basic", "Basic whole-vehicle model", "training-free", run_basic, seeded=False, lovo=True),
-    Method("physics", "Physics-only linkage", "training-free", run_physics, seeded=False, lovo=True),
-    Method("math", "Math channel (spring+damper+ARB+m_u a)", "training-free", run_math, seeded=False, lovo=True),
+    Method("basic", "Basic whole-vehicle model", "training-free", run_basic, seeded=False, lovo=True,
+           needs_train=False),
+    Method("physics", "Physics-only linkage", "training-free", run_physics, seeded=False, lovo=True,
+           needs_train=False),
+    Method("math", "Math channel (spring+damper+ARB+m_u a)", "training-free", run_math, seeded=False,
+           lovo=True, needs_train=False),
     Method("ridge", "Ridge, tuned causal window", "fitted", run_ridge, seeded=False),
     Method("ridge_res", "Ridge on the physics residual", "fitted", run_ridge_res, seeded=False, lovo=True),
     Method("mlp", "Data-only MLP", "learned", run_mlp),

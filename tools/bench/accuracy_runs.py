@@ -278,6 +278,8 @@ def run_path(env: Env, method: str, seed: int, fold: Fold) -> Path:
 
 CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/model.py", "tools/train/data.py",
         "fsae_wheelload/features.py", "fsae_wheelload/window.py", "fsae_wheelload/model.py",
+        "fsae_wheelload/timebase.py", "fsae_wheelload/backend.py", "fsae_wheelload/sensor_set.py",
+        "fsae_wheelload/history.py",
         "tools/bench/accuracy_methods.py", "tools/bench/accuracy_runs.py")
 
 
@@ -342,11 +344,20 @@ def run_one(method: str, seed: int, fold: Fold | str, env: Env = Env()) -> RunRe
     return r
 
 
-def physics_band(fd: FoldData) -> tuple[np.ndarray, np.ndarray]:
-    te = fd.te
-    out = PhysicsBackend().predict(ModelInputs(te["features"], te["dpc_now"], te["dpc_prev"], te["fz_phys"],
-                                               te["valid"]))
-    return out.mean, out.sigma
+def physics_band(fd: FoldTest) -> tuple[np.ndarray, np.ndarray]:
+    """Physics-only Fz and its band: each test vehicle's calibrated band (physics_band.json, fitted on
+    val) where the runtime has one (PhysicsBackend.for_vehicle), else PhysicsBackend's defaults."""
+    ms, ss = [], []
+    for i, v in enumerate(fd.vehicles):
+        sel = fd.te_vehicle == i
+        if not sel.any():
+            continue
+        be = (PhysicsBackend.for_vehicle(fd.loaders[v].vehicle.path) if hasattr(PhysicsBackend, "for_vehicle")
+              else PhysicsBackend())
+        te = {k: a[sel] for k, a in fd.te.items()}
+        out = be.predict(ModelInputs(te["features"], te["dpc_now"], te["dpc_prev"], te["fz_phys"], te["valid"]))
+        ms.append(out.mean), ss.append(out.sigma)
+    return np.concatenate(ms), np.concatenate(ss)
 
 
 def label_fraction(segs: list, fraction: float, seed: int) -> list:
