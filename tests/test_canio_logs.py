@@ -344,3 +344,15 @@ def test_corrupt_container_is_python_cans_error(mixed_blf, tmp_path):
     for reader in ("auto", "python-can"):
         with pytest.raises(LogReadError, match=r"corrupt\.blf: corrupt or unreadable CAN log \(after \d+ frames\)"):
             read_log(p, reader=reader)
+
+
+def test_padding_after_the_last_object_is_not_a_cut(tmp_path, caplog):
+    objs = _exotic_objects(np.random.default_rng(9), 100)
+    objs.append(_obj(96, b"marker", 10**9))  # 6 payload bytes: 2 bytes of padding end the stream
+    p = tmp_path / "padded.blf"
+    p.write_bytes(_blf_file(objs, 4096))
+    r = blf.read_blf(p)
+    assert r.complete and r.objects == len(objs)
+    with caplog.at_level(logging.WARNING, logger="fsae_wheelload.canio.logs"):
+        assert_identical(read_log(p), read_log(p, reader="python-can"))
+    assert not caplog.records

@@ -289,7 +289,7 @@ def _walk(stream: bytes) -> tuple[_Pieces, bool]:
         q = stream.find(b"LOBJ", pos, pos + 8)
         if q < 0:
             if pos + 8 > n:
-                complete = pos >= n
+                complete = not any(stream[pos:])  # only padding left (or nothing)
                 break
             raise BlfFallback("could not find the next object")
         if q + OBJ_BASE.size > n:
