@@ -47,7 +47,7 @@ def test_plain_logs_without_a_split_are_an_error_not_train(plain_logs):
 
 
 def test_splits_by_glob_on_the_command_line(plain_logs):
-    rules = D.SplitRules.from_args(train=["day1/*"], val=["day2/run1.blf"], test=["day2/run2*"])
+    rules = D.SplitRules.from_args(train=["day1/*"], val=["day2/run1.blf"], test=[f"{plain_logs}/day2/run2*"])
     segs = D.discover(plain_logs, rules)
     got = {s.name: s.split for s in segs}
     assert got == {"day1/run1": "train", "day1/run2": "train", "day1/run3": "train", "day2/run1": "val",

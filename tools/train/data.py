@@ -103,7 +103,8 @@ class Manifest:
 class SplitRules:
     """Splits given on the command line: ``--train/--val/--test GLOB`` and ``--split FILE=SPLIT``.
 
-    Globs (fnmatch, ``*`` crosses folders) match a log's path relative to the data folder; a
+    Globs (fnmatch, ``*`` crosses folders) match a log's path relative to the data folder (or
+    its full path, for an absolute pattern); a
     ``--split`` file is a path relative to the data folder (or absolute). These win over a
     manifest's split and over train/ val/ test/ folders.
     """
@@ -127,7 +128,7 @@ class SplitRules:
 
     def split_of(self, rel: str, path: Path, data_dir: Path) -> str | None:
         """The split the command line gives ``rel`` (a log's path relative to the data folder)."""
-        hits = {sp for sp, g in self.globs if fnmatch.fnmatch(rel, g)}
+        hits = {sp for sp, g in self.globs if fnmatch.fnmatch(rel, g) or fnmatch.fnmatch(str(path), g)}
         for f, sp in self.files:
             fp = Path(f)
             if (fp if fp.is_absolute() else data_dir / fp).resolve() == path.resolve():
@@ -139,7 +140,7 @@ class SplitRules:
     def check_all_used(self, rels: list[str], paths: list[Path], data_dir: Path) -> None:
         """A rule that matches no log is a typo: say so instead of training without it."""
         for sp, g in self.globs:
-            if not any(fnmatch.fnmatch(r, g) for r in rels):
+            if not any(fnmatch.fnmatch(r, g) or fnmatch.fnmatch(str(p), g) for r, p in zip(rels, paths)):
                 raise DataError(f"--{sp} {g!r}: matches no CAN log under {data_dir}")
         resolved = {p.resolve() for p in paths}
         for f, _ in self.files:
