@@ -50,6 +50,7 @@ def test_sim_report_missing_dataset_is_one_line(tmp_path):
     assert "Traceback" not in r.stderr and "nope" in r.stderr
 
 
+@pytest.mark.slow  # ~20 s of torch import in a subprocess; test_train_data covers the same in-process
 def test_train_nonexistent_data_as_a_user_runs_it(tmp_path):
     pytest.importorskip("torch")
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""), OMP_NUM_THREADS="1")
