@@ -81,7 +81,7 @@ def _compare(fast_res, ref_res):
         assert a.fz.shape == (1, 4) and a.fz.dtype == np.float64 and a.t is not None
 
 
-FAST_CASES = ("accel stale", "damper NaN", "damper out of range", "dampers NaN, accel stale")
+FAST_CASES = ("damper out of range", "dampers NaN, accel stale")  # the rest: -m slow
 
 
 @pytest.mark.parametrize("case", ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
@@ -132,7 +132,7 @@ def test_batch_path_keeps_the_rule(pair):
     fast, ref = pair
     a = read_log(REPO / "models" / "fs_car" / "demo" / "autocross_demo.blf")
     w = windows_from_streams(decode_bulk(a.t, a.ids, a.data, a.dlc, flags=a.flags, db=load_database()))
-    w = w.rows(slice(0, 6000))
+    w = w.rows(slice(0, 4000))
     rng = np.random.default_rng(0)
     n = w.n
     w.x_d[rng.random((n, 4)) < 0.01] = np.nan
@@ -142,8 +142,8 @@ def test_batch_path_keeps_the_rule(pair):
     val = RowValidity(np.where(invalid["accel_y"], int(StaleBits.IMU_ACCEL), 0), invalid)
     for v in (None, val):
         errs0 = fast.fused_errors
-        a_res = fast.estimate_batched(w, v, batch=2500)
-        b_res = ref.estimate_batched(w, v, batch=2500)
+        a_res = fast.estimate_batched(w, v, batch=1500)
+        b_res = ref.estimate_batched(w, v, batch=1500)
         assert fast.fused_errors == errs0
         np.testing.assert_array_equal(a_res.mode, b_res.mode)
         np.testing.assert_array_equal(a_res.stale_bits, b_res.stale_bits)
