@@ -68,3 +68,15 @@ def test_bench_user_error_is_one_line(tmp_path, mod, args):
                        cwd=tmp_path, timeout=300)
     assert r.returncode == ExitCode.CONFIG, r.stderr
     assert "Traceback" not in r.stderr and "nonexistent" in r.stderr
+
+
+def test_sim_dataset_unknown_vehicle_is_a_usage_error(tmp_path, monkeypatch, capsys):
+    import tools.sim.__main__ as sim_main
+    from tools.sim import generate
+
+    monkeypatch.setattr(generate, "build_dataset", lambda *a, **k: (_ for _ in ()).throw(AssertionError("built")))
+    rc = sim_main.main(["dataset", "--vehicles", "fs_car,nope", "--out", str(tmp_path / "ds")])
+    assert rc == ExitCode.USAGE
+    err = capsys.readouterr().err
+    assert "'nope'" in err and "fs_car" in err and "Traceback" not in err
+    assert not (tmp_path / "ds").exists()

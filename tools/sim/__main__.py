@@ -7,7 +7,15 @@ import sys
 import time
 from pathlib import Path
 
-from fsae_wheelload.cli.common import fraction, guard, non_negative_float, positive_float, positive_int
+from fsae_wheelload.cli.common import (
+    UsageError,
+    fraction,
+    guard,
+    non_negative_float,
+    positive_float,
+    positive_int,
+)
+from fsae_wheelload.errors import ConfigError
 
 from .scenarios import EXTRA_SCENARIOS, SCENARIOS, STYLES
 from .sensors import SensorConfig
@@ -103,6 +111,13 @@ def _run(a: argparse.Namespace) -> int:
               f"{man['stats']['fz_max']:.0f} N ({time.time() - t0:.1f} s)")
     elif a.cmd == "dataset":
         veh = a.vehicles.split(",") if a.vehicles else None
+        known = sorted(p.parent.name for p in (gen.REPO / "models").glob("*/vehicle.toml"))
+        unknown = [v for v in veh or () if v not in known]
+        if unknown:
+            raise UsageError(f"--vehicles {a.vehicles}: unknown vehicle {unknown[0]!r}; expected names from "
+                             f"{', '.join(known)}")
+        if not gen.vehicle_files(veh):
+            raise ConfigError(f"--vehicles {a.vehicles or '(all)'}: no vehicle file loads (see the lines above)")
         idx = gen.build_dataset(a.preset, Path(a.out), a.jobs, veh, a.seed, a.format, a.rate)
         print(f"{a.out}: {len(idx['segments'])} segments {idx['splits']} in {idx['build_seconds']} s")
     elif a.cmd == "demo-log":
