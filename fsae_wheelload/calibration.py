@@ -131,12 +131,54 @@ NO_CALIBRATION = Calibration(_ZERO4, _ZERO4, CalStatus.NONE, float("nan"))
 
 
 # ---------------------------------------------------------------------------- the solve
+# No BLAS / LAPACK in this module: a multithreaded BLAS (OpenBLAS) keeps its worker threads
+# spinning after a call, which on a small logger starves the live loop that runs beside it
+# (measured: a loaded 2-core box then lost 60 % of the triggers). The systems here are 4 x 4.
+def _det3(m: list[list[float]]) -> float:
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
 def _warp_direction(cp_xy: np.ndarray) -> np.ndarray:
     """Unit vector n (4,) orthogonal to every plane z = a + b x + c y through the contact points:
-    n . z is the out-of-plane (warp) height of the four points [m]; (1,-1,-1,1)/2 on a rectangle."""
-    a = np.column_stack([np.ones(4), cp_xy[:, 0], cp_xy[:, 1]])
-    n = np.linalg.svd(a.T)[2][-1]
+    n . z is the out-of-plane (warp) height of the four points [m]; (1,-1,-1,1)/2 on a rectangle.
+    n is the generalised cross product of the rows 1, x, y (signed 3 x 3 minors)."""
+    rows = [[1.0] * 4, [float(v) for v in cp_xy[:, 0]], [float(v) for v in cp_xy[:, 1]]]
+    n = np.array([(-1) ** i * _det3([[r[j] for j in range(4) if j != i] for r in rows]) for i in range(4)])
+    n = n / math.sqrt(float((n * n).sum()))
     return n * np.sign(n[0])
+
+
+def _spd_solve(a: list[list[float]], b: list[list[float]]) -> list[list[float]]:
+    """A X = B for a small symmetric positive definite A (Cholesky, plain floats); ValueError if not SPD."""
+    n = len(a)
+    low = [[0.0] * n for _ in range(n)]
+    for i in range(n):
+        for j in range(i + 1):
+            v = a[i][j] - sum(low[i][k] * low[j][k] for k in range(j))
+            if i == j:
+                if not v > 0.0:
+                    raise ValueError("normal equations not positive definite")
+                low[i][i] = math.sqrt(v)
+            else:
+                low[i][j] = v / low[j][j]
+    out = []
+    for col in zip(*b):
+        y = [0.0] * n
+        for i in range(n):
+            y[i] = (col[i] - sum(low[i][k] * y[k] for k in range(i))) / low[i][i]
+        x = [0.0] * n
+        for i in reversed(range(n)):
+            x[i] = (y[i] - sum(low[k][i] * x[k] for k in range(i + 1, n))) / low[i][i]
+        out.append(x)
+    return [list(r) for r in zip(*out)]
+
+
+def _normal_equations(jac: np.ndarray, r: np.ndarray) -> tuple[list[list[float]], list[list[float]]]:
+    """(J^T J, -J^T r) by elementwise sums (no BLAS)."""
+    jtj = (jac[:, :, None] * jac[:, None, :]).sum(0)
+    jtr = -(jac * r[:, None]).sum(0)
+    return jtj.tolist(), [[float(v)] for v in jtr]
 
 
 def solve_offsets(lm: LinkageModel, x_mean: np.ndarray, f_mean: np.ndarray, x_a: float, speed: float,
@@ -172,7 +214,7 @@ def solve_offsets(lm: LinkageModel, x_mean: np.ndarray, f_mean: np.ndarray, x_a:
         r2 = (fz * cp[..., 1]).sum(-1) - (m * fz_ * v.cg[1] - m * fy * h)
         road = cp[..., 2] + fz / kt
         n = _warp_direction(cp[0, :, :2])
-        r3 = road @ n
+        r3 = (road * n).sum(-1)
         bal = np.stack([r0, r1, r2, r3], -1) / sig
         return np.concatenate([bal, b / prior], -1)
 
@@ -185,16 +227,17 @@ def solve_offsets(lm: LinkageModel, x_mean: np.ndarray, f_mean: np.ndarray, x_a:
             r_all = residual(pert)
             r = r_all[0]
             jac = (r_all[1:5] - r_all[5:9]).T / (2 * hstep)  # (8, 4)
-            step = np.linalg.lstsq(jac, -r, rcond=None)[0]
+            step = np.array(_spd_solve(*_normal_equations(jac, r)))[:, 0]
             b = b + np.clip(step, -0.005, 0.005)
             if np.max(np.abs(step)) < 1e-8:
                 break
         r = residual(b[None])[0]
-        cov = np.linalg.inv(jac.T @ jac)
+        jtj = _normal_equations(jac, r)[0]
+        cov = np.array(_spd_solve(jtj, np.eye(4).tolist()))
         sd = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    except (np.linalg.LinAlgError, ValueError, FloatingPointError) as e:
+    except (ValueError, FloatingPointError, ZeroDivisionError) as e:
         return Calibration(_ZERO4, _ZERO4, CalStatus.REJECTED, t, math.nan, it, samples, f"solve failed: {e}")
-    chi2 = float(r[:4] @ r[:4])
+    chi2 = float((r[:4] * r[:4]).sum())
     xc = x_mean - b
     reason = ""
     if not np.isfinite(b).all():
@@ -230,7 +273,7 @@ class CalRows:
         return int(self.status.shape[0])
 
     def bits(self) -> np.ndarray:
-        return np.where(self.active, int(StaleBits.CAL_ACTIVE), 0) | np.where(self.drift, int(StaleBits.CAL_DRIFT), 0)
+        return self.active * int(StaleBits.CAL_ACTIVE) | self.drift * int(StaleBits.CAL_DRIFT)
 
     @staticmethod
     def concat(parts: list[CalRows]) -> CalRows:
@@ -270,6 +313,9 @@ class SelfCalibration:
         self.initial = self._load() if self.state_path is not None else NO_CALIBRATION
         self.last: CalRows | None = None  # rows of the latest `estimate_calibrated` call
         self.reset()
+        if self.cfg.enabled:  # the first solve in a process costs ~10x a later one: not on a live trigger
+            x0 = np.clip(np.zeros(4), linkage.lut.xd_min, linkage.lut.xd_max)
+            solve_offsets(linkage, x0, np.array([0.0, 0.0, G]), 0.0, 0.0, self.cfg, iters=1)
 
     # -- state -------------------------------------------------------------------
     def reset(self) -> None:
@@ -297,6 +343,9 @@ class SelfCalibration:
             return NO_CALIBRATION
         try:
             d = json.loads(p.read_text())
+            name = self.lm.vehicle.name
+            if d.get("vehicle", name) != name:
+                raise ValueError(f"written for vehicle {d.get('vehicle')!r}, this is {name!r}")
             off = tuple(float(x) * 1e-3 for x in d["offsets_mm"])
             sd = tuple(float(x) * 1e-3 for x in d.get("sigma_mm", [0.0] * 4))
             if len(off) != 4 or len(sd) != 4 or not all(math.isfinite(x) for x in off + sd):
@@ -413,6 +462,9 @@ class SelfCalibration:
                                 self.applied = cal
                                 self.current = cal
                                 self._save(cal)
+                                log.info("self-calibration at t=%.2f: damper zero offsets %s mm (sigma %s mm)", t,
+                                         " ".join(f"{x * 1e3:+.3f}" for x in cal.offsets_m),
+                                         " ".join(f"{x * 1e3:.3f}" for x in cal.sigma_m))
                             else:
                                 self.current = replace(cal, offsets_m=self.applied.offsets_m,
                                                        sigma_m=self.applied.sigma_m) \
@@ -482,7 +534,7 @@ def estimate_calibrated(estimator: Any, cal: SelfCalibration | None, win: Sensor
         res = estimator.estimate(win, validity) if batch is None else estimator.estimate_batched(win, validity, batch)
         return res, None
     rows = cal.process(win)
-    cwin = apply_offsets(win, rows.offsets)
+    cwin = apply_offsets(win, rows.offsets) if rows.active.any() else win
     res = estimator.estimate(cwin, validity) if batch is None else estimator.estimate_batched(cwin, validity, batch)
     cal.drift(win, res.physics_fz, rows)
     res.stale_bits = res.stale_bits | rows.bits()

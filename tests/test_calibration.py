@@ -210,6 +210,8 @@ def test_state_file_round_trip(rt_estimator, static, tmp_path):
     assert rows.status[0] == int(CalStatus.LOADED) and (rows.bits() & ACTIVE).all()
     assert np.allclose(rows.offsets[0] * 1e3, [1.5, 0, 0, -0.5], atol=0.1)
     assert rows.events and rows.report[0]
+    path.write_text(json.dumps({**saved, "vehicle": "another car"}))
+    assert SelfCalibration(rt_estimator.linkage, state_path=path).current.status == CalStatus.NONE
     path.write_text("{not json")
     bad = SelfCalibration(rt_estimator.linkage, state_path=path)  # a broken file: uncalibrated, no crash
     assert bad.current.status == CalStatus.NONE
