@@ -131,9 +131,8 @@ NO_CALIBRATION = Calibration(_ZERO4, _ZERO4, CalStatus.NONE, float("nan"))
 
 
 # ---------------------------------------------------------------------------- the solve
-# No BLAS / LAPACK in this module: a multithreaded BLAS (OpenBLAS) keeps its worker threads
-# spinning after a call, which on a small logger starves the live loop that runs beside it
-# (measured: a loaded 2-core box then lost 60 % of the triggers). The systems here are 4 x 4.
+# No BLAS / LAPACK in this module, as a precaution: a multithreaded BLAS (OpenBLAS) may wake its
+# worker threads for a call, next to a live loop on a small logger. The systems here are 4 x 4.
 def _det3(m: list[list[float]]) -> float:
     return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
