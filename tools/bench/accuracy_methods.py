@@ -239,7 +239,8 @@ def train_config(env: Env, seed: int, **kw) -> TrainConfig:
 
 def _hist_info(h: dict, cap: int) -> dict:
     return {"steps": int(h["steps"]), "cap": cap, "stopped": h["stopped"],
-            "best_val_rmse": float(h["best_val_rmse"]), "train_seconds": float(h.get("seconds", float("nan")))}
+            "best_val_rmse": float(h["best_val_rmse"]), "train_seconds": float(h.get("seconds", float("nan"))),
+            "val_curve": [[int(a), round(float(b), 2)] for a, b in zip(h.get("step", []), h.get("val_rmse", []))]}
 
 
 def _fit_predict(fd, seed, env, cfg, tc, tr=None, va=None, note=""):
@@ -390,6 +391,7 @@ def train_lstm(tr_segs, va_segs, tc: TrainConfig, upright: bool = False, val_str
     best, ref, state, bad, stopped = np.inf, np.inf, None, 0, "max_steps"
     t0 = time.time()
     rel = getattr(tc, "min_delta_rel", 0.0)
+    curve: tuple[list, list] = ([], [])
     for step in range(1, tc.max_steps + 1):
         net.train()
         idx = torch.randint(0, len(X), (tc.batch,), generator=g)
@@ -406,6 +408,7 @@ def train_lstm(tr_segs, va_segs, tc: TrainConfig, upright: bool = False, val_str
             with torch.no_grad():
                 mv = np.concatenate([net(xv[i:i + 8192])[0].numpy() for i in range(0, len(xv), 8192)])
             e = float(np.sqrt(np.mean((mv - yv) ** 2)))
+            curve[0].append(step), curve[1].append(e)
             if e < best - 1e-3:
                 best, state = e, {k: v.clone() for k, v in net.state_dict().items()}
             if e < ref * (1 - rel) - 1e-3:
@@ -416,7 +419,8 @@ def train_lstm(tr_segs, va_segs, tc: TrainConfig, upright: bool = False, val_str
                     stopped = "early_stop"
                     break
     net.load_state_dict(state)
-    return net.eval(), {"best_val_rmse": best, "steps": step, "stopped": stopped, "seconds": time.time() - t0}
+    return net.eval(), {"best_val_rmse": best, "steps": step, "stopped": stopped, "seconds": time.time() - t0,
+                        "step": curve[0], "val_rmse": curve[1]}
 
 
 def lstm_predict(net, segs, sigma_data=5.0, upright=False):

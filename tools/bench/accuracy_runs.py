@@ -24,6 +24,7 @@ Nothing here looks at the test split except to predict it.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import inspect
 import json
@@ -283,8 +284,10 @@ CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/model.py",
         "tools/bench/accuracy_methods.py", "tools/bench/accuracy_runs.py")
 
 
+@functools.lru_cache(maxsize=1)
 def code_hash() -> str:
-    """Hash of the code a run depends on: a changed model or feature makes old runs stale."""
+    """Hash of the code a run depends on: a changed model or feature makes old runs stale (read once
+    per process, so a file edited during a bench does not relabel runs made by the old code)."""
     root = Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
     for f in CODE:
@@ -338,7 +341,7 @@ def run_one(method: str, seed: int, fold: Fold | str, env: Env = Env()) -> RunRe
     mean, sigma, info = meth.run(fd, seed, env)
     # cpu_seconds (this process, data loading included): what the run costs on an idle core
     info = {"seconds": time.time() - t0, "cpu_seconds": time.process_time() - c0, "cap": env.budget.max_steps,
-            **info, "cached": False, "rows": len(fd.te["t"])}
+            **info, "cached": False, "rows": len(fd.te["t"]), "started_unix": t0, "finished_unix": time.time()}
     r = RunResult(method, seed, fold.name, np.asarray(mean, float), np.asarray(sigma, float), info)
     save(env, r, fold)
     return r
