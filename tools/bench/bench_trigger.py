@@ -7,8 +7,9 @@ Notifier thread calls on a logger) and times each call: the latency floor of the
 on this CPU, free of the in-process virtual bus (which deep-copies every frame per
 receiver) and of feeder/reader threads sharing the GIL (`bench_latency` measures that).
 
-Three services in one run, frame by frame interleaved (so a load change on a shared machine
-hits all of them alike and the ratios hold): physics-only; the model by the reference path
+Three services in one run, taking turns in blocks of --block frames (so a load change on a
+shared machine hits all of them alike and the ratios hold, while each works with its own
+caches warm, as the one service on a logger does): physics-only; the model by the reference path
 (`features.model_inputs` + `OnnxBackend`, fused=False); the model by the fused per-trigger
 graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says how many
 triggers the fast path answered (the rest went down the reference path by the rule).
@@ -38,6 +39,7 @@ def _stats(us: np.ndarray) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30000)
+    ap.add_argument("--block", type=int, default=1000, help="frames per service turn (the services alternate)")
     a = ap.parse_args(argv)
     fused = build_estimator(VEHICLE)
     if fused.model is None:
@@ -61,15 +63,18 @@ def main(argv: list[str] | None = None) -> int:
     other = {k: [] for k in svcs}
     rows0 = fused.fused_rows
     pc = time.perf_counter
-    for m in msgs[warm:]:
-        is_trig = m.arbitration_id == trig_id
-        for k, s in svcs.items():
-            t0 = pc()
-            s.handle(m)
-            (trig if is_trig else other)[k].append(pc() - t0)
+    timed = msgs[warm:]
+    for b in range(0, len(timed), a.block):
+        block = timed[b:b + a.block]
+        for k, s in svcs.items():  # each service works a block alone (its caches warm, as on a logger)
+            tk, ok = trig[k], other[k]
+            for m in block:
+                t0 = pc()
+                s.handle(m)
+                (tk if m.arbitration_id == trig_id else ok).append(pc() - t0)
     print(f"{machine_line()}; {load_line()}")
     print(f"demo log {DEMO}: {len(msgs) - warm} frames timed after {warm} warm-up frames; "
-          f"{len(trig[next(iter(trig))])} triggers")
+          f"{len(trig[next(iter(trig))])} triggers; services alternate every {a.block} frames")
     base = {k: np.median(np.array(v)) for k, v in trig.items()}
     for k in svcs:
         us = np.array(trig[k]) * 1e6

@@ -122,9 +122,14 @@ def main(argv: list[str] | None = None) -> int:
                                                  "vehicle": vehicle.name})
     size = Path(args.out).stat().st_size
     # The fused per-trigger graph (physics + this network + a constant noise bank), written beside it.
-    fused = export_fused(args.out, LinkageModel(vehicle, lut), n_samples=min(BANK_SAMPLES, args.n_samples),
-                         seed=args.seed)
-    print(f"exported {fused} (fused per-trigger graph, network sha256 {file_sha256(args.out)})", flush=True)
+    try:
+        fused = export_fused(args.out, LinkageModel(vehicle, lut), n_samples=min(BANK_SAMPLES, args.n_samples),
+                             seed=args.seed)
+        print(f"exported {fused} (fused per-trigger graph, network sha256 {file_sha256(args.out)})", flush=True)
+    except ValueError as e:  # a network the physics graph cannot feed yet: the runtime keeps the reference path
+        stale = fused_path(args.out)
+        stale.unlink(missing_ok=True)  # never leave a fused file of an older network beside the new one
+        print(f"fused per-trigger graph not written ({e}); the runtime uses the reference path", flush=True)
     print(f"exported {args.out} ({size / 1024:.0f} KiB), {hist['steps']} steps, {hist['stopped']}, "
           f"best val RMSE {hist['best_val_rmse']:.1f} N [{time.time() - t0:.0f} s]", flush=True)
     test = evaluate_test(args.out, vehicle, lut, by["test"], args.seed)
