@@ -224,7 +224,9 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          f"with the MC noise as a constant bank of {min(BANK_SAMPLES, args.n_samples)} draws (numpy default_rng({args.seed})) fixed "
          "at export and shared by every row and trigger: the estimate is a deterministic function of the "
          "inputs (no MC jitter between triggers); its `network_sha256` ties it to this file, and the runtime "
-         "keeps the reference path if they disagree."), "",
+         "keeps the reference path if they disagree.")
+        if fused_path(args.out).is_file() else "* Live path: no fused per-trigger graph (the physics graph cannot feed "
+        "this network yet): the reference path (features.model_inputs + OnnxBackend).", "",
         "## Data", "",
         (f"* Source: `{args.data}` ({len(segs)} segments of vehicle `{vehicle.name}`"
         f"{'' if not args.all_vehicles else ', all vehicles'}), read with read_log -> decode_bulk -> "
