@@ -254,7 +254,7 @@ class Estimator:
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
 
-    def _fused_batch(self, w: SensorWindow, chunk: int = 4096) -> dict[str, np.ndarray] | None:
+    def _fused_batch(self, w: SensorWindow, chunk: int = 1024) -> dict[str, np.ndarray] | None:
         """FUSED_OUTPUTS for every row of ``w`` (chunks keep the K x rows activations in cache),
         or None if the graph raised (then the reference path answers)."""
         from .fused import sensor_rows
