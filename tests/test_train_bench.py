@@ -149,8 +149,13 @@ def test_quick_bench_end_to_end_and_resume(fake_two_cars, tmp_path, capsys):
     args = ["--quick", "--data", str(fake_two_cars), "--vehicles", "fs_car,compact", "--jobs", "1",
             "--cache", str(tmp_path / "cache"), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "r.md"),
             "--img", str(tmp_path / "img"), "--steps", "40", "--seeds", "0,1"]
+    (tmp_path / "r.md").write_text("# old\n\n## Accuracy, FS car\n\nold table\n\n## Self-calibration (other tool)\n\n"
+                                   "kept table\n\n## Speed\n\nhand-written speed\n\n## Notes\n\nold\n")
     assert A.main(args) == 0
     text = (tmp_path / "r.md").read_text()
+    # sections other tools write into the results file survive a regeneration; the bench's own are replaced
+    assert "## Self-calibration (other tool)\n\nkept table" in text and "hand-written speed" in text
+    assert "old table" not in text
     for must in ("## Accuracy, FS car", "## Accuracy, passenger cars", "RMSE all (no upright)", "RMSE all (upright)",
                  "Ridge, tuned causal window", "Ridge on the physics residual", "leave-one-vehicle-out",
                  "## Targets (issue 9)", "steps used against the cap", "Command: `python -m tools.bench.accuracy --quick",

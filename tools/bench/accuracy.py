@@ -397,11 +397,12 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
     lines += targets_table(res, env.vehicles, cmd)
     lines += ["", "Plots: " + ", ".join(f"`{img}/results_{s}.png`" for s in ("aggressive", "smooth")) +
               " (FS-car test segments, no upright accelerometers: truth, Damper-B-PINN ±2σ (seed 0), physics-only).",
-              "", "## Speed", "", SPEED_MARK, "", "## Notes", "",
+              "", FOREIGN_MARK, "## Speed", "", SPEED_MARK, "", "## Notes", "",
               "Why targets are missed, and what the numbers mean: end of docs/model.md.", ""]
     speed = _keep_speed(out)
+    foreign = _foreign_sections(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text("\n".join(lines).replace(SPEED_MARK, speed))
+    out.write_text("\n".join(lines).replace(SPEED_MARK, speed).replace(FOREIGN_MARK + "\n", foreign))
     plots(res, img)
 
 
@@ -693,7 +694,8 @@ def targets_table(res, vehicles, cmd) -> list[str]:
     rows.append(("upright accelerometers lost mid-run: never MODEL worse than the no-upright column",
                  "runtime behaviour, not measured by this bench (see the estimator tests)", None))
     rows.append(("self-calibration: 2 mm offset recovered to ≤ 0.2 mm within 5 s",
-                 "not measured by this bench (self-calibration tests)", None))
+                 "not measured by this bench: see the self-calibration section (`python -m tools.bench.selfcal`)",
+                 None))
     n_met = sum(1 for r in rows if r[2] is True)
     n_miss = sum(1 for r in rows if r[2] is False)
     return ["## Targets (issue 9)", "", _cmd(cmd), "", f"{n_met} met, {n_miss} missed.", "",
@@ -701,6 +703,20 @@ def targets_table(res, vehicles, cmd) -> list[str]:
 
 
 SPEED_MARK = "<!-- speed -->"
+FOREIGN_MARK = "<!-- sections written by other tools -->"
+OWN_SECTIONS = ("Accuracy", "Passenger cars per car", "Uncertainty", "95 % coverage", "Training budget",
+                "Per test segment", "Per FS test segment", "New car", "Targets", "Speed", "Notes")
+
+
+def _foreign_sections(out: Path) -> str:
+    """Sections of the existing results file that this bench does not write (e.g. the
+    self-calibration table of tools.bench.selfcal): kept verbatim, in their order."""
+    src = out if out.is_file() else None
+    if src is None:
+        return ""
+    parts = ("\n" + src.read_text()).split("\n## ")[1:]
+    keep = [p for p in parts if not p.startswith(OWN_SECTIONS)]
+    return "".join("## " + p.rstrip("\n") + "\n\n" for p in keep)
 
 
 def _keep_speed(out: Path) -> str:
