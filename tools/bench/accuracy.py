@@ -69,12 +69,16 @@ class Task:
     fold: str
 
 
+PRIORITY = ("physics", "ours", "ridge", "ridge_res", "det", "ensemble", "basic", "math")  # block 0; then
+LATE = ("lstm", "mlp")  # block 2 (after leave-one-vehicle-out): the costliest baselines per unit of information
+
+
 def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, ...],
          sensors: tuple[str, ...] = SENSORS, env: Env | None = None) -> list[Task]:
     """Every (method, seed, fold) the tables need, dependencies (ensemble members) first, in the
     order that makes a partial run most useful: the first seed of everything before the next seed;
-    within a seed the default sensor set's main methods, then leave-one-vehicle-out, then the
-    ablations, then the other sensor sets."""
+    within a seed (blocks) 0: physics, Damper-B-PINN, ridge, PINN baselines on the default sensor
+    set; 1: leave-one-vehicle-out; 2: LSTM, MLP; 3: ablations; 4: the other sensor sets."""
     from .accuracy_methods import METHODS
     folds = []
     if "fs_car" in vehicles:
@@ -82,27 +86,30 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
     if any(v in PASSENGER for v in vehicles):
         folds.append("passenger")
     out: list[tuple[tuple, Task]] = []
+    order = {m: i for i, m in enumerate(PRIORITY + LATE + ABLATIONS)}
 
-    def add(m: str, fold: str, block: int):
+    def add(m: str, fold: str, block: int, fold_rank: int):
         meth = METHODS[m]
         for rank, s in enumerate(seeds if meth.seeded else seeds[:1]):
+            key = (rank, block, fold_rank, order.get(m, 99))
             if meth.deps is not None:
                 for dm, ds in meth.deps(s, env or _ENV):
-                    out.append(((rank, block), Task(dm, ds, fold)))
-            out.append(((rank, block), Task(m, s, fold)))
-    for f in folds:
+                    out.append((key, Task(dm, ds, fold)))
+            out.append((key, Task(m, s, fold)))
+    for fi, f in enumerate(folds):
         for i, sens in enumerate(sensors):
             for m in methods:
                 if m in ABLATIONS and sens != SENSORS[0]:
                     continue  # ablations: the default sensor set only (run budget)
-                add(m, f"{f}@{sens}", 0 if i == 0 and m not in ABLATIONS else (2 if i == 0 else 3))
+                block = 4 if i else (3 if m in ABLATIONS else (2 if m in LATE else 0))
+                add(m, f"{f}@{sens}", block, fi)
     if len(vehicles) > 1:
-        for v in vehicles:
+        for vi, v in enumerate(vehicles):
             for m in LOVO:
                 if m in methods:
-                    add(m, f"lovo-{v}@{SENSORS[0]}", 1)
+                    add(m, f"lovo-{v}@{SENSORS[0]}", 1, 2 * vi)
                     if v != "fs_car":
-                        add(m, f"{v}@{SENSORS[0]}", 1)  # the car's own model (fs_car: the main fold)
+                        add(m, f"{v}@{SENSORS[0]}", 1, 2 * vi + 1)  # the car's own model (fs_car: the main fold)
     seen, uniq = set(), []
     for _, t in sorted(out, key=lambda kv: kv[0]):  # stable: dependencies stay before their user
         if t not in seen:
