@@ -219,6 +219,14 @@ class Estimator:
         if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
             return None
         f = self.fused
+        if not f.lock.acquire(blocking=False):  # another thread holds the buffers: reference path
+            return None
+        try:
+            return self._fused_row(f, w, status)
+        finally:
+            f.lock.release()
+
+    def _fused_row(self, f: Any, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:
         b = f.sensors[0]
         b[0:4] = w.x_d[0]
         b[4:8] = w.v_d[0]

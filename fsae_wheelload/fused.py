@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -63,6 +64,7 @@ class FusedGraph:
     ``run_row`` reads the preallocated float64 buffers ``sensors`` (1, N_SENSORS) and
     ``dpc_prev`` (1, DPC_DIM) - the caller writes them in place - and writes the outputs
     into preallocated arrays through an IOBinding: no feed dict, no allocation per trigger.
+    ``lock`` guards those buffers: a caller that cannot take it at once uses its other path.
     Any mismatch with the runtime (format, sensor layout, feature order, vehicle, table, the
     network file it was made from) raises `model.ModelError` naming the file.
     """
@@ -116,6 +118,7 @@ class FusedGraph:
         for n, a in self.out.items():
             b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
         self._binding = b
+        self.lock = threading.Lock()  # the buffers are one trigger's: the estimator holds it around fill + run + read
 
     def run(self, sensors: np.ndarray, dpc_prev: np.ndarray) -> dict[str, np.ndarray]:
         """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64 rows."""

@@ -159,3 +159,19 @@ def test_batch_path_keeps_the_rule(pair):
             np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
             f = np.isfinite(y)
             assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all()
+
+
+def test_busy_buffers_take_the_reference_path(pair, rt_db, rt_messages):
+    """A second thread never shares the one-trigger buffers: it gets the reference path's answer."""
+    fast, _ = pair
+    got = _serve(fast, rt_db, [m for m in rt_messages if 0.9 <= m.timestamp < 1.1])
+    assert int(got[-1].mode[0]) == int(EstimatorMode.MODEL)
+    svc = EstimatorService(fast, db=rt_db)
+    for m in [m for m in rt_messages if 0.9 <= m.timestamp < 1.1]:
+        svc.handle(m)
+    win = svc.assembler.window()
+    n0 = fast.fused_rows
+    with fast.fused.lock:
+        res = fast.estimate(win, svc.tracker.status(float(win.t[0])))
+    assert fast.fused_rows == n0 and int(res.mode[0]) == int(EstimatorMode.MODEL)
+    assert fast.estimate(win, svc.tracker.status(float(win.t[0]))).mode[0] == res.mode[0] and fast.fused_rows == n0 + 1
