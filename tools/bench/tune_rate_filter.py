@@ -13,7 +13,8 @@ against the frames' arrival stamps), for comparison.
 Columns: RMSE [N] averaged over the four corners, as the logs decode (with the upright
 accelerometers the simulator fits), without them (the default FS sensor set, issue 9),
 and with extra white noise on the damper pots (``--noise-mm``, 0.15 mm as on a real car's
-pots: the filter must not be tuned to the simulator's clean sensors alone).
+pots: the filter must not be tuned to the simulator's clean sensors alone); MaxError [N]: the
+paper's mean over segments of each segment's largest error (with upright), mean of the corners.
 """
 
 from __future__ import annotations
@@ -87,10 +88,12 @@ def evaluate(logs: list[tuple[str, Path]], linkage: LinkageModel, grid: list[tup
             runs = {"upright": linkage.fz(replace(s0, v_d=v), geo),
                     "no_upright": linkage.fz(replace(s0, v_d=v, upright_accel_z=None), geo),
                     "noisy": linkage.fz(replace(s_noisy, v_d=vn, upright_accel_z=None), geo_noisy)}
-            d = acc.setdefault(key, {c: np.zeros(4) for c in runs})
+            d = acc.setdefault(key, {c: np.zeros(4) for c in runs} | {"max_upright": np.zeros(4)})
             for c, fz in runs.items():
                 d[c] += np.where(ok, (fz - truth) ** 2, 0.0).sum(0)
-    return {key: {c: float(np.sqrt(v / cnt).mean()) for c, v in d.items()} for key, d in acc.items()}
+            d["max_upright"] += np.where(ok, np.abs(runs["upright"] - truth), 0.0).max(0) / len(logs)
+    return {key: {c: float(v.mean()) if c.startswith("max") else float(np.sqrt(v / cnt).mean()) for c, v in d.items()}
+            for key, d in acc.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,14 +117,14 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{a.vehicle} {a.split}: {len(logs)} segments, physics-only Fz RMSE [N] (mean of 4 corners); "
           f"runtime default K={RATE_SAMPLES} order {RATE_ORDER}; {time.perf_counter() - t0:.0f} s")
     print(f"{'rate filter':<34}{'K':>4}{'order':>6}{'window ms':>10}{'upright':>10}{'no upright':>12}"
-          f"{f'+{a.noise_mm:g}mm':>10}")
-    best = {c: min((r[c], k) for k, r in res.items()) for c in ("upright", "no_upright", "noisy")}
+          f"{f'+{a.noise_mm:g}mm':>10}{'MaxError':>10}")
+    best = {c: min((r[c], k) for k, r in res.items()) for c in ("upright", "no_upright", "noisy", "max_upright")}
     for key in grid:
         r = res[key]
         name = "before: LSQ 5 vs arrival stamps" if key == LEGACY else "Savitzky-Golay, sample index x T"
         k, p = (5, 1) if key == LEGACY else key
         cells = "".join(f"{r[c]:>{w}.2f}{'*' if best[c][1] == key else ' '}"
-                        for c, w in (("upright", 9), ("no_upright", 11), ("noisy", 9)))
+                        for c, w in (("upright", 9), ("no_upright", 11), ("noisy", 9), ("max_upright", 9)))
         print(f"{name:<34}{k:>4}{p:>6}{(k - 1) * 2:>10}{cells}")
     print("* best in its column")
     return 0
