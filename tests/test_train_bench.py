@@ -39,7 +39,9 @@ def test_plan_covers_every_column_and_orders_dependencies():
     tasks = A.plan(tuple(M.METHODS), (0, 1), R.VEHICLES, A.SENSORS, env)
     folds = {t.fold for t in tasks}
     assert {"fs_car@no_upright", "fs_car@upright", "passenger@no_upright", "passenger@upright"} <= folds
-    assert {f"lovo-{v}@no_upright" for v in R.VEHICLES} <= folds and "compact@no_upright" in folds
+    assert {f"lovo-{v}@no_upright" for v in R.VEHICLES} <= folds and "compact@no_upright" not in folds
+    assert "compact@no_upright" in {t.fold for t in A.plan(tuple(M.METHODS), (0,), R.VEHICLES, A.SENSORS, env, True)}
+    assert {t.seed for t in tasks if t.method == "frac10" and t.fold == "passenger@no_upright"} == {0}
     # every method on the passenger cars, both seeds for a learned one, one run for a deterministic fit
     for m in M.METHODS:
         assert any(t.method == m and t.fold == "passenger@no_upright" for t in tasks), m

@@ -74,7 +74,8 @@ LATE = ("lstm", "mlp")  # block 2 (after leave-one-vehicle-out): the costliest b
 
 
 def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, ...],
-         sensors: tuple[str, ...] = SENSORS, env: Env | None = None) -> list[Task]:
+         sensors: tuple[str, ...] = SENSORS, env: Env | None = None, own_models: bool = False,
+         passenger_ablation_seeds: int = 1) -> list[Task]:
     """Every (method, seed, fold) the tables need, dependencies (ensemble members) first, in the
     order that makes a partial run most useful: the first seed of everything before the next seed;
     within a seed (blocks) 0: physics, Damper-B-PINN, ridge, PINN baselines on the default sensor
@@ -90,7 +91,10 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
 
     def add(m: str, fold: str, block: int, fold_rank: int):
         meth = METHODS[m]
-        for rank, s in enumerate(seeds if meth.seeded else seeds[:1]):
+        n = len(seeds) if meth.seeded else 1
+        if m in ABLATIONS and fold.startswith("passenger"):
+            n = min(n, passenger_ablation_seeds)  # run budget: the targets use the FS car's ablations
+        for rank, s in enumerate(seeds[:n]):
             key = (rank, block, fold_rank, order.get(m, 99))
             if meth.deps is not None:
                 for dm, ds in meth.deps(s, env or _ENV):
@@ -108,7 +112,7 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
             for m in LOVO:
                 if m in methods:
                     add(m, f"lovo-{v}@{SENSORS[0]}", 1, 2 * vi)
-                    if v != "fs_car":
+                    if own_models and v != "fs_car":
                         add(m, f"{v}@{SENSORS[0]}", 1, 2 * vi + 1)  # the car's own model (fs_car: the main fold)
     seen, uniq = set(), []
     for _, t in sorted(out, key=lambda kv: kv[0]):  # stable: dependencies stay before their user
@@ -286,6 +290,11 @@ def main(argv=None) -> int:
     p.add_argument("--jobs", type=int, default=2, help="trainings in parallel (processes)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per job")
     p.add_argument("--estimate", action="store_true", help="print the plan and its estimated duration, run nothing")
+    p.add_argument("--own-models", action="store_true",
+                   help="also train each passenger car's own single-car model as the LOVO reference (default: the "
+                        "pooled passenger model, which has seen the car)")
+    p.add_argument("--passenger-ablation-seeds", type=int, default=1,
+                   help="seeds of the ablations on the pooled passenger cars (default 1: run budget)")
     p.add_argument("--report", action="store_true",
                    help="write the tables from the runs cached so far, train nothing (e.g. while a bench runs)")
     args = p.parse_args(argv)
@@ -315,7 +324,7 @@ def main(argv=None) -> int:
     def log(msg):
         print(f"{msg} [{time.time() - t_start:.0f} s]", flush=True)
 
-    tasks = plan(methods, seeds, vehicles, sensors, env)
+    tasks = plan(methods, seeds, vehicles, sensors, env, args.own_models, args.passenger_ablation_seeds)
     est, pending = estimate(tasks, env, args.jobs)
     log(f"{machine_line()}; plan: {len(tasks)} runs, {len(pending)} not cached under {runs}; estimated "
         f"{est / 60:.1f} min on {args.jobs} jobs x {args.threads} thread(s)")
@@ -386,10 +395,14 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
     lines += [(f"Run budget: {n_runs} runs, {cpu / 60:.0f} CPU-minutes in all (one torch thread per run, data "
                f"loading included), i.e. about {cpu / 120:.0f} min on 2 idle cores with `--jobs 2`. To keep the full "
                "run near 40 min on 2 cores: train rows at stride "
-               f"{b.train_stride} and val rows at stride {b.val_stride}, ablations on the default sensor set only, "
-               "leave-one-vehicle-out with the methods that need no labels of the held-out car (physics-only, "
-               "ridge on the physics residual, Damper-B-PINN), the ensemble built from deterministic-PINN runs "
-               "(its first member is the deterministic-PINN row of the same seed)."), ""]
+               f"{b.train_stride} and val rows at stride {b.val_stride}, ablations on the default sensor set only "
+               f"(on the pooled passenger cars with {args.passenger_ablation_seeds} seed(s); the targets use the FS "
+               "car's), leave-one-vehicle-out with the methods that need no labels of the held-out car "
+               "(physics-only, ridge on the physics residual, Damper-B-PINN) against the models that saw the car "
+               + ("(each passenger car's own model: `--own-models`)" if args.own_models else
+                  "(the pooled passenger model; `--own-models` adds single-car models)")
+               + ", the ensemble built from deterministic-PINN runs (its first member is the deterministic-PINN "
+               "row of the same seed)."), ""]
     lines += data_lines(res, env)
     for group, fold in (("FS car", "fs_car"), ("passenger cars (" + ", ".join(PASSENGER) + "; one pooled model)",
                                                   "passenger")):
@@ -583,25 +596,32 @@ def per_segment_table(res, fold, cmd) -> list[str]:
                     f"{len(ft.test_segs)}."), ""]
 
 
+def _ref(res, m: str, v: str) -> tuple[tuple, str]:
+    """RMSE of `m` with vehicle v's labels seen: its own model where run (`--own-models`; for the FS car
+    the main fold), else the pooled passenger model on v's rows."""
+    own = res.get((m, f"{v}@{SENSORS[0]}"))
+    if own is not None:
+        return own.stat("rmse"), "own"
+    pooled = res.get((m, f"passenger@{SENSORS[0]}"))
+    if pooled is not None and v in pooled.ft.vehicles:
+        return pooled.stat("rmse", pooled.ft.te_vehicle == pooled.ft.vehicles.index(v)), "pooled"
+    return (np.nan, np.nan, 0), "–"
+
+
 def lovo_rows(res, vehicles) -> list[dict]:
     out = []
+    nan = (np.nan, np.nan, 0)
     for v in vehicles:
-        own_fold = f"{v}@{SENSORS[0]}"
-        lovo = res.get(("ours", f"lovo-{v}@{SENSORS[0]}"))
-        own = res.get(("ours", own_fold))
+        lf = f"lovo-{v}@{SENSORS[0]}"
+        lovo = res.get(("ours", lf))
         if lovo is None:
             continue
-        row = {"vehicle": v, "lovo": lovo.stat("rmse"), "own": own.stat("rmse") if own else (np.nan, np.nan, 0),
-               "phys": res[("physics", f"lovo-{v}@{SENSORS[0]}")].stat("rmse")
-               if ("physics", f"lovo-{v}@{SENSORS[0]}") in res else (np.nan, np.nan, 0),
-               "ridge_res": res[("ridge_res", f"lovo-{v}@{SENSORS[0]}")].stat("rmse")
-               if ("ridge_res", f"lovo-{v}@{SENSORS[0]}") in res else (np.nan, np.nan, 0),
-               "ridge_res_own": res[("ridge_res", own_fold)].stat("rmse")
-               if ("ridge_res", own_fold) in res else (np.nan, np.nan, 0),
-               "cov": lovo.stat("cov")}
-        pooled = res.get(("ours", f"passenger@{SENSORS[0]}"))
-        if pooled is not None and v in pooled.ft.vehicles:
-            row["pooled"] = pooled.stat("rmse", pooled.ft.te_vehicle == pooled.ft.vehicles.index(v))
+        own, kind = _ref(res, "ours", v)
+        rr_own, _ = _ref(res, "ridge_res", v)
+        row = {"vehicle": v, "lovo": lovo.stat("rmse"), "own": own, "ref": kind,
+               "phys": res[("physics", lf)].stat("rmse") if ("physics", lf) in res else nan,
+               "ridge_res": res[("ridge_res", lf)].stat("rmse") if ("ridge_res", lf) in res else nan,
+               "ridge_res_own": rr_own, "cov": lovo.stat("cov")}
         row["ratio"] = row["lovo"][0] / row["own"][0] if np.isfinite(row["own"][0]) else np.nan
         out.append(row)
     return out
@@ -612,19 +632,19 @@ def lovo_table(res, vehicles, cmd) -> list[str]:
     if not rows:
         return []
     lines = ["## New car, no transducers: leave-one-vehicle-out (no upright)", "", _cmd(cmd), "",
-             ("Damper-B-PINN trained on the train splits of the other vehicles (early stopping on their val splits) "
-              "and tested on the held-out vehicle's test split, its features computed from its own vehicle file and "
-              "lookup table only; next to the car-specific model (trained on that vehicle's own train split) and, "
-              "for a passenger car, the pooled passenger model (which has seen it). Ridge on the physics residual "
-              "the same way. RMSE all [N]; target: LOVO ≤ 1.3 × car-specific."), "",
-             ("| held-out vehicle | physics-only | ridge-residual own | ridge-residual LOVO | Damper-B-PINN own | "
-             "pooled passenger | Damper-B-PINN LOVO | LOVO / own | LOVO coverage | ≤ 1.3 × |"),
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             ("Damper-B-PINN trained on the train splits of the other five vehicles (early stopping on their val "
+              "splits) and tested on the held-out vehicle's test split, its features computed from its own vehicle "
+              "file and lookup table only (no label of it seen). Reference (*with its labels*): the FS car's own "
+              "model; for a passenger car the pooled passenger model (trained with that car's train split and the "
+              "other passenger cars'), or its own single-car model where `--own-models` ran it. Ridge on the "
+              "physics residual the same way. RMSE all [N]; target: LOVO ≤ 1.3 × the reference."), "",
+             ("| held-out vehicle | physics-only | ridge-residual with labels | ridge-residual LOVO | "
+             "Damper-B-PINN with labels (reference) | Damper-B-PINN LOVO | LOVO / reference | LOVO coverage | "
+             "≤ 1.3 × |"), "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         ok = r["ratio"] <= 1.3 if np.isfinite(r["ratio"]) else None
         lines.append(f"| {r['vehicle']} | {fmt(r['phys'])} | {fmt(r['ridge_res_own'])} | {fmt(r['ridge_res'])} | "
-                     f"{fmt(r['own'])} | {fmt(r.get('pooled', (np.nan, 0, 0)))} | {fmt(r['lovo'])} | "
-                     f"{r['ratio']:.2f} | {fmt(r['cov'], 3)} | "
+                     f"{fmt(r['own'])} ({r['ref']}) | {fmt(r['lovo'])} | {r['ratio']:.2f} | {fmt(r['cov'], 3)} | "
                      f"{'–' if ok is None else ('**met**' if ok else '**missed**')} |")
     return lines + [""]
 
