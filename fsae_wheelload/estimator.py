@@ -43,7 +43,22 @@ as soon as the inputs do. A model backend that raises is caught, counted
 `stale_bits` is the tracker's bitmask (if given) OR what the estimator saw itself:
 NAN_INPUT for a non-finite input it needed, OUT_OF_RANGE for damper/rack travel outside
 the lookup table, MODEL (bit 10) on rows where the model was unavailable (not loaded,
-raised, or non-finite output).
+raised, or non-finite output), ENVELOPE (bit 12) on MODEL rows whose inputs (over the
+model's history window) lie outside its training envelope: there the model's output is
+already blended toward physics and its sigma widened (inside the graph).
+
+Sensor set (`fsae_wheelload.sensor_set`): the estimator sees only the channels its sensor set
+has (the model's, as trained, on this vehicle's ``[logger]``; physics-only: the logger's);
+every other channel is blanked before the physics, so a model trained without upright
+accelerometers never uses them. A channel group the model *requires* that is missing, stale
+or invalid keeps the row off MODEL (PHYSICS_FALLBACK, with the tracker's bit); an *optional*
+group that is missing or goes stale mid-run sets its presence-mask column to 0, which is the
+model's trained 'absent' path, so the row stays MODEL.
+
+History (`fsae_wheelload.history`): the estimator keeps the model's past feature rows; calls
+must come in sample order within a run (live: one trigger per call; replay: consecutive
+batches) and `reset()` starts a new run. A row whose history holds a non-finite input is
+not a MODEL row (PHYSICS_FALLBACK) until the bad sample has left the window.
 """
 
 from __future__ import annotations
@@ -57,11 +72,13 @@ from typing import Any
 
 import numpy as np
 
+from . import sensor_set as S
 from .backend import Backend, BackendOutput, PhysicsBackend
 from .canio.encode import EstimatorMode
 from .canio.signals import ChannelMap
 from .canio.validity import StaleBits, ValidityStatus
-from .features import ModelInputs, model_inputs
+from .features import N_FEATURES, ModelInputs, model_inputs
+from .history import History
 from .physics.basic import BasicModel
 from .physics.equilibrium import LinkageModel
 from .physics.lut import LookupTable
@@ -166,6 +183,19 @@ class Estimator:
         t = self.lut
         self._range = ([float(a) for a in t.xd_min], [float(b) for b in t.xd_max], float(t.xa_min[0]),
                        float(t.xa_max[0]))
+        self._envelope: np.ndarray | None = None
+        logger = S.from_vehicle(vehicle)
+        ms = getattr(self.model, "sensor_set", None)
+        # What the estimator may look at: the model's set as trained, less what this logger lacks.
+        self.sensor_set: S.SensorSet = logger if ms is None else S.SensorSet(
+            ms.required, tuple(c for c in ms.optional if c in logger.channels), f"model on {logger.source}")
+        lags = getattr(self.model, "lags", None)
+        self.history: History | None = History(lags, N_FEATURES) if lags else None
+
+    def reset(self) -> None:
+        """Start a new contiguous run (a new log, a gap): the model's history restarts."""
+        if self.history is not None:
+            self.history.reset()
 
     @property
     def backend_name(self) -> str:
@@ -180,13 +210,13 @@ class Estimator:
         ok = np.zeros(m, bool)
         if self.model is None or m == 0:
             return mean, sig, ok
-        sub = inputs if m == inputs.features.shape[0] else ModelInputs(
-            inputs.features[rows], inputs.dpc_now[rows], inputs.dpc_prev[rows], inputs.fz_phys[rows],
-            inputs.valid[rows])
+        sub = inputs if m == inputs.features.shape[0] else inputs.rows(rows)
         try:
             out: BackendOutput = self.model.predict(sub)
             mu = np.asarray(out.mean, float).reshape(m, 4)
             sd = np.asarray(out.sigma, float).reshape(m, 4)
+            self._envelope = (np.zeros(m, bool) if out.envelope is None
+                              else np.asarray(out.envelope, bool).reshape(m))
         except Exception as e:  # noqa: BLE001 - a broken model must never take the estimator down
             self.model_errors += 1
             self.last_model_error = f"{type(e).__name__}: {e}"
@@ -281,10 +311,12 @@ class Estimator:
                  ) -> EstimateResult:
         """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
         n = window.n
-        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity):
+        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity) \
+                and self.history is None:  # the fused graph predates the history/mask interface
             res = self._estimate_fused_row(window, validity_status)
             if res is not None:
                 return res
+        window = S.apply(window, self.sensor_set)
         bits, invalid = _invalid_masks(validity_status, n)
         bits = bits.copy()
         nan_bit = int(StaleBits.NAN_INPUT)
@@ -320,19 +352,26 @@ class Estimator:
         all_ok = corner_ok.all(1)
 
         # physics (never sees NaN: features.sensor_state substitutes them)
-        fused_out = self._fused_batch(window) if n > 1 and self.fused is not None and self.model is not None else None
+        fused_out = self._fused_batch(window) if n > 1 and self.fused is not None and self.model is not None \
+            and self.history is None else None  # the fused graph predates the history/mask interface
         try:
+            mask = S.presence(window, self.sensor_set, invalid)
             if fused_out is not None:  # the same graph in large batches: physics and model in one pass
                 inputs = ModelInputs(np.empty((n, 0)), np.empty((n, 0)), window.dpc_prev,
-                                     fused_out["fz_phys"].astype(np.float64), fused_out["model_valid"])
+                                     fused_out["fz_phys"].astype(np.float64), fused_out["model_valid"], mask)
             else:
-                inputs = model_inputs(self.linkage, window)
+                inputs = model_inputs(self.linkage, window, mask)
+                if self.history is not None:
+                    inputs = ModelInputs(inputs.features, inputs.dpc_now, inputs.dpc_prev, inputs.fz_phys,
+                                         inputs.valid, mask, self.history.push(inputs.features))
             phys = self.physics.predict(inputs)
             phys_fz, phys_sig = np.asarray(phys.mean, float), np.asarray(phys.sigma, float)
         except Exception as e:  # noqa: BLE001 - treat as "no physics": basic model / NO_OUTPUT
             self.physics_errors += 1
             log.debug("physics failed: %s", e)
             inputs = None
+            if self.history is not None:  # keep the history in step with the samples
+                self.history.push(np.full((n, N_FEATURES), np.nan))
             phys_fz = phys_sig = np.full((n, 4), np.nan)
             corner_ok = np.zeros((n, 4), bool)
             all_ok = np.zeros(n, bool)
@@ -345,11 +384,18 @@ class Estimator:
 
         # model rows: physics-ready everywhere + every model input usable
         model_bit = np.zeros(n, bool)
+        env_bit = np.zeros(n, bool)
         if self.model is None:
             model_bit[:] = True
         elif inputs is not None:
             want = all_ok & accel_ok & gyro_ok & speed_ok & inputs.valid
+            for j, g in enumerate(S.MASK_GROUPS):  # a group the model requires must be there
+                if self.sensor_set.status(g) == "required":
+                    want &= inputs.mask[:, j] > 0
+            if inputs.history is not None:
+                want &= np.isfinite(inputs.history).all((1, 2))
             if want.any():
+                self._envelope = None
                 if fused_out is not None:
                     mu = fused_out["fz_mean"][want].astype(np.float64)
                     sd = fused_out["fz_sigma"][want].astype(np.float64)
@@ -366,6 +412,8 @@ class Estimator:
                 sigma[good] = sd[ok]
                 mode[good] = _MODE_MODEL
                 model_bit[idx[~ok]] = True
+                if self._envelope is not None:
+                    env_bit[good] = self._envelope[ok]
         else:
             model_bit[:] = True
 
@@ -382,6 +430,7 @@ class Estimator:
 
         bits |= np.where(nan_seen, nan_bit, 0) | np.where(rng_bad, rng_bit, 0)
         bits |= np.where(model_bit, int(StaleBits.MODEL), 0)
+        bits |= np.where(env_bit, int(StaleBits.ENVELOPE), 0)
         if window.time_gap is not None:  # the trigger stream's own time base saw samples missing
             bits |= np.where(window.time_gap, int(StaleBits.TIME_GAP), 0)
         return EstimateResult(fz, sigma, mode, bits, phys_fz, self.backend_name, window.t)

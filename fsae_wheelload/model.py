@@ -16,16 +16,18 @@ from pathlib import Path
 
 import numpy as np
 
+from . import sensor_set as S
 from .backend import BackendOutput, PhysicsBackend
 from .features import DPC_NAMES, FEATURE_NAMES, ModelInputs
+from .history import lagged
 from .physics.lut import LookupTable
 from .physics.vehicle import Vehicle
 
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2  # 2: history (B,L,F) + presence mask inputs, envelope/blend outputs, sensor set
 NOISE_INPUT = "noise"
 WNOISE_INPUT = "wnoise"
 REQUIRED_META = ("format_version", "feature_names", "dpc_names", "n_samples", "noise_sigma", "noise_dim",
-                 "vehicle_hash", "lut_hash")
+                 "vehicle_hash", "lut_hash", "history_lags", "sensor_required", "sensor_optional", "mask_groups")
 
 
 class ModelError(ValueError):
@@ -83,8 +85,18 @@ class OnnxBackend:
             self.noise_sigma = float(meta["noise_sigma"])
             self.noise_dim = int(meta["noise_dim"])
             self.wnoise_dim = int(meta.get("wnoise_dim", "0"))
-        except (ValueError, TypeError) as e:
+            self.lags = tuple(int(x) for x in json.loads(meta["history_lags"]))
+            groups = tuple(json.loads(meta["mask_groups"]))
+            self.sensor_set = S.SensorSet.from_meta(meta, f"{p} metadata")
+        except (ValueError, TypeError, KeyError) as e:
             raise ModelError(f"{p}: corrupt model metadata ({e})") from None
+        if groups != S.MASK_GROUPS:
+            raise ModelError(f"{p}: presence-mask groups {groups} differ from this runtime's {S.MASK_GROUPS}: retrain")
+        logger = S.from_vehicle(vehicle)
+        lacking = [c for c in self.sensor_set.required if c not in logger.channels]
+        if lacking:
+            raise ModelError(f"{p}: the model requires {', '.join(lacking)}, which the [logger] of {vehicle.path} "
+                             "does not list: retrain it for this sensor set")
         if names != FEATURE_NAMES:
             diff = next((f"#{i}: model {a!r} vs runtime {b!r}" for i, (a, b) in enumerate(zip(names, FEATURE_NAMES))
                          if a != b), f"model has {len(names)} features, runtime {len(FEATURE_NAMES)}")
@@ -99,32 +111,45 @@ class OnnxBackend:
             raise ModelError(f"{p}: model was trained with lookup-table hash {meta['lut_hash']}, but "
                              f"{lut.path or 'the table'} has hash {lh}: retrain it or rebuild the table")
         self.inputs = {i.name for i in self.sess.get_inputs()}
-        need = {"features", "dpc_now", "dpc_prev", "fz_phys", NOISE_INPUT}
+        need = {"history", "dpc_now", "dpc_prev", "fz_phys", "mask", NOISE_INPUT}
         if not need <= self.inputs:
             raise ModelError(f"{p}: graph inputs {sorted(self.inputs)} lack {sorted(need - self.inputs)}")
         self.n_samples = int(n_samples)
         self.rng = np.random.default_rng(seed)
         self._fallback = PhysicsBackend()
 
+    def default_mask(self, n: int) -> np.ndarray:
+        """Presence mask when the caller gives none: required groups present, optional ones absent."""
+        row = [1.0 if self.sensor_set.status(g) == "required" else 0.0 for g in S.MASK_GROUPS]
+        return np.tile(np.asarray(row, np.float32), (n, 1))
+
     def predict(self, inputs: ModelInputs) -> BackendOutput:
+        """inputs.history (N, L, F) from `history.History` (the estimator's ring); without one the
+        rows are taken as one contiguous run (`history.lagged`)."""
         n = inputs.features.shape[0]
         k = self.n_samples
-        valid = np.asarray(inputs.valid, bool)
+        hist = inputs.history if inputs.history is not None else lagged(inputs.features, self.lags)
+        valid = np.asarray(inputs.valid, bool) & np.isfinite(hist).all((1, 2))
+        mask = inputs.mask if inputs.mask is not None else self.default_mask(n)
         feed = {
-            "features": np.where(valid[:, None], inputs.features, 0.0).astype(np.float32),
+            "history": hist.astype(np.float32, copy=False) if valid.all()
+            else np.where(valid[:, None, None], hist, 0.0).astype(np.float32),
             "dpc_now": np.nan_to_num(inputs.dpc_now).astype(np.float32),
             "dpc_prev": np.nan_to_num(inputs.dpc_prev).astype(np.float32),
             "fz_phys": np.nan_to_num(inputs.fz_phys).astype(np.float32),
+            "mask": np.asarray(mask, np.float32),
             NOISE_INPUT: (self.rng.standard_normal((k, n, self.noise_dim), dtype=np.float32)
                           * np.float32(self.noise_sigma)),
         }
         if WNOISE_INPUT in self.inputs:
             feed[WNOISE_INPUT] = self.rng.standard_normal((k, n, self.wnoise_dim), dtype=np.float32)
-        mean, sigma = self.sess.run(["fz_mean", "fz_sigma"], feed)
+        mean, sigma, blend = self.sess.run(["fz_mean", "fz_sigma", "blend"], feed)
         mean = mean.astype(np.float64)
         sigma = sigma.astype(np.float64)
+        env = blend > 0
         if not valid.all():  # rows the network cannot see: the physics and its band
             fb = self._fallback.predict(inputs)
             mean = np.where(valid[:, None], mean, fb.mean)
             sigma = np.where(valid[:, None], sigma, fb.sigma)
-        return BackendOutput(np.maximum(mean, 0.0), sigma)
+            env = env & valid
+        return BackendOutput(np.maximum(mean, 0.0), sigma, env)

@@ -131,6 +131,7 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
     win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger))
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
     val = row_validity(decoded, win.t, tracker, estimator, db, win.clock_lag)
+    estimator.reset()  # a new log is a new run: the model's history starts afresh
     return win, estimate_calibrated(estimator, selfcal, win, val, batch)[0]
 
 

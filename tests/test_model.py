@@ -28,17 +28,21 @@ F = feat.N_FEATURES
 def _net(seed: int = 0, **kw) -> DamperBPINN:
     torch.manual_seed(seed)
     norm = Normalisation([0.0] * F, [1.0] * F, [0.0] * DPC_DIM, [1.0] * DPC_DIM, [1.0] * DPC_DIM, [100.0] * 4)
-    net = DamperBPINN(ModelConfig(F, DPC_DIM, hidden=(32, 32), **kw), norm)
+    net = DamperBPINN(ModelConfig(F, DPC_DIM, hidden=(32, 32), group_features=feat.GROUP_FEATURES, **kw), norm)
     with torch.no_grad():  # an "untrained" net is nearly the identity; perturb so tests see something
         for p in net.parameters():
             p += 0.3 * torch.randn_like(p)
     return net
 
 
+L = len(ModelConfig(F, DPC_DIM).lags)
+
+
 def _inputs(b: int, seed: int = 1) -> dict:
     rng = np.random.default_rng(seed)
-    return {"features": rng.normal(size=(b, F)), "dpc_now": rng.normal(size=(b, DPC_DIM)),
-                "dpc_prev": rng.normal(size=(b, DPC_DIM)), "fz_phys": rng.uniform(300, 1200, (b, 4))}
+    return {"history": rng.normal(size=(b, L, F)), "dpc_now": rng.normal(size=(b, DPC_DIM)),
+            "dpc_prev": rng.normal(size=(b, DPC_DIM)), "fz_phys": rng.uniform(300, 1200, (b, 4)),
+            "mask": (rng.random((b, 2)) < 0.5).astype(float)}
 
 
 @pytest.fixture(scope="module")
@@ -109,7 +113,7 @@ def test_export_parity_torch_vs_ort(onnx_file):
     wn = rng.normal(size=(6, 9, net.n_out)).astype(np.float32)
     ref = torch_predict(net, inp, nz, wn)
     sess = ort.InferenceSession(str(p), providers=["CPUExecutionProvider"])  # default (full) optimisation
-    got = sess.run(["fz_mean", "fz_sigma", "fz_samples"],
+    got = sess.run(["fz_mean", "fz_sigma", "fz_samples", "envelope", "blend"],
                    {**{k: v.astype(np.float32) for k, v in inp.items()}, "noise": nz, "wnoise": wn})
     for a, b in zip(ref, got):
         assert a.shape == b.shape
@@ -121,15 +125,47 @@ def test_metadata_present(onnx_file, vehicle_lut):
     _, p = onnx_file
     meta = read_metadata(p)
     for k in ("feature_names", "feature_units", "dpc_names", "normalisation", "n_samples", "noise_sigma",
-              "vehicle_hash", "lut_hash", "training_data_hash", "format_version"):
+              "vehicle_hash", "lut_hash", "training_data_hash", "format_version", "history_lags", "envelope",
+              "calibration", "sensor_required", "sensor_optional", "mask_groups"):
         assert k in meta
     assert tuple(json.loads(meta["feature_names"])) == feat.FEATURE_NAMES
     assert meta["vehicle_hash"] == vehicle_lut[0].file_hash
+    # the channels the model requires and the optional ones it can use (default FS logger)
+    req, opt = json.loads(meta["sensor_required"]), json.loads(meta["sensor_optional"])
+    assert "damper_fl" in req and "speed" in req and "wheel_speed_fl" in opt
+    assert not any(c.startswith("upright_accel") for c in req + opt)
+
+
+def test_envelope_blends_toward_physics_and_widens_sigma():
+    """A row outside the training range: blend > 0, the mean moves to the physics, sigma grows."""
+    from tools.train.model import PredictiveHead
+
+    net = _net()
+    net.norm.env_lo, net.norm.env_hi = [-3.0] * F, [3.0] * F
+    net.env_lo.fill_(-3.0), net.env_hi.fill_(3.0)
+    inp = {k: torch.tensor(v, dtype=torch.float32) for k, v in _inputs(2).items()}
+    inp["history"] = torch.clamp(inp["history"], -2.5, 2.5)
+    inp["mask"][:] = 1.0
+    head = PredictiveHead(net).eval()
+    args = lambda h: (h, inp["dpc_now"], inp["dpc_prev"], inp["fz_phys"], inp["mask"], None, None)
+    with torch.no_grad():
+        m0, s0, _, d0, w0 = head(*args(inp["history"]))
+        far = inp["history"].clone()
+        far[1, 3, 4] = 50.0  # one feature, 25 ms back, far outside: row 1 only
+        m1, s1, _, d1, w1 = head(*args(far))
+        raw = PredictiveHead(net, envelope=False)(*args(far))
+    assert float(w0.max()) == 0.0 and float(d0.max()) == 0.0
+    assert float(w1[0]) == 0.0 and float(w1[1]) == 1.0 and float(d1[1]) == pytest.approx(47.0)
+    assert torch.allclose(m1[1], inp["fz_phys"][1])  # fully blended: the physics
+    assert not torch.allclose(raw[0][1], inp["fz_phys"][1])
+    assert (s1[1] > raw[1][1]).all()  # sigma widened (physics band x (1 + widen) here)
+    assert torch.allclose(m1[0], m0[0]) and torch.allclose(s1[0], s0[0])
 
 
 def _model_inputs(n: int) -> ModelInputs:
     d = _inputs(n)
-    return ModelInputs(d["features"], d["dpc_now"], d["dpc_prev"], d["fz_phys"], np.ones(n, bool))
+    return ModelInputs(d["history"][:, 0], d["dpc_now"], d["dpc_prev"], d["fz_phys"], np.ones(n, bool),
+                       d["mask"].astype(np.float32), d["history"].astype(np.float32))
 
 
 def test_backend_determinism(onnx_file, vehicle_lut):
@@ -148,7 +184,8 @@ def test_backend_invalid_rows_fall_back_to_physics(onnx_file, vehicle_lut):
     _, p = onnx_file
     mi = _model_inputs(4)
     mi.features[1, 0] = np.nan
-    mi = ModelInputs(mi.features, mi.dpc_now, mi.dpc_prev, mi.fz_phys, np.array([True, False, True, True]))
+    mi = ModelInputs(mi.features, mi.dpc_now, mi.dpc_prev, mi.fz_phys, np.array([True, False, True, True]),
+                     mi.mask, mi.history)
     out = OnnxBackend(p, *vehicle_lut).predict(mi)
     assert np.allclose(out.mean[1], mi.fz_phys[1]) and np.isfinite(out.mean).all()
 

@@ -20,7 +20,9 @@ def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:
     phys = 700 + 100 * f[:, :4]
     truth = phys + 60 * np.tanh(f[:, 4:8]) + 40 * (now[:, 1:5] - prev[:, 1:5]) * 10 + rng.normal(0, 5, (n, 4))
     lab = rng.random(n) < labelled
-    return {"features": f, "dpc_now": now, "dpc_prev": prev, "fz_phys": phys, "fz_basic": phys, "f_vert": truth.sum(1) + rng.normal(0, 30, n),
+    mask = np.zeros((n, 2), np.float32)
+    return {"features": f, "history": f[:, None, :].repeat(5, 1).astype(np.float32), "mask": mask,
+            "dpc_now": now, "dpc_prev": prev, "fz_phys": phys, "fz_basic": phys, "f_vert": truth.sum(1) + rng.normal(0, 30, n),
                 "fz_true": np.where(lab[:, None], truth, np.nan), "labelled": lab, "seg": np.arange(n) // 200}
 
 
@@ -49,3 +51,35 @@ def test_cli_on_fake_dataset(tmp_path):
     assert out.stat().st_size < 2_000_000
     assert "Held-out test metrics" in (tmp_path / "model_card.md").read_text()
     assert read_metadata(out)["training_data_hash"]
+
+
+def test_same_data_and_seed_give_identical_onnx_bytes(tmp_path):
+    """Determinism: two trainings on the same rows with the same seed -> byte-identical ONNX files."""
+    from tools.train.export import export_onnx
+
+    tr, va = synthetic(1500, 0), synthetic(400, 1)
+    cfg = default_config(hidden=(16, 16), dpc_hidden=8)
+    outs = []
+    for i in range(2):
+        net, hist = fit(cfg, tr, va, TrainConfig(max_steps=120, eval_every=40, batch=128), progress=False)
+        assert hist["stopped"] in ("max_steps", "early_stop") and "calibration" in hist
+        p = tmp_path / f"m{i}.onnx"
+        export_onnx(net, p, n_samples=8, vehicle_hash="v", lut_hash="l", training_data_hash="d")
+        outs.append(p.read_bytes())
+    assert outs[0] == outs[1]
+    net, _ = fit(cfg, tr, va, TrainConfig(max_steps=120, eval_every=40, batch=128, seed=1), progress=False)
+    export_onnx(net, tmp_path / "s1.onnx", n_samples=8, vehicle_hash="v", lut_hash="l", training_data_hash="d")
+    assert (tmp_path / "s1.onnx").read_bytes() != outs[0]
+
+
+def test_physics_sigma_options():
+    from tools.train.train import physics_weights
+
+    tr = synthetic(500, 0)
+    emp = physics_weights(tr, "linkage", 1.0, "empirical")
+    assert not emp.learned and min(emp.sigma_link) > 5
+    assert physics_weights(tr, "linkage", 1.0, "learned").learned
+    fixed = physics_weights(tr, "linkage", 0.5, "30")
+    assert fixed.sigma_link == [30.0] * 4 and fixed.weight == 0.5
+    with pytest.raises(ValueError, match="physics sigma"):
+        physics_weights(tr, "linkage", 1.0, "wrong")

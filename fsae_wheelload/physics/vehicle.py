@@ -476,7 +476,7 @@ _AXLE_KEYS = {"steered", "tyre_loaded_radius_mm", "brakes_outboard", "drive_inbo
               "actuation", "travel", "spring", "damper", "bumpstop", "arb", "unsprung", "right"}
 _SCHEMA: dict[str, set[str]] = {
     "": {"name", "kind", "mass", "aero", "drivetrain", "steering", "tyre", "front", "rear", "sim", "channels",
-         "sensors"},
+         "sensors", "logger"},
     "mass": {"total_mass_kg", "cg_mm", "wheelbase_mm", "sprung_inertia_kgm2"},
     "aero": {"cla_m2", "cda_m2", "cop_x_mm", "cop_z_mm", "air_density_kg_m3", "cla_pitch_sensitivity_per_deg"},
     "drivetrain": {"drive", "brake_bias_front"},
@@ -558,9 +558,16 @@ def load_vehicle(path: str | Path) -> Vehicle:
         rack_travel=st.number("rack_travel_mm", default=30.0, lo=1, hi=200, unit="mm") * _MM,
         brake_bias_front=drv.number("brake_bias_front", lo=0, hi=1),
         kind=r.string("kind", ("fs", "passenger"), default="passenger"),
-        extras={k: v for k, v in data.items() if k in ("sim", "channels", "sensors")},
+        extras={k: v for k, v in data.items() if k in ("sim", "channels", "sensors", "logger")},
     )
     _check_vehicle(r, veh)
+    if "logger" in data:  # the sensor set (fsae_wheelload.sensor_set), validated here so a bad one fails at load
+        from ..sensor_set import SensorSetError, parse
+
+        try:
+            parse(data["logger"], str(path))
+        except SensorSetError as e:
+            raise VehicleConfigError(str(e)) from None
     return veh
 
 

@@ -26,6 +26,9 @@ from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
 
+from fsae_wheelload import sensor_set as S
+from fsae_wheelload.history import DEFAULT_LAGS
+
 from . import data as D
 from .export import export_onnx
 from .physics_graph import BANK_SAMPLES, export_fused
@@ -52,8 +55,19 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--card", default=None, help="model card path (default: model_card.md beside --out)")
     p.add_argument("--labelled-fraction", type=fraction, default=None)
     p.add_argument("--epochs", type=float, default=None, help="passes over the training rows (default: step budget)")
-    p.add_argument("--max-steps", type=positive_int, default=8000)
-    p.add_argument("--max-minutes", type=float, default=12.0)
+    p.add_argument("--max-steps", type=positive_int, default=TrainConfig.max_steps,
+                   help="safety cap on optimisation steps (training stops on val convergence first)")
+    p.add_argument("--max-minutes", type=float, default=None,
+                   help="optional wall-clock cut-off (off by default: it makes the model depend on the machine)")
+    p.add_argument("--physics-weight", type=float, default=TrainConfig.physics_weight,
+                   help="multiplier of the physics likelihood in the ELBO (0 = data only)")
+    p.add_argument("--physics-sigma", default=TrainConfig.physics_sigma,
+                   help="sigma_phy of the physics likelihood: 'learned' (from the empirical-Bayes start), "
+                        "'empirical' (RMS of physics - truth on labelled train rows) or a number in N")
+    p.add_argument("--lags", default=",".join(str(x) for x in DEFAULT_LAGS),
+                   help="history lags in Dampers samples, starting at 0 (e.g. 0,5,10,25,50)")
+    p.add_argument("--channel-dropout", type=float, default=TrainConfig.channel_dropout,
+                   help="per-row probability of dropping each optional channel group in training")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--stride", type=positive_int, default=2, help="use every n-th 500 Hz window for training")
     p.add_argument("--threads", type=positive_int, default=2)
@@ -90,7 +104,7 @@ def load_splits(args, vehicle, lut) -> tuple[list, dict]:
         if not by[k]:
             raise D.DataError(f"{args.data}: no {k} segments ({', '.join(f'{n} {len(v)}' for n, v in by.items())}); "
                               "training needs train and val (early stopping)")
-    loader = D.Loader(vehicle, lut, args.cache)
+    loader = D.Loader(vehicle, lut, args.cache, sensor_set=S.from_vehicle(vehicle))
     for s in segs:
         loader.load(s)
     if not any(s.has_truth for s in by["train"]):
@@ -106,20 +120,26 @@ def main(argv: list[str] | None = None) -> int:
     vehicle = load_vehicle(args.vehicle)
     lut = lut_for(vehicle, args.lut)
     segs, by = load_splits(args, vehicle, lut)
-    tr = D.stack(by["train"], stride=args.stride)
-    va = D.stack(by["val"], stride=args.stride * 2)
+    sset = S.from_vehicle(vehicle)
+    lags = tuple(int(x) for x in args.lags.split(","))
+    tr = D.stack(by["train"], stride=args.stride, lags=lags, sensor_set=sset, dropout=args.channel_dropout,
+                 seed=args.seed)
+    va = D.stack(by["val"], stride=args.stride * 2, lags=lags, sensor_set=sset, dropout=args.channel_dropout,
+                 seed=args.seed + 1)
     print(f"data: {len(segs)} segments ({', '.join(f'{k} {len(v)}' for k, v in by.items())}); "
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
-    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma)
+    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
-    tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed)
+    tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
+                     physics_weight=args.physics_weight, physics_sigma=args.physics_sigma,
+                     channel_dropout=args.channel_dropout)
     net, hist = fit(cfg, tr, va, tc, progress=not args.no_progress, checkpoint=args.checkpoint)
     dhash = D.data_hash(segs)
     export_onnx(net, args.out, n_samples=args.n_samples, vehicle_hash=vehicle.file_hash, lut_hash=lut_hash(lut),
-                training_data_hash=dhash, extra={"version": f"damper_b_pinn-{time.strftime('%Y%m%d')}-s{args.seed}",
-                                                 "vehicle": vehicle.name})
+                training_data_hash=dhash, extra={"version": f"damper_b_pinn-{dhash}-s{args.seed}",
+                                                 "vehicle": vehicle.name}, sensor_set=sset)
     size = Path(args.out).stat().st_size
     # The fused per-trigger graph (physics + this network + a constant noise bank), written beside it.
     try:
@@ -132,29 +152,34 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fused per-trigger graph not written ({e}); the runtime uses the reference path", flush=True)
     print(f"exported {args.out} ({size / 1024:.0f} KiB), {hist['steps']} steps, {hist['stopped']}, "
           f"best val RMSE {hist['best_val_rmse']:.1f} N [{time.time() - t0:.0f} s]", flush=True)
-    test = evaluate_test(args.out, vehicle, lut, by["test"], args.seed)
+    test = evaluate_test(args.out, vehicle, lut, by["test"], args.seed, lags=lags, sensor_set=sset)
     card = Path(args.card) if args.card else Path(args.out).with_name("model_card.md")
-    write_card(card, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, time.time() - t0)
+    write_card(card, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, time.time() - t0,
+               net.norm, sset)
     print(f"wrote {card}; test RMSE {test.get('rmse', float('nan')):.1f} N "
           f"(physics {test.get('rmse_phys', float('nan')):.1f} N), coverage {test.get('coverage', float('nan')):.3f}")
     return 0
 
 
-def evaluate_test(path, vehicle, lut, test_segs, seed) -> dict:
+def evaluate_test(path, vehicle, lut, test_segs, seed, lags=DEFAULT_LAGS, sensor_set=None, upright=None) -> dict:
+    """The exported model on the test segments through OnnxBackend (what the runtime runs),
+    as the vehicle's logger sees them (`sensor_set`; `upright` forces that group on/off)."""
     segs = [s for s in test_segs if s.has_truth]
     if not segs:
         return {}
     be = OnnxBackend(path, vehicle, lut, seed=seed)
-    d = D.stack(segs, labelled_only=False)
+    d = D.stack(segs, labelled_only=False, lags=lags, sensor_set=sensor_set, upright=upright)
     ok = np.isfinite(d["fz_true"]).all(1)
     d = {k: v[ok] for k, v in d.items()}
-    means, sigmas = [], []
+    means, sigmas, envs = [], [], []
     for i in range(0, len(d["t"]), 8192):
         sl = slice(i, i + 8192)
-        mi = ModelInputs(d["features"][sl], d["dpc_now"][sl], d["dpc_prev"][sl], d["fz_phys"][sl], d["valid"][sl])
+        mi = ModelInputs(d["features"][sl], d["dpc_now"][sl], d["dpc_prev"][sl], d["fz_phys"][sl], d["valid"][sl],
+                         d["mask"][sl], d["history"][sl])
         o = be.predict(mi)
-        means.append(o.mean), sigmas.append(o.sigma)
+        means.append(o.mean), sigmas.append(o.sigma), envs.append(o.envelope)
     m, s, y = np.concatenate(means), np.concatenate(sigmas), d["fz_true"]
+    env = np.concatenate(envs)
     return {"rmse": float(np.sqrt(np.mean(metrics.rmse(m, y) ** 2))),
             "rmse_corner": metrics.rmse(m, y).tolist(),
             "max_error": float(np.mean(metrics.max_error_mean_over_segments(m, y, d["seg"]))),
@@ -162,9 +187,12 @@ def evaluate_test(path, vehicle, lut, test_segs, seed) -> dict:
             "coverage": float(np.mean(metrics.coverage_95(m, s, y))),
             "mean_sigma": float(np.mean(metrics.mean_sigma(s, y))),
             "nll": float(np.mean(metrics.gaussian_nll(m, s, y))), "rows": len(y), "segments": len(segs),
+            "envelope_fraction": float(np.mean(env)),
             "per_segment": [(segs[i].name, float(np.sqrt(np.mean((m[d["seg"] == i] - y[d["seg"] == i]) ** 2))),
                              float(np.sqrt(np.mean((d["fz_phys"][d["seg"] == i] - y[d["seg"] == i]) ** 2))),
-                             float(np.max(y[d["seg"] == i])))
+                             float(np.max(y[d["seg"] == i])),
+                             float(np.mean(np.abs(m - y)[d["seg"] == i] <= 1.959964 * s[d["seg"] == i])),
+                             float(np.mean(env[d["seg"] == i])))
                             for i in range(len(segs)) if np.any(d["seg"] == i)]}
 
 
@@ -181,7 +209,8 @@ def _provenance(data: str) -> list[str]:
             f"{m.get('preset', '?')} --out {data}`.")]
 
 
-def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, seconds) -> None:
+def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test, dhash, size, seconds,
+               net_norm=None, sset=None) -> None:
     cmd = "python -m tools.train " + " ".join(sys.argv[1:]) if sys.argv[0].endswith(("tools/train", "__main__.py")) \
         else f"python -m tools.train --data {args.data} --vehicle {args.vehicle} --out {args.out}"
     styles = {}
@@ -197,8 +226,22 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "## What it does", "",
         ("Per 500 Hz damper trigger it estimates the vertical load Fz of each wheel and its predictive sigma. "
         "Inputs are the runtime's `features.model_inputs` (sensor channels + the linkage physics: Fz, damper-axis "
-        "force, geometry gain, wheel travel), the DPC state x_t and x_{t-1}, and the physics Fz."), "",
+        "force, geometry gain, wheel travel) at the history lags, the DPC state x_t and x_{t-1}, the physics Fz "
+        "and the presence mask of the optional channel groups."), "",
+        "## Sensor set (what the model was trained for)", "",
+        f"* From `[logger]` of `{vehicle.path}` (`fsae_wheelload.sensor_set`), written into the ONNX metadata:",
+        f"  required {', '.join(sset.required)};",
+        f"  optional {', '.join(sset.optional) or '(none)'};",
+        (f"  absent (blanked before the physics and the features, even where a log has them): "
+         f"{', '.join(sorted(c for g in S.MASK_GROUPS for c in S.GROUPS[g] if c not in sset.channels)) or '(none)'}."),
+        (f"* Channel dropout: each optional group is dropped on a random {tc.channel_dropout:.0%} of the training rows "
+         "(presence-mask column 0, its features 0), so the model's 'absent' path is trained; the runtime takes it "
+         "when an optional channel is missing or goes stale mid-run (the row stays MODEL), and never runs the model "
+         "when a required channel is stale (PHYSICS_FALLBACK / DEGRADED with the channel's bit)."), "",
         "## Design (see docs/model.md for the full derivation)", "",
+        (f"* History: the feature rows at lags {list(cfg.lags)} Dampers samples "
+         f"({max(cfg.lags) * 2} ms at 500 Hz), flattened into the first layer (`fsae_wheelload.history`, the same "
+         "ring live and lagged arrays offline)."),
         (f"* Main MLP {list(cfg.hidden)} (SiLU) over normalised features; FiLM (gamma, beta) from the DPC module "
         f"on every hidden layer; NS-Dropout (sigma = {cfg.noise_sigma}) after every hidden layer; mean-field "
         f"Gaussian (Bayesian) output layer with prior N(0, {cfg.prior_sigma}^2) and analytic KL."),
@@ -206,15 +249,14 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "residual) and an aleatoric log-variance. Residual rather than direct: the statics already explains "
         "most of the load variance and all of its geometry; the network only has to learn what a quasi-static "
         "model leaves out (unsprung inertia without upright accelerometers, tyre-force share errors, damper "
-        "hysteresis/friction), which keeps it small and makes it degrade towards the physics, not to nonsense, "
-        "away from the training data."),
+        "hysteresis/friction)."),
         ("* Physics residual at collocation points (all training rows, unlabelled segments included): "
         "(Fz_i - Fz_linkage_i)/sigma_link_i per corner and the whole-car vertical balance "
-        "(sum Fz - (m a_z + downforce))/sigma_vert. The first is the linkage statics as a prior (the network "
-        "may depart from it by about the statics' own error); the second is a Newton law the per-corner statics "
-        "does not enforce and that holds on unlabelled logs, so it carries information where there is no "
-        "transducer. sigma_phy are set from the labelled training rows (empirical Bayes): "
-        f"sigma_link = {[round(x, 1) for x in (hist.get('sigma_link') or [])]} N, sigma_vert = "
+        "(sum Fz - (m a_z + downforce))/sigma_vert, Gaussian NLL x physics weight "
+        f"{tc.physics_weight:g}, sigma_phy {tc.physics_sigma}"
+        + (" (learned with the network from the empirical-Bayes start: where the prior is systematically wrong "
+           "sigma_phy grows and its pull shrinks)" if tc.physics_sigma == "learned" else "")
+        + f"; final sigma_link = {[round(x, 1) for x in (hist.get('sigma_link') or [])]} N, sigma_vert = "
         f"{f(hist.get('sigma_vert'))} N."),
         (f"* Prediction: {args.n_samples} MC samples (NS-Dropout noise + local-reparameterisation noise, drawn "
         "by the caller with a seeded numpy Generator and fed as graph inputs); sigma = sqrt(var of samples + "
@@ -227,6 +269,20 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          "keeps the reference path if they disagree.")
         if fused_path(args.out).is_file() else "* Live path: no fused per-trigger graph (the physics graph cannot feed "
         "this network yet): the reference path (features.model_inputs + OnnxBackend).", "",
+        "## Training envelope and calibration", "",
+        ("* Envelope (train rows only): per feature the [min, max] of the normalised training values; the distance "
+         "d of a row is the largest excess beyond that range, in training standard deviations, over the history "
+         "window and the features the row uses. The graph blends toward physics with weight "
+         f"w = clip((d - {net_norm.env_d0}) / ({net_norm.env_d1} - {net_norm.env_d0}), 0, 1): mean = (1 - w) model + "
+         "w physics, variance = the mixture's, sigma never below the model's and widened by "
+         f"(1 + {net_norm.env_widen} w); StaleInputs bit 12 (ENVELOPE) is set where w > 0."),
+        ("* Sigma calibration: split conformal on the val split, per corner: the factor that makes "
+         "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
+         f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "
+         f"MC sigma. Factors: model {[round(x, 3) for x in net_norm.cal_model]}, physics "
+         f"{[round(x, 3) for x in net_norm.cal_phys]}; val coverage after calibration "
+         f"{(hist.get('calibration') or {}).get('val_coverage', float('nan')):.3f}, val rows outside the envelope "
+         f"{(hist.get('calibration') or {}).get('val_envelope_fraction', float('nan')):.3f}."), "",
         "## Data", "",
         (f"* Source: `{args.data}` ({len(segs)} segments of vehicle `{vehicle.name}`"
         f"{'' if not args.all_vehicles else ', all vehicles'}), read with read_log -> decode_bulk -> "
@@ -257,8 +313,11 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"| Gaussian NLL | {test['nll']:.2f} nats |",
             f"| rows / segments | {test['rows']} / {test['segments']} |", "",
             "Per test segment (RMSE all corners; one hard segment can carry the whole figure):", "",
-            "| segment | model RMSE [N] | physics-only RMSE [N] | peak true Fz [N] |", "|---|---|---|---|",
-            *(f"| {name} | {f(a)} | {f(b)} | {pk:.0f} |" for name, a, b, pk in test.get("per_segment", [])), "",
+            f"| rows outside the training envelope (bit 12) | {test.get('envelope_fraction', float('nan')):.3f} |", "",
+            "| segment | model RMSE [N] | physics-only RMSE [N] | model / physics | 95 % coverage | outside envelope "
+            "| peak true Fz [N] |", "|---|---|---|---|---|---|---|",
+            *(f"| {name} | {f(a)} | {f(b)} | {a / b:.2f}{' **worse than physics**' if a > b else ''} | {cv:.3f} "
+              f"| {ev:.3f} | {pk:.0f} |" for name, a, b, pk, cv, ev in test.get("per_segment", [])), "",
             "Full comparison with the baselines: docs/results.md (`python -m tools.bench.accuracy`).",
         ]
     else:
@@ -271,8 +330,9 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
               "", "## Limits", "",
               ("* Trained on simulated data only; a real car needs transducer data for at least one test day "
               "(use --labelled-fraction with the season's ordinary logs as unlabelled collocation data)."),
-              ("* Outside the training envelope the residual is not guaranteed small; sigma grows with the "
-              "epistemic spread but is not a guarantee."), ""]
+              ("* Outside the training envelope the estimate leans on the physics (bit 12); the blend is only as good "
+              "as the physics there, and the envelope is a per-feature box, not a density: a combination of "
+              "in-range features never seen together is not flagged."), ""]
     card.write_text("\n".join(lines))
 
 

@@ -22,8 +22,10 @@ from pathlib import Path
 import numpy as np
 
 from fsae_wheelload.canio.decode import decode_bulk, read_log
+from fsae_wheelload import sensor_set as S
 from fsae_wheelload.errors import ConfigError
-from fsae_wheelload.features import model_inputs
+from fsae_wheelload.features import GROUP_FEATURES, group_presence, model_inputs
+from fsae_wheelload.history import DEFAULT_LAGS
 from fsae_wheelload.model import lut_hash
 from fsae_wheelload.physics.basic import BasicModel
 from fsae_wheelload.physics.equilibrium import LinkageModel
@@ -31,9 +33,11 @@ from fsae_wheelload.physics.lut import LookupTable
 from fsae_wheelload.physics.vehicle import Vehicle
 from fsae_wheelload.window import windows_from_streams
 
-CACHE_VERSION = 3  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py)
+CACHE_VERSION = 4  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py); 4: 40 features
+#                   (wheel speed, upright accel), presence, upright variants
 ARRAYS = ("t", "features", "dpc_now", "dpc_prev", "fz_phys", "fz_basic", "f_vert", "fz_true", "valid",
-          "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel")
+          "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel", "presence")
+UPRIGHT = S.MASK_GROUPS.index("upright_accel")
 
 
 @dataclass
@@ -47,6 +51,7 @@ class Segment:
     manifest: dict = field(default_factory=dict)
     arrays: dict[str, np.ndarray] = field(default_factory=dict)
     has_truth: bool = False  # the log contains truth (the bench evaluates on it regardless of `labelled`)
+    variants: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)  # "noup": without upright accels
 
     @property
     def n(self) -> int:
@@ -232,30 +237,41 @@ def drop_channels(decoded: dict, channels: tuple[str, ...]) -> dict:
     return out
 
 
-def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel,
-                   drop: tuple[str, ...] = ()) -> dict[str, np.ndarray]:
+def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel, drop: tuple[str, ...] = (),
+                   upright: bool = True) -> dict[str, np.ndarray]:
+    """One log's rows. The log holds every channel; `drop` removes channels as a logger without them
+    would have recorded the log, `upright=False` is the same log seen by a logger without upright
+    accelerometers (blanked before the physics: the sensor set applied at load time, never by
+    regenerating data). `presence` = which optional groups the rows have."""
     la = read_log(log)
     dec = drop_channels(decode_bulk(la.t, la.ids, la.data, la.dlc, flags=la.flags), drop)
     w = windows_from_streams(dec)
-    mi = model_inputs(linkage, w)
+    if not upright:
+        w = S.apply(w, S.SensorSet(S.MODEL_CORE, S.GROUPS["wheel_speed"] + ("steer_wheel",), "no upright"))
+    pres = group_presence(w)
+    mi = model_inputs(linkage, w, pres)
     fzb = basic.fz(w.accel, w.speed)
     truth = w.fz_true if w.fz_true is not None else np.full((w.n, 4), np.nan)
     return {"t": w.t, "features": mi.features, "dpc_now": mi.dpc_now, "dpc_prev": mi.dpc_prev, "fz_phys": mi.fz_phys,
                 "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid, "accel": w.accel, "gyro": w.gyro,
-                "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a,
-            "upright_accel": w.upright_accel}
+                "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a, "upright_accel": w.upright_accel,
+            "presence": pres}
 
 
 class Loader:
-    """Decodes segments once per (log bytes, vehicle, table, dropped channels), cached as .npz.
+    """Decodes segments once per (log bytes, vehicle, table, dropped channels, upright variant), cached as .npz.
 
     ``drop``: logical channels (e.g. window.UPRIGHT_CHANNELS) treated as absent from every log.
-    """
+    ``sensor_set`` (the train CLI passes the vehicle's ``[logger]``; None: every channel the log has)
+    decides which variants a segment gets: ``seg.arrays`` is the logger's own view (upright
+    accelerometers blanked unless the set has them); where they are optional,
+    ``seg.variants["noup"]`` is the same log without them, for channel dropout in `stack`."""
 
     def __init__(self, vehicle: Vehicle, lut: LookupTable, cache_dir: str | Path | None = "data/cache",
-                 drop: tuple[str, ...] = ()):
+                 drop: tuple[str, ...] = (), sensor_set: S.SensorSet | None = None):
         self.vehicle, self.lut = vehicle, lut
         self.drop = tuple(sorted(drop))
+        self.sensor_set = sensor_set
         self.linkage = LinkageModel(vehicle, lut)
         self._basic: BasicModel | None = None
         self.cache = Path(cache_dir) if cache_dir else None
@@ -269,22 +285,27 @@ class Loader:
             self._basic = BasicModel(self.vehicle, linkage=self.linkage)
         return self._basic
 
+    def _arrays(self, seg: Segment, sha: str, upright: bool) -> dict[str, np.ndarray]:
+        tag = "up" if upright else "noup"
+        path = self.cache / f"{seg.log.stem}-{sha}-{self.key}-{tag}.npz" if self.cache else None
+        if path is not None and path.is_file():
+            with np.load(path) as z:
+                return {k: z[k] for k in ARRAYS}
+        arrays = compute_arrays(seg.log, self.linkage, self.basic, self.drop, upright=upright)
+        if path is not None:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, **arrays)
+            tmp.replace(path)
+        return arrays
+
     def load(self, seg: Segment) -> Segment:
         sha = file_sha(seg.log)
         seg.manifest.setdefault("_log_sha", sha)
-        path = self.cache / f"{seg.log.stem}-{sha}-{self.key}.npz" if self.cache else None
-        if path is not None and path.is_file():
-            with np.load(path) as z:
-                arrays = {k: z[k] for k in ARRAYS}
-        else:
-            arrays = compute_arrays(seg.log, self.linkage, self.basic, self.drop)
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(".tmp.npz")
-                np.savez(tmp, **arrays)
-                tmp.replace(path)
-        seg.has_truth = bool(np.isfinite(arrays["fz_true"]).any())
-        seg.arrays = arrays
+        st = "required" if self.sensor_set is None else self.sensor_set.status("upright_accel")
+        seg.arrays = self._arrays(seg, sha, upright=st != "absent")
+        seg.variants = {"noup": self._arrays(seg, sha, upright=False)} if st == "optional" else {}
+        seg.has_truth = bool(np.isfinite(seg.arrays["fz_true"]).any())
         return seg
 
 
@@ -308,20 +329,70 @@ def apply_labelled_fraction(segments: list[Segment], fraction: float | None, see
     return segments
 
 
-def stack(segments: list[Segment], stride: int = 1, labelled_only: bool = False) -> dict[str, np.ndarray]:
-    """Concatenate valid rows of segments; `seg` = segment index, `labelled` = usable truth."""
-    parts: dict[str, list] = {k: [] for k in ARRAYS + ("seg", "labelled")}
+def row_mask(presence: np.ndarray, sensor_set: S.SensorSet, dropout: float, rng: np.random.Generator | None
+             ) -> np.ndarray:
+    """The presence-mask input per row: absent groups 0, required groups as logged, optional groups
+    as logged and then dropped with probability `dropout` (channel dropout: the absent path is trained)."""
+    m = presence.astype(np.float32).copy()
+    for j, g in enumerate(S.MASK_GROUPS):
+        st = sensor_set.status(g)
+        if st == "absent":
+            m[:, j] = 0.0
+        elif st == "optional" and dropout > 0 and rng is not None:
+            m[:, j] *= (rng.random(m.shape[0]) >= dropout)
+    return m
+
+
+def stack(segments: list[Segment], stride: int = 1, labelled_only: bool = False, *,
+          lags: tuple[int, ...] = DEFAULT_LAGS, sensor_set: S.SensorSet | None = None, dropout: float = 0.0,
+          seed: int = 0, upright: bool | None = None) -> dict[str, np.ndarray]:
+    """Concatenate valid rows of segments; `seg` = segment index, `labelled` = usable truth.
+
+    Each row also gets ``history`` (n, L, F) float32, its feature rows at `lags` samples back within
+    its segment (`fsae_wheelload.history.lagged`, as live; ``hist_ok`` False where the window reaches
+    an invalid row: the runtime answers those with physics, `fit` skips them), and ``mask`` (n, G), the presence input
+    (`row_mask`; `sensor_set` default: everything optional). `dropout` > 0 drops optional groups per
+    row (seeded); a row without upright accelerometers takes the segment's "noup" variant, so its
+    physics features are the ones a logger without them computes. `upright` forces the upright
+    group on (True, where logged) or off (False) for evaluation columns."""
+    sset = sensor_set if sensor_set is not None else S.SensorSet(S.MODEL_CORE, tuple(
+        c for g in S.MASK_GROUPS for c in S.GROUPS[g]), "all optional")
+    rng = np.random.default_rng(seed) if dropout > 0 else None
+    keys = ARRAYS + ("seg", "labelled", "history", "mask", "hist_ok")
+    parts: dict[str, list] = {k: [] for k in keys}
+    lg = np.asarray(lags, np.intp)
     for i, s in enumerate(segments):
         a = s.arrays
+        alt = s.variants.get("noup")
         ok = a["valid"].astype(bool)
         rows = np.flatnonzero(ok)[::stride]
+        lidx = np.maximum(rows[:, None] - lg[None, :], 0)
         lab = np.full(rows.shape, s.labelled) & np.isfinite(a["fz_true"][rows]).all(1)
         if labelled_only:
-            rows, lab = rows[lab], lab[lab]
+            rows, lab, lidx = rows[lab], lab[lab], lidx[lab]
+        m = row_mask(a["presence"][rows], sset, dropout, rng)
+        if upright is not None:
+            m[:, UPRIGHT] = m[:, UPRIGHT] if upright else 0.0
+        sel = {k: a[k][rows] for k in ARRAYS}
+        hist = a["features"][lidx].astype(np.float32)  # == history.lagged(features, lags)[rows]
+        no_up = m[:, UPRIGHT] == 0
+        if alt is not None and no_up.any():
+            for k in ARRAYS:
+                sel[k] = np.where(no_up.reshape((-1,) + (1,) * (sel[k].ndim - 1)), alt[k][rows], sel[k])
+            hist = np.where(no_up[:, None, None], alt["features"][lidx].astype(np.float32), hist)
+        for j, cols in enumerate(GROUP_FEATURES):  # an absent group reads 0, as `model_inputs` writes it
+            off = m[:, j] == 0
+            if off.any():
+                c = np.asarray(cols)
+                sel["features"][np.ix_(off, c)] = 0.0
+                hist[np.ix_(off, np.arange(len(lags)), c)] = 0.0
         for k in ARRAYS:
-            parts[k].append(a[k][rows])
+            parts[k].append(sel[k])
         parts["seg"].append(np.full(rows.shape, i))
         parts["labelled"].append(lab)
+        parts["history"].append(hist)
+        parts["mask"].append(m)
+        parts["hist_ok"].append(ok[lidx].all(1))
     return {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
 
 

@@ -28,19 +28,54 @@ LOG2PI = 1.8378770664093453
 
 @dataclass
 class PhysicsWeights:
-    sigma_link: list[float]  # N per corner
+    sigma_link: list[float]  # N per corner (initial value when learned)
     sigma_vert: float  # N
     weight: float = 1.0  # multiplies the physics NLL (1 = the ELBO as written)
+    learned: bool = False  # sigma_phy are parameters of the likelihood, learned with the network
+
+
+class PhysicsSigma(torch.nn.Module):
+    """sigma_phy of the physics likelihood p(O_phy | w) = N(0, sigma_phy^2).
+
+    Fixed ("empirical" or a number): the given value. Learned: sigma_phy = sigma_0 exp(softplus(theta)),
+    theta a parameter of the likelihood trained with the network (Gaussian NLL incl. its log sigma term),
+    sigma_0 the empirical-Bayes value (RMS of physics - truth on the labelled training rows). The floor
+    sigma_0 is what makes it safe: a freely learned sigma_phy collapses (the untrained net sits on the
+    physics, its departure is ~0, sigma_phy shrinks, the pull 1/sigma_phy^2 grows and holds the net
+    there - measured: sigma_link -> 3-5 N, val RMSE stuck at the first evaluation). With the floor the
+    prior is never tighter than the physics' own measured error, and where the network must depart
+    further from a systematically wrong physics, theta grows and the pull weakens."""
+
+    def __init__(self, pw: PhysicsWeights):
+        super().__init__()
+        self.register_buffer("log0_link", torch.log(torch.tensor(pw.sigma_link, dtype=torch.float32)))
+        self.register_buffer("log0_vert", torch.log(torch.tensor(float(pw.sigma_vert))))
+        self.learned = bool(pw.learned)
+        self.theta_link = torch.nn.Parameter(torch.full((len(pw.sigma_link),), -4.0), requires_grad=self.learned)
+        self.theta_vert = torch.nn.Parameter(torch.tensor(-4.0), requires_grad=self.learned)
+        self.weight = float(pw.weight)
+
+    @property
+    def log_link(self) -> torch.Tensor:
+        return self.log0_link + (torch.nn.functional.softplus(self.theta_link) if self.learned else 0.0)
+
+    @property
+    def log_vert(self) -> torch.Tensor:
+        return self.log0_vert + (torch.nn.functional.softplus(self.theta_vert) if self.learned else 0.0)
+
+    def values(self) -> tuple[list[float], float]:
+        with torch.no_grad():
+            return torch.exp(self.log_link).tolist(), float(torch.exp(self.log_vert))
 
 
 def gaussian_nll(err: torch.Tensor, var: torch.Tensor) -> torch.Tensor:
     return 0.5 * (err * err / var + torch.log(var) + LOG2PI)
 
 
-def elbo_terms(net, batch: dict, n_train: int, phys: PhysicsWeights | None,
+def elbo_terms(net, batch: dict, n_train: int, phys: PhysicsWeights | PhysicsSigma | None,
                noise: torch.Tensor | None, wnoise: torch.Tensor | None, kl_weight: float = 1.0) -> dict:
     """Dict of scalar tensors: data, physics, kl, loss (the negative ELBO per row)."""
-    r, logvar = net(batch["features"], batch["dpc_now"], batch["dpc_prev"], noise, wnoise)
+    r, logvar = net(batch["history"], batch["dpc_now"], batch["dpc_prev"], batch["mask"], noise, wnoise)
     r, logvar = r[0], logvar[0]
     fz = net.fz(r, batch["fz_phys"])
     lab = batch["labelled"]
@@ -56,11 +91,14 @@ def elbo_terms(net, batch: dict, n_train: int, phys: PhysicsWeights | None,
         out["data"] = gaussian_nll(y - fz[lab], var).sub(0.5 * torch.log(s2)).mean() * 4 * share
     else:
         out["data"] = torch.zeros(())
+    if isinstance(phys, PhysicsWeights):
+        phys = PhysicsSigma(phys)
     if phys is not None and phys.weight > 0:
-        sl = torch.tensor(phys.sigma_link, dtype=fz.dtype)
-        r_link = (fz - batch["fz_link"]) / sl
-        r_vert = (fz.sum(-1) - batch["f_vert"]) / phys.sigma_vert
-        out["physics"] = phys.weight * (0.5 * (r_link ** 2).sum(-1) + 0.5 * r_vert ** 2).mean()
+        # Gaussian NLL of the physics residuals (the log sigma term matters only when sigma is learned)
+        r_link = (fz - batch["fz_link"]) * torch.exp(-phys.log_link)
+        r_vert = (fz.sum(-1) - batch["f_vert"]) * torch.exp(-phys.log_vert)
+        out["physics"] = phys.weight * ((0.5 * r_link ** 2 + phys.log_link).sum(-1)
+                                        + 0.5 * r_vert ** 2 + phys.log_vert).mean()
     else:
         out["physics"] = torch.zeros(())
     out["kl"] = kl_weight * net.kl() / max(n_train, 1)

@@ -47,6 +47,8 @@ N_CORNERS = 4
 class ModelConfig:
     n_features: int
     dpc_dim: int
+    lags: tuple[int, ...] = (0, 5, 10, 25, 50)  # history lags in samples (fsae_wheelload.history)
+    group_features: tuple[tuple[int, ...], ...] = ()  # feature columns of each presence-mask group
     hidden: tuple[int, ...] = (64, 64)
     dpc_hidden: int = 32
     dropout: str = "ns"  # "ns" (NS-Dropout) | "standard" (MC dropout) | "none"
@@ -78,6 +80,20 @@ class Normalisation:
     res_scale: list[float]  # s per corner [N]
     out_offset: list[float] = field(default_factory=lambda: [0.0] * N_CORNERS)  # direct mode only
     sigma_data: float = 5.0  # N, transducer noise floor added to the aleatoric variance
+    # Training envelope (train rows only, normalised units): per-feature range; outside it the estimate
+    # blends toward physics: w = clip((d - env_d0) / (env_d1 - env_d0), 0, 1), d = max over the history
+    # window and the present features of the distance beyond [env_lo, env_hi] in train stds.
+    env_lo: list[float] = field(default_factory=list)
+    env_hi: list[float] = field(default_factory=list)
+    env_d0: float = 0.5
+    env_d1: float = 3.0
+    # Calibration on val (conformal): sigma_model *= cal_model, physics band (floor + rel |Fz|) *= cal_phys;
+    # at full blend sigma is widened by (1 + env_widen).
+    cal_model: list[float] = field(default_factory=lambda: [1.0] * N_CORNERS)
+    cal_phys: list[float] = field(default_factory=lambda: [1.0] * N_CORNERS)
+    phys_floor: float = 40.0
+    phys_rel: float = 0.06
+    env_widen: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -157,13 +173,25 @@ class DamperBPINN(nn.Module):
         mask = torch.ones(cfg.n_features) if cfg.feature_mask is None else f([float(m) for m in cfg.feature_mask])
         self.register_buffer("feat_mean", f(norm.feat_mean))
         self.register_buffer("feat_istd", mask / f(norm.feat_std))  # masked features read as 0
+        self.register_buffer("feat_used", mask)
+        g = len(cfg.group_features)
+        onehot = torch.zeros(max(g, 1), cfg.n_features)
+        for j, cols in enumerate(cfg.group_features):
+            onehot[j, list(cols)] = 1.0
+        self.register_buffer("group_onehot", onehot[:g] if g else onehot[:0])
+        self.register_buffer("keep_base", 1.0 - onehot[:g].sum(0) if g else torch.ones(cfg.n_features))
+        nf = cfg.n_features
+        self.register_buffer("env_lo", f(norm.env_lo) if norm.env_lo else torch.full((nf,), -1e6))
+        self.register_buffer("env_hi", f(norm.env_hi) if norm.env_hi else torch.full((nf,), 1e6))
+        self.register_buffer("cal_model", f(norm.cal_model))
+        self.register_buffer("cal_phys", f(norm.cal_phys))
         self.register_buffer("dpc_mean", f(norm.dpc_mean))
         self.register_buffer("dpc_istd", 1.0 / f(norm.dpc_std))
         self.register_buffer("ddpc_istd", 1.0 / f(norm.ddpc_std))
         self.register_buffer("res_scale", f(norm.res_scale))
         self.register_buffer("out_offset", f(norm.out_offset))
         self.register_buffer("var_floor", torch.tensor(float(norm.sigma_data) ** 2))
-        layers, n_in = [], cfg.n_features
+        layers, n_in = [], cfg.n_features * len(cfg.lags) + g
         for h in cfg.hidden:
             layers.append(nn.Linear(n_in, h))
             n_in = h
@@ -193,15 +221,39 @@ class DamperBPINN(nn.Module):
             return (z > zp).to(z.dtype) / (1 - p)
         return None
 
-    def forward(self, features: torch.Tensor, dpc_now: torch.Tensor, dpc_prev: torch.Tensor,
+    def keep(self, mask: torch.Tensor) -> torch.Tensor:
+        """(B, F): 1 for features the row may use, 0 for the features of an absent optional group."""
+        if self.group_onehot.shape[0] == 0:
+            return self.keep_base.expand(mask.shape[0], -1)
+        return self.keep_base + mask @ self.group_onehot
+
+    def normalised(self, history: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(z (B, L, F) normalised history with absent groups at 0, keep (B, F))."""
+        keep = self.keep(mask)
+        return (history - self.feat_mean) * self.feat_istd * keep.unsqueeze(1), keep
+
+    def envelope(self, history: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(d, w), each (B,): distance beyond the training range (train stds, max over the history
+        window and the features the row uses) and the blend weight toward physics."""
+        z, keep = self.normalised(history, mask)
+        ex = F.relu(z - self.env_hi) + F.relu(self.env_lo - z)
+        d = (ex * (keep * self.feat_used).unsqueeze(1)).amax(dim=(1, 2))
+        n = self.norm
+        w = torch.clamp((d - n.env_d0) / max(n.env_d1 - n.env_d0, 1e-6), 0.0, 1.0)
+        return d, w
+
+    def forward(self, history: torch.Tensor, dpc_now: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor,
                 noise: torch.Tensor | None = None, wnoise: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """-> (r, logvar), each (K, B, 4) (K = 1 without noise), in residual-scale units.
 
+        history: (B, L, F) raw feature rows at cfg.lags (row 0 = now); mask: (B, G) presence of the
+        optional groups (1 = present; 0 = the trained 'absent' path, their features read 0).
         noise: (K, B, H_total) pre-sigmoid NS-Dropout noise (None = mean pass);
         wnoise: (K, B, n_out) Bayesian-layer noise (None = mean weights).
         """
-        x = (features - self.feat_mean) * self.feat_istd
+        z, _ = self.normalised(history, mask)
+        x = torch.cat([z.reshape(z.shape[0], -1), mask], -1)
         films = None
         if self.dpc is not None:
             xt = (dpc_now - self.dpc_mean) * self.dpc_istd
@@ -247,17 +299,35 @@ class DamperBPINN(nn.Module):
 
 
 class PredictiveHead(nn.Module):
-    """The exported graph: K MC samples on the batch axis -> mean, sigma, samples (N)."""
+    """The exported graph: K MC samples on the batch axis -> mean, sigma, samples (N), envelope.
 
-    def __init__(self, net: DamperBPINN):
+    sigma_model = cal_model * sqrt(var of samples (epistemic) + mean aleatoric variance); outside the
+    training envelope (blend weight w > 0) the estimate is the mixture of the model and the physics:
+    mean = (1 - w) mean_model + w fz_phys, var = (1 - w) sigma_model^2 + w sigma_phys^2
+    + w (1 - w) (mean_model - fz_phys)^2, sigma = max(sqrt(var), sigma_model) (1 + env_widen w), sigma_phys =
+    cal_phys (phys_floor + phys_rel |fz_phys|). `envelope=False` gives the raw model (training)."""
+
+    def __init__(self, net: DamperBPINN, envelope: bool = True):
         super().__init__()
         self.net = net
+        self.use_envelope = envelope
 
-    def forward(self, features, dpc_now, dpc_prev, fz_phys, noise, wnoise):
+    def forward(self, history, dpc_now, dpc_prev, fz_phys, mask, noise, wnoise):
         net = self.net
-        r, logvar = net(features, dpc_now, dpc_prev, noise, wnoise if net.cfg.bayes else None)
+        r, logvar = net(history, dpc_now, dpc_prev, mask, noise, wnoise if net.cfg.bayes else None)
         samples = net.fz(r, fz_phys.unsqueeze(0))  # (K, B, 4)
         mean = samples.mean(0)
         epi = ((samples - mean.unsqueeze(0)) ** 2).mean(0)
         ale = net.aleatoric_var(logvar).mean(0)
-        return mean, torch.sqrt(epi + ale), samples
+        sig = torch.sqrt(epi + ale) * net.cal_model
+        d, w = net.envelope(history, mask)
+        if not self.use_envelope:
+            w = torch.zeros_like(w)
+        n = net.norm
+        wc = w.unsqueeze(-1)
+        sp = net.cal_phys * (n.phys_floor + n.phys_rel * torch.abs(fz_phys))
+        mean_b = (1 - wc) * mean + wc * fz_phys
+        var = (1 - wc) * sig * sig + wc * sp * sp + wc * (1 - wc) * (mean - fz_phys) ** 2
+        sigma = torch.maximum(torch.sqrt(var), sig) * (1 + n.env_widen * wc)  # never narrower than the model
+        samples_b = (1 - wc.unsqueeze(0)) * samples + wc.unsqueeze(0) * fz_phys.unsqueeze(0)
+        return mean_b, sigma, samples_b, d, w

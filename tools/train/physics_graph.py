@@ -142,6 +142,7 @@ class PhysicsGraph(nn.Module):
         reg("feat_idx", torch.as_tensor([pool.index(n) for n in feat.FEATURE_NAMES], dtype=torch.int64))
         reg("dpc_idx", torch.as_tensor([pool.index(n) for n in feat.DPC_NAMES], dtype=torch.int64))
         self.i_up = SENSOR_NAMES.index("upright_accel_fl")
+        self.i_ws = SENSOR_NAMES.index("wheel_speed_fl")
         fixed = {"x_d_fl": 0, "v_d_fl": 4, "x_a": 8, "accel_x": 9, "accel_y": 10, "accel_z": 11, "speed": 15}
         assert all(SENSOR_NAMES.index(n) == i for n, i in fixed.items()), "forward() slices SENSOR_NAMES by position"
         reg("zero", torch.zeros(()))
@@ -209,7 +210,12 @@ class PhysicsGraph(nn.Module):
         ax, ay, az = s[:, 9:10], s[:, 10:11], s[:, 11:12]
         speed = s[:, 15:16]
         up = self.i_up
-        az_u = torch.where(fin[:, up:up + 4], s[:, up:up + 4], az)  # upright z where fitted
+        # An optional group (features.model_inputs) is present only with all four channels finite: then the
+        # physics uses the upright z, else the chassis IMU's; an absent group's features read 0.
+        up_on = fin[:, up:up + 4].all(1, keepdim=True)
+        ws = self.i_ws
+        ws_on = fin[:, ws:ws + 4].all(1, keepdim=True)
+        az_u = torch.where(up_on, s[:, up:up + 4], az)  # upright z where fitted
         ca, wt, lfx, lfy, lfz, g_axis, g_torque, lxc, lxw, ly = (geo[i] for i in range(10))
         f_axis = self.axis_force(x_d, v_d)
         arb = ca @ self.arb_m
@@ -226,7 +232,11 @@ class PhysicsGraph(nn.Module):
             c_x, c_y = self.shares(fz, fy_axle, fx_share)
             den = 1.0 + c_x * lx + c_y * ly
             fz = torch.relu(num / torch.where(torch.abs(den) < 1e-3, self.den_min, den))
-        pool = torch.cat([sensors, fz, f_axis, g_axis, wt], 1)  # raw sensors: NaN stays NaN in the features
+        grp = torch.cat([torch.where(up_on, sensors[:, up:up + 4], self.zero),
+                         torch.where(ws_on, sensors[:, ws:ws + 4], self.zero)], 1)
+        sens = torch.cat([sensors[:, :up], grp, sensors[:, up + 8:]], 1) if up + 4 == ws else None
+        assert sens is not None, "upright_accel and wheel_speed must be adjacent in SENSOR_NAMES"
+        pool = torch.cat([sens, fz, f_axis, g_axis, wt], 1)  # raw sensors: NaN stays NaN in the features
         feats = torch.index_select(pool, 1, self.feat_idx)
         dpc_now = torch.index_select(pool, 1, self.dpc_idx)
         # ModelInputs.valid: every feature and x_{t-1} finite (0 * x is 0 exactly unless x is inf/NaN)

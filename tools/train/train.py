@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import random
 import time
+import warnings
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -12,9 +13,11 @@ import numpy as np
 import torch
 
 from fsae_wheelload import features as feat
+from fsae_wheelload.history import DEFAULT_LAGS
+from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.window import DPC_DIM
 
-from .losses import PhysicsWeights, elbo_terms
+from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
 from .model import DamperBPINN, ModelConfig, Normalisation, PredictiveHead
 
 PHYSICS_FEATURES = tuple(i for i, n in enumerate(feat.FEATURE_NAMES)
@@ -23,28 +26,39 @@ PHYSICS_FEATURES = tuple(i for i, n in enumerate(feat.FEATURE_NAMES)
 
 @dataclass
 class TrainConfig:
+    """Training loop settings. Stopping is by convergence on val: the LR halves after
+    `lr_patience` evaluations without a val improvement, training stops after `patience`; the
+    step cap is a safety net set far above where that happens, and there is no wall-clock cut-off
+    unless `max_minutes` is given (it makes the result depend on the machine)."""
+
     batch: int = 512
     lr: float = 2e-3
     weight_decay: float = 0.0
-    max_steps: int = 6000
-    max_minutes: float = 12.0
+    max_steps: int = 40000  # cap; convergence stops long before (the card says which stopped it)
+    max_minutes: float | None = None
     eval_every: int = 250
-    patience: int = 6  # evaluations without val improvement
+    patience: int = 8  # evaluations without a val improvement (> min_delta_rel) -> stop
     min_delta_rel: float = 0.0  # an improvement smaller than this share of the val RMSE does not reset patience
+    lr_patience: int = 3  # evaluations without val improvement -> LR / 2
+    min_lr: float = 1e-4
     physics_weight: float = 1.0
+    physics_sigma: str = "learned"  # "learned" | "empirical" | a number in N (all corners and the sum)
     sigma_data: float = 5.0
     kl_weight: float = 1.0
     seed: int = 0
     base: str = "linkage"  # residual base & physics target: "linkage" | "basic"
+    channel_dropout: float = 0.5  # per-row probability of dropping each optional channel group
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 def seed_everything(seed: int) -> None:
+    """Seeds and deterministic kernels: same data + seed -> same weights -> same ONNX bytes."""
     random.seed(seed)
     np.random.seed(seed)
     torch.manual_seed(seed)
+    torch.use_deterministic_algorithms(True)
 
 
 def _std(x: np.ndarray, axis=0) -> np.ndarray:
@@ -56,33 +70,93 @@ def base_fz(d: dict, base: str) -> np.ndarray:
     return d["fz_phys"] if base == "linkage" else d["fz_basic"]
 
 
+def _present(tr: dict) -> np.ndarray:
+    """(n, F) bool: the feature is real on that row (its optional group, if any, is present)."""
+    on = np.ones(tr["features"].shape, bool)
+    for j, cols in enumerate(feat.GROUP_FEATURES):
+        on[:, list(cols)] &= (_mask(tr)[:, j] > 0)[:, None]
+    return on
+
+
 def fit_normalisation(tr: dict, base: str, sigma_data: float) -> Normalisation:
+    """Feature/DPC scaling, residual scale and the training envelope, all from train rows only."""
     lab = tr["labelled"]
     res = tr["fz_true"][lab] - base_fz(tr, base)[lab]
     scale = np.maximum(_std(res), 10.0) if lab.any() else np.full(4, 100.0)
     dd = tr["dpc_now"] - tr["dpc_prev"]
+    x = np.where(_present(tr), tr["features"], np.nan)
+    with warnings.catch_warnings():  # a group absent from every train row: all-NaN columns, mean 0, std 1
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nan_to_num(np.nanmean(x, 0))
+        std = _std(x)
+        z = (x - mean) / std
+        lo, hi = np.nan_to_num(np.nanmin(z, 0), nan=0.0), np.nan_to_num(np.nanmax(z, 0), nan=0.0)
     return Normalisation(
-        feat_mean=np.nanmean(tr["features"], 0).tolist(), feat_std=_std(tr["features"]).tolist(),
+        feat_mean=mean.tolist(), feat_std=std.tolist(),
         dpc_mean=np.nanmean(tr["dpc_now"], 0).tolist(), dpc_std=_std(tr["dpc_now"]).tolist(),
         ddpc_std=_std(dd).tolist(), res_scale=scale.tolist(),
         out_offset=(np.nanmean(tr["fz_true"][lab], 0) if lab.any() else np.zeros(4)).tolist(),
-        sigma_data=sigma_data)
+        sigma_data=sigma_data, env_lo=lo.tolist(), env_hi=hi.tolist())
 
 
-def physics_weights(tr: dict, base: str, weight: float) -> PhysicsWeights:
-    """sigma_phy from the labelled training rows: how far the physics is from the truth."""
+def physics_weights(tr: dict, base: str, weight: float, sigma: str = "empirical") -> PhysicsWeights:
+    """sigma_phy: the empirical-Bayes start (how far the physics is from the truth on the labelled
+    training rows), learned from there (`sigma="learned"`), or a fixed number of newtons."""
+    try:
+        fixed = float(sigma)
+    except ValueError:
+        fixed = None
+        if sigma not in ("learned", "empirical"):
+            raise ValueError(f"physics sigma: expected 'learned', 'empirical' or a number in N, got {sigma!r}")
+    if fixed is not None:
+        if not fixed > 0:
+            raise ValueError(f"physics sigma: expected a positive number of newtons, got {sigma!r}")
+        return PhysicsWeights([fixed] * 4, fixed, weight, False)
     lab = tr["labelled"]
     if not lab.any():
-        return PhysicsWeights([100.0] * 4, 200.0, weight)
+        return PhysicsWeights([100.0] * 4, 200.0, weight, sigma == "learned")
     y = tr["fz_true"][lab]
     sl = np.sqrt(np.mean((y - base_fz(tr, base)[lab]) ** 2, 0))
     sv = float(np.sqrt(np.mean((y.sum(1) - tr["f_vert"][lab]) ** 2)))
-    return PhysicsWeights(np.maximum(sl, 5.0).tolist(), max(sv, 5.0), weight)
+    return PhysicsWeights(np.maximum(sl, 5.0).tolist(), max(sv, 5.0), weight, sigma == "learned")
 
 
-def to_tensors(d: dict, base: str) -> dict[str, torch.Tensor]:
+def _history(d: dict, lags: tuple[int, ...]) -> np.ndarray:
+    """(n, L, F) history of the rows: ``d["history"]`` (from `data.stack`), else the rows taken as
+    consecutive samples within each ``seg`` (edge-padded at a segment's start), as `history.lagged`."""
+    h = d.get("history")
+    if h is not None:
+        return h
+    x = np.asarray(d["features"], np.float32)
+    seg = np.asarray(d.get("seg", np.zeros(len(x), int)))
+    start = np.r_[0, np.flatnonzero(np.diff(seg) != 0) + 1]
+    first = np.repeat(start, np.diff(np.r_[start, len(x)]))
+    idx = np.maximum(np.arange(len(x))[:, None] - np.asarray(lags)[None, :], first[:, None])
+    return x[idx]
+
+
+def _usable(d: dict) -> dict:
+    """The rows whose whole history window is valid (``hist_ok`` from `data.stack`; all if absent)."""
+    ok = d.get("hist_ok")
+    if ok is None or ok.all():
+        return d
+    n = len(ok)
+    return {k: (v[ok] if isinstance(v, np.ndarray) and v.shape[:1] == (n,) else v) for k, v in d.items()}
+
+
+def _mask(d: dict) -> np.ndarray:
+    """Presence mask: ``d["mask"]``, else 1 where every feature of the group is finite and not all 0."""
+    m = d.get("mask")
+    if m is not None:
+        return m
+    f = np.asarray(d["features"])
+    return np.stack([np.isfinite(f[:, list(c)]).all(1) & (f[:, list(c)] != 0).any(1) for c in feat.GROUP_FEATURES],
+                    1).astype(np.float32)
+
+
+def to_tensors(d: dict, base: str, lags: tuple[int, ...] = DEFAULT_LAGS) -> dict[str, torch.Tensor]:
     f = lambda a: torch.as_tensor(np.asarray(a, np.float32))
-    return {"features": f(d["features"]), "dpc_now": f(d["dpc_now"]), "dpc_prev": f(d["dpc_prev"]),
+    return {"history": f(_history(d, lags)), "mask": f(_mask(d)), "dpc_now": f(d["dpc_now"]), "dpc_prev": f(d["dpc_prev"]),
             "fz_phys": f(base_fz(d, base)), "fz_link": f(base_fz(d, base)), "f_vert": f(d["f_vert"]),
             "fz_true": f(np.nan_to_num(d["fz_true"])), "labelled": torch.as_tensor(d["labelled"].astype(bool))}
 
@@ -99,55 +173,72 @@ def draw_noise(net: DamperBPINN, k: int, b: int, gen: torch.Generator) -> tuple[
 
 @torch.no_grad()
 def predict(net: DamperBPINN, d: dict, base: str, k: int = 32, seed: int = 0, chunk: int = 4096,
-            mc: bool | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """MC prediction (mean, sigma) in N; a deterministic net (no dropout, no Bayes) uses K = 1."""
+            mc: bool | None = None, envelope: bool = True, details: bool = False):
+    """MC prediction (mean, sigma) in N, what the exported graph gives (calibrated, blended toward
+    physics outside the envelope; `envelope=False`: the raw model); a deterministic net (no dropout,
+    no Bayes) uses K = 1. `details=True` also returns (envelope distance, blend weight)."""
     net.eval()
-    head = PredictiveHead(net)
+    head = PredictiveHead(net, envelope=envelope)
     gen = torch.Generator().manual_seed(seed)
     stochastic = net.cfg.dropout != "none" or net.cfg.bayes
     if mc is None:
         mc = stochastic
     kk = k if mc else 1
-    t = to_tensors(d, base)
-    n = t["features"].shape[0]
-    means, sigmas = [], []
+    t = to_tensors(d, base, tuple(net.cfg.lags))
+    n = t["history"].shape[0]
+    bad = ~torch.isfinite(t["history"]).all(2).all(1)  # window reaches an invalid row: physics (as the runtime)
+    if bad.any():
+        t["history"] = torch.where(bad[:, None, None], torch.zeros(()), t["history"])
+    means, sigmas, ds, ws = [], [], [], []
     for i in range(0, n, chunk):
         sl = slice(i, min(n, i + chunk))
         b = sl.stop - sl.start
         noise, wnoise = draw_noise(net, kk, b, gen) if mc else (None, None)
         if noise is None and net.cfg.dropout == "ns" and mc:
             noise = torch.zeros(kk, b, net.n_noise)
-        if not mc:
-            r, lv = net(t["features"][sl], t["dpc_now"][sl], t["dpc_prev"][sl], None, None)
-            fz = net.fz(r, t["fz_phys"][sl].unsqueeze(0))
-            means.append(fz.mean(0).numpy())
-            sigmas.append(torch.sqrt(net.aleatoric_var(lv).mean(0)).numpy())
-            continue
-        if wnoise is None:
+        if wnoise is None and mc:
             wnoise = torch.zeros(kk, b, net.n_out)
-        m, s, _ = head(t["features"][sl], t["dpc_now"][sl], t["dpc_prev"][sl], t["fz_phys"][sl], noise, wnoise)
+        m, s, _, dd, w = head(t["history"][sl], t["dpc_now"][sl], t["dpc_prev"][sl], t["fz_phys"][sl], t["mask"][sl],
+                              noise, wnoise)
         means.append(m.numpy())
         sigmas.append(s.numpy())
-    return np.concatenate(means).astype(float), np.concatenate(sigmas).astype(float)
+        ds.append(dd.numpy())
+        ws.append(w.numpy())
+    out = np.concatenate(means).astype(float), np.concatenate(sigmas).astype(float)
+    if bad.any():
+        b = bad.numpy()
+        fzp = np.asarray(base_fz(d, base), float)[b]
+        nm = net.norm
+        out[0][b] = fzp
+        out[1][b] = np.asarray(nm.cal_phys) * (nm.phys_floor + nm.phys_rel * np.abs(fzp))
+    if details:
+        return out + (np.concatenate(ds).astype(float), np.concatenate(ws).astype(float))
+    return out
 
 
 def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool = True,
-        checkpoint: str | Path | None = None, desc: str = "train") -> tuple[DamperBPINN, dict]:
-    """Minimise the negative ELBO; early stopping on the labelled validation RMSE (mean pass)."""
+        checkpoint: str | Path | None = None, desc: str = "train", calibrate_on_val: bool = True
+        ) -> tuple[DamperBPINN, dict]:
+    """Minimise the negative ELBO; stop on convergence of the labelled validation RMSE (mean pass),
+    keep the best-val weights, then calibrate sigma on val (`calibrate`). tr/va from `data.stack`."""
     seed_everything(tc.seed)
+    tr, va = _usable(tr), _usable(va)
     norm = fit_normalisation(tr, tc.base, tc.sigma_data)
     net = DamperBPINN(cfg, norm)
-    phys = physics_weights(tr, tc.base, tc.physics_weight) if tc.physics_weight > 0 else None
-    t = to_tensors(tr, tc.base)
-    n = t["features"].shape[0]
+    phys = PhysicsSigma(physics_weights(tr, tc.base, tc.physics_weight, tc.physics_sigma)) \
+        if tc.physics_weight > 0 else None
+    t = to_tensors(tr, tc.base, tuple(cfg.lags))
+    n = t["history"].shape[0]
+    if t["history"].shape[1] != len(cfg.lags):
+        raise ValueError(f"training rows carry {t['history'].shape[1]} history lags, the model {len(cfg.lags)}: "
+                         "stack them with the model's lags")
     va_lab = {k: (v[va["labelled"]] if isinstance(v, np.ndarray) and v.shape[:1] == va["labelled"].shape else v)
               for k, v in va.items()}
-    opt = torch.optim.Adam(net.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(s / max(tc.max_steps, 1), 1.0))))
+    params = list(net.parameters()) + ([p for p in phys.parameters() if p.requires_grad] if phys else [])
+    opt = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
-    best, ref, best_state, bad = math.inf, math.inf, None, 0
-    hist: dict = {"step": [], "loss": [], "val_rmse": [], "data": [], "physics": [], "kl": []}
+    best, ref, best_state, bad, since_lr = math.inf, math.inf, None, 0, 0
+    hist: dict = {"step": [], "loss": [], "val_rmse": [], "data": [], "physics": [], "kl": [], "lr": []}
     t0 = time.time()
     bar = None
     if progress:
@@ -155,6 +246,7 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
         bar = tqdm(total=tc.max_steps, desc=desc, leave=False, dynamic_ncols=True)
     run = {"loss": 0.0, "data": 0.0, "physics": 0.0, "kl": 0.0}
     stopped = "max_steps"
+    step = 0
     for step in range(1, tc.max_steps + 1):
         net.train()
         idx = torch.randint(0, n, (min(tc.batch, n),), generator=gen)
@@ -163,20 +255,20 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
         out = elbo_terms(net, batch, n, phys, noise, wnoise, tc.kl_weight)
         opt.zero_grad(set_to_none=True)
         out["loss"].backward()
-        torch.nn.utils.clip_grad_norm_(net.parameters(), 5.0)
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
         opt.step()
-        sched.step()
         for k, old in run.items():
             run[k] = 0.98 * old + 0.02 * float(out[k].detach()) if step > 1 else float(out[k].detach())
         if bar is not None:
             bar.update(1)
         if step % tc.eval_every == 0 or step == tc.max_steps:
-            m, _ = predict(net, va_lab, tc.base, mc=False)
+            m, _ = predict(net, va_lab, tc.base, mc=False, envelope=False)
             v = float(np.sqrt(np.mean((m - va_lab["fz_true"]) ** 2))) if len(m) else run["loss"]
             for k in ("loss", "data", "physics", "kl"):
                 hist[k].append(run[k])
             hist["step"].append(step)
             hist["val_rmse"].append(v)
+            hist["lr"].append(opt.param_groups[0]["lr"])
             if bar is not None:
                 bar.set_postfix(loss=f"{run['loss']:.3f}", val_rmse=f"{v:.1f}")
             if v < best - 1e-3:  # best weights: any improvement
@@ -187,26 +279,71 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
                     torch.save({"state": best_state, "cfg": cfg.to_dict(), "norm": norm.to_dict(),
                                 "train": tc.to_dict(), "step": step}, checkpoint)
             if v < ref * (1.0 - tc.min_delta_rel) - 1e-3:  # convergence: only improvements > min_delta_rel count
-                ref, bad = v, 0
+                ref, bad, since_lr = v, 0, 0
             else:
                 bad += 1
+                since_lr += 1
                 if bad >= tc.patience:
                     stopped = "early_stop"
                     break
-            if (time.time() - t0) / 60 > tc.max_minutes:
+                if since_lr >= tc.lr_patience:
+                    since_lr = 0
+                    for g in opt.param_groups:
+                        g["lr"] = max(g["lr"] * 0.5, tc.min_lr)
+            if tc.max_minutes is not None and (time.time() - t0) / 60 > tc.max_minutes:
                 stopped = "time_budget"
                 break
     if bar is not None:
         bar.close()
     if best_state is not None:
         net.load_state_dict(best_state)
+    sl, sv = phys.values() if phys else (None, None)
     hist.update(best_val_rmse=best, steps=step, stopped=stopped, seconds=time.time() - t0,
-                sigma_link=phys.sigma_link if phys else None, sigma_vert=phys.sigma_vert if phys else None)
-    return net.eval(), hist
+                sigma_link=sl, sigma_vert=sv, physics_sigma=tc.physics_sigma, physics_weight=tc.physics_weight)
+    net.eval()
+    if calibrate_on_val and va_lab["labelled"].any():
+        hist["calibration"] = calibrate(net, va_lab, tc.base, seed=tc.seed)
+    return net, hist
+
+
+def _conformal(err: np.ndarray, sigma: np.ndarray, level: float = 0.95) -> np.ndarray:
+    """Per-corner factor c with P(|err| <= 1.96 c sigma) = level on these rows (split conformal)."""
+    z = np.abs(err) / np.maximum(sigma, 1e-6)
+    q = np.quantile(z, level, axis=0, method="higher")
+    return q / 1.959964
+
+
+def set_calibration(net: DamperBPINN, cal_model, cal_phys) -> None:
+    net.norm.cal_model = [float(x) for x in cal_model]
+    net.norm.cal_phys = [float(x) for x in cal_phys]
+    net.cal_model.copy_(torch.tensor(net.norm.cal_model))
+    net.cal_phys.copy_(torch.tensor(net.norm.cal_phys))
+
+
+def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32) -> dict:
+    """Split-conformal sigma scale on the labelled val rows, per corner: first the physics band
+    (floor + rel |Fz|, used where the estimate blends toward physics), then the model's MC sigma
+    (inside the envelope). Returns the factors and the val coverage after calibration."""
+    set_calibration(net, [1.0] * 4, [1.0] * 4)
+    y = va["fz_true"]
+    fzp = base_fz(va, base)
+    band = net.norm.phys_floor + net.norm.phys_rel * np.abs(fzp)
+    cp = _conformal(y - fzp, band)
+    m, s = predict(net, va, base, k=k, seed=seed, envelope=False)
+    cm = _conformal(y - m, s)
+    set_calibration(net, cm, cp)
+    m, s, d, w = predict(net, va, base, k=k, seed=seed, details=True)
+    cov = float(np.mean(np.abs(y - m) <= 1.959964 * s))
+    return {"cal_model": cm.tolist(), "cal_phys": cp.tolist(), "val_coverage": cov,
+            "val_rmse_blended": float(np.sqrt(np.mean((m - y) ** 2))),
+            "val_rmse_physics": float(np.sqrt(np.mean((fzp - y) ** 2))),
+            "val_envelope_fraction": float(np.mean(w > 0))}
 
 
 def default_config(**kw) -> ModelConfig:
-    return ModelConfig(n_features=feat.N_FEATURES, dpc_dim=DPC_DIM, **kw)
+    """The Damper-B-PINN's configuration for this runtime's features (history lags, mask groups)."""
+    kw.setdefault("lags", DEFAULT_LAGS)
+    return ModelConfig(n_features=feat.N_FEATURES, dpc_dim=DPC_DIM, group_features=feat.GROUP_FEATURES, **kw)
 
 
 def data_only_mask() -> tuple[bool, ...]:

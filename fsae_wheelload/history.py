@@ -1,0 +1,81 @@
+"""The model's memory: feature rows at a few past sample lags, one implementation live and offline.
+
+The Damper-B-PINN sees, per trigger, the current feature row and the rows `lags` samples
+(Dampers frames) before it, within one contiguous run: tyre and unsprung-mass dynamics live
+in the last 50-200 ms, which one time step cannot show. Before the run's first sample the
+first row stands in (edge padding), the same offline and live.
+
+* offline: `lagged(rows, lags)` -> (N, L, F) for one run (training, replay batches);
+* live / streaming: `History.push(rows)` keeps the last max(lags) rows in a preallocated
+  ring and returns the same (N, L, F) for any N >= 1, so a log fed in slices of any size,
+  or one row per trigger, gives exactly `lagged` of the whole run (tests/test_history.py).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+__all__ = ["DEFAULT_LAGS", "History", "lagged"]
+
+DEFAULT_LAGS: tuple[int, ...] = (0, 5, 10, 25, 50)  # samples; 50 = 100 ms at 500 Hz
+
+
+def _check(lags: Sequence[int]) -> np.ndarray:
+    a = np.asarray(lags, dtype=np.intp)
+    if a.ndim != 1 or a.size == 0 or a[0] != 0 or np.any(np.diff(a) <= 0):
+        raise ValueError(f"history lags must start at 0 and increase, got {list(lags)}")
+    return a
+
+
+def lagged(rows: np.ndarray, lags: Sequence[int]) -> np.ndarray:
+    """(N, F) rows of one contiguous run -> (N, L, F) float32; row i, lag k = rows[max(i - k, 0)]."""
+    lg = _check(lags)
+    n = rows.shape[0]
+    idx = np.maximum(np.arange(n)[:, None] - lg[None, :], 0)
+    return np.asarray(rows, np.float32)[idx]
+
+
+class History:
+    """Streaming `lagged`: call `push` with consecutive rows of a run; `reset` at a new run."""
+
+    def __init__(self, lags: Sequence[int], n_features: int):
+        self.lags = _check(lags)
+        self.depth = int(self.lags[-1])
+        self.size = self.depth + 1
+        self.n_features = int(n_features)
+        self._ring = np.zeros((self.size, self.n_features), np.float32)
+        self._out1 = np.zeros((1, self.lags.size, self.n_features), np.float32)
+        self._count = 0  # rows pushed since reset
+
+    def reset(self) -> None:
+        self._count = 0
+
+    @property
+    def count(self) -> int:
+        return self._count
+
+    def push(self, rows: np.ndarray) -> np.ndarray:
+        """Append (N, F) rows; -> (N, L, F) float32 (for N = 1 a reused buffer: copy it to keep it)."""
+        n = rows.shape[0]
+        if n == 1:
+            t = self._count
+            self._ring[t % self.size] = rows[0]
+            src = np.maximum(t - self.lags, 0) % self.size
+            np.take(self._ring, src, axis=0, out=self._out1[0])
+            self._count = t + 1
+            return self._out1
+        if n == 0:
+            return np.zeros((0, self.lags.size, self.n_features), np.float32)
+        keep = min(self._count, self.depth)
+        base = self._count - keep
+        prev = self._ring[np.arange(base, self._count) % self.size]
+        comb = np.concatenate([prev, np.asarray(rows, np.float32)], 0)
+        t = np.arange(self._count, self._count + n)
+        idx = np.maximum(t[:, None] - self.lags[None, :], 0) - base
+        out = comb[idx]
+        last = np.arange(max(0, comb.shape[0] - self.size), comb.shape[0])
+        self._ring[(last + base) % self.size] = comb[last]
+        self._count += n
+        return out

@@ -1,0 +1,33 @@
+"""History: live (one row per trigger, any slice size) == offline lagged arrays, row by row."""
+
+import numpy as np
+import pytest
+
+from fsae_wheelload.history import DEFAULT_LAGS, History, lagged
+
+
+def test_live_equals_offline_row_by_row():
+    rng = np.random.default_rng(0)
+    rows = rng.standard_normal((173, 7)).astype(np.float32)
+    off = lagged(rows, DEFAULT_LAGS)
+    assert off.shape == (173, len(DEFAULT_LAGS), 7)
+    h = History(DEFAULT_LAGS, 7)
+    for i in range(rows.shape[0]):
+        np.testing.assert_array_equal(h.push(rows[i:i + 1])[0], off[i])
+    # slices of mixed sizes, including ones shorter and longer than the deepest lag
+    h.reset()
+    got, i = [], 0
+    for n in (1, 3, 60, 2, 51, 1, 55):
+        got.append(h.push(rows[i:i + n]).copy())
+        i += n
+    np.testing.assert_array_equal(np.concatenate(got), off[:i])
+
+
+def test_edge_padding_and_lags():
+    rows = np.arange(60, dtype=np.float32)[:, None]
+    off = lagged(rows, (0, 5, 50))
+    assert off[0].ravel().tolist() == [0, 0, 0]
+    assert off[7].ravel().tolist() == [7, 2, 0]
+    assert off[59].ravel().tolist() == [59, 54, 9]
+    with pytest.raises(ValueError):
+        lagged(rows, (5, 10))
