@@ -62,7 +62,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--physics-weight", type=float, default=TrainConfig.physics_weight,
                    help="multiplier of the physics likelihood in the ELBO (0 = data only)")
     p.add_argument("--physics-sigma", default=TrainConfig.physics_sigma,
-                   help="sigma_phy of the physics likelihood: 'learned' (from the empirical-Bayes start), "
+                   help="sigma_phy of the physics likelihood: 'learned' (never below the empirical-Bayes value), "
                         "'empirical' (RMS of physics - truth on labelled train rows) or a number in N")
     p.add_argument("--lags", default=",".join(str(x) for x in DEFAULT_LAGS),
                    help="history lags in Dampers samples, starting at 0 (e.g. 0,5,10,25,50)")
@@ -254,7 +254,7 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "(Fz_i - Fz_linkage_i)/sigma_link_i per corner and the whole-car vertical balance "
         "(sum Fz - (m a_z + downforce))/sigma_vert, Gaussian NLL x physics weight "
         f"{tc.physics_weight:g}, sigma_phy {tc.physics_sigma}"
-        + (" (learned with the network from the empirical-Bayes start: where the prior is systematically wrong "
+        + (" (learned with the network, never below its empirical-Bayes start: where the prior is systematically wrong "
            "sigma_phy grows and its pull shrinks)" if tc.physics_sigma == "learned" else "")
         + f"; final sigma_link = {[round(x, 1) for x in (hist.get('sigma_link') or [])]} N, sigma_vert = "
         f"{f(hist.get('sigma_vert'))} N."),
