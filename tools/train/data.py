@@ -16,13 +16,14 @@ from __future__ import annotations
 import fnmatch
 import hashlib
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from fsae_wheelload.canio.decode import decode_bulk, read_log
 from fsae_wheelload import sensor_set as S
+from fsae_wheelload.canio.decode import decode_bulk, read_log
 from fsae_wheelload.errors import ConfigError
 from fsae_wheelload.features import GROUP_FEATURES, group_presence, model_inputs
 from fsae_wheelload.history import DEFAULT_LAGS
@@ -294,7 +295,7 @@ class Loader:
         arrays = compute_arrays(seg.log, self.linkage, self.basic, self.drop, upright=upright)
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
-            tmp = path.with_suffix(".tmp.npz")
+            tmp = path.with_name(f"{path.stem}.{os.getpid()}.tmp.npz")  # parallel loaders: one temp file each
             np.savez(tmp, **arrays)
             tmp.replace(path)
         return arrays
