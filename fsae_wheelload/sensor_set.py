@@ -26,8 +26,14 @@ from typing import Any
 import numpy as np
 
 from .canio.signals import ALL_CHANNELS
-from .window import (ACCEL_CHANNELS, DAMPER_CHANNELS, GYRO_CHANNELS, UPRIGHT_CHANNELS, WHEEL_SPEED_CHANNELS,
-                     SensorWindow)
+from .window import (
+    ACCEL_CHANNELS,
+    DAMPER_CHANNELS,
+    GYRO_CHANNELS,
+    UPRIGHT_CHANNELS,
+    WHEEL_SPEED_CHANNELS,
+    SensorWindow,
+)
 
 __all__ = ["DEFAULT", "GROUPS", "MASK_GROUPS", "MODEL_CORE", "SensorSet", "SensorSetError", "apply",
            "presence"]
@@ -102,7 +108,7 @@ def parse(table: Any, source: str) -> SensorSet:
         raise SensorSetError(f"{source}: key 'logger': expected a table with 'required' and 'optional', got {table!r}")
     unknown = set(table) - {"required", "optional"}
     if unknown:
-        raise SensorSetError(f"{source}: key 'logger.{sorted(unknown)[0]}': unknown key; expected required, optional")
+        raise SensorSetError(f"{source}: key 'logger.{min(unknown)}': unknown key; expected required, optional")
     lists = {}
     for k in ("required", "optional"):
         v = table.get(k, [] if k == "optional" else None)
@@ -119,7 +125,7 @@ def parse(table: Any, source: str) -> SensorSet:
         lists[k] = v
     both = set(lists["required"]) & set(lists["optional"])
     if both:
-        raise SensorSetError(f"{source}: key 'logger.optional': {sorted(both)[0]!r} is also in 'logger.required'")
+        raise SensorSetError(f"{source}: key 'logger.optional': {min(both)!r} is also in 'logger.required'")
     missing = [c for c in MODEL_CORE if c not in lists["required"]]
     if missing:
         raise SensorSetError(f"{source}: key 'logger.required': lacks {missing[0]!r}; the estimator needs "

@@ -177,7 +177,7 @@ def test_shipped_model_loads_without_torch_for_the_shipped_logger():
         "assert m is not None, est.model_unavailable_reason\n"
         "assert 'torch' not in [k for k, v in sys.modules.items() if v is not None]\n"
         "print(json.dumps({'req': m.sensor_set.required, 'opt': m.sensor_set.optional, 'lags': m.lags}))\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
     import json
     d = json.loads(r.stdout.strip().splitlines()[-1])

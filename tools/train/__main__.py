@@ -18,16 +18,15 @@ import numpy as np
 import torch
 
 from fsae_wheelload import metrics
+from fsae_wheelload import sensor_set as S
 from fsae_wheelload.cli.common import fraction, guard, positive_int
 from fsae_wheelload.features import ModelInputs
 from fsae_wheelload.fused import file_sha256, fused_path
+from fsae_wheelload.history import DEFAULT_LAGS
 from fsae_wheelload.model import OnnxBackend, lut_hash
 from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
-
-from fsae_wheelload import sensor_set as S
-from fsae_wheelload.history import DEFAULT_LAGS
 
 from . import data as D
 from .export import export_onnx
@@ -311,11 +310,11 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"| 95 % coverage | {test['coverage']:.3f} |",
             f"| mean sigma | {f(test['mean_sigma'])} N |",
             f"| Gaussian NLL | {test['nll']:.2f} nats |",
-            f"| rows / segments | {test['rows']} / {test['segments']} |", "",
-            "Per test segment (RMSE all corners; one hard segment can carry the whole figure):", "",
+            f"| rows / segments | {test['rows']} / {test['segments']} |",
             f"| rows outside the training envelope (bit 12) | {test.get('envelope_fraction', float('nan')):.3f} |", "",
-            "| segment | model RMSE [N] | physics-only RMSE [N] | model / physics | 95 % coverage | outside envelope "
-            "| peak true Fz [N] |", "|---|---|---|---|---|---|---|",
+            "Per test segment (RMSE all corners; one hard segment can carry the whole figure):", "",
+            ("| segment | model RMSE [N] | physics-only RMSE [N] | model / physics | 95 % coverage | outside envelope "
+             "| peak true Fz [N] |"), "|---|---|---|---|---|---|---|",
             *(f"| {name} | {f(a)} | {f(b)} | {a / b:.2f}{' **worse than physics**' if a > b else ''} | {cv:.3f} "
               f"| {ev:.3f} | {pk:.0f} |" for name, a, b, pk, cv, ev in test.get("per_segment", [])), "",
             "Full comparison with the baselines: docs/results.md (`python -m tools.bench.accuracy`).",

@@ -14,7 +14,6 @@ import torch
 
 from fsae_wheelload import features as feat
 from fsae_wheelload.history import DEFAULT_LAGS
-from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.window import DPC_DIM
 
 from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
@@ -332,7 +331,7 @@ def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32)
     m, s = predict(net, va, base, k=k, seed=seed, envelope=False)
     cm = _conformal(y - m, s)
     set_calibration(net, cm, cp)
-    m, s, d, w = predict(net, va, base, k=k, seed=seed, details=True)
+    m, s, _, w = predict(net, va, base, k=k, seed=seed, details=True)
     cov = float(np.mean(np.abs(y - m) <= 1.959964 * s))
     return {"cal_model": cm.tolist(), "cal_phys": cp.tolist(), "val_coverage": cov,
             "val_rmse_blended": float(np.sqrt(np.mean((m - y) ** 2))),
