@@ -22,7 +22,9 @@ log = logging.getLogger("fsae_wheelload")
 def add_subparser(subparsers) -> None:
     p = subparsers.add_parser("run", help="live estimator service on a CAN bus",
                               description="live estimator service on a CAN bus")
-    p.add_argument("--interface", default="socketcan", help="python-can interface (socketcan, pcan, virtual, remote, ...)")
+    p.add_argument("--interface", default="socketcan",
+                   help="python-can interface (socketcan, pcan, virtual, udp_multicast, remote, ...); a remote "
+                        "server must be bound to loopback: python -m can_remote -H 127.0.0.1 (its default is 0.0.0.0)")
     p.add_argument("--channel", default="can0",
                    help="interface channel (can0, PCAN_USBBUS1, ws://127.0.0.1:54701/ ...)")
     p.add_argument("--bitrate", type=int, help="bit rate, for interfaces that set it (not socketcan: use ip link)")
