@@ -65,7 +65,6 @@ from __future__ import annotations
 
 import logging
 import math
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -83,6 +82,7 @@ from .physics.basic import BasicModel
 from .physics.equilibrium import LinkageModel
 from .physics.lut import LookupTable
 from .physics.vehicle import Vehicle
+from .ratelog import RateLimitedLog
 from .window import ACCEL_CHANNELS, DAMPER_CHANNELS, GYRO_CHANNELS, SensorWindow
 
 __all__ = ["EstimateResult", "Estimator", "RowValidity"]
@@ -173,7 +173,7 @@ class Estimator:
         self.model_bad_output = 0  # model returned a wrong shape / non-finite values
         self.last_model_error: str | None = None
         self.physics_errors = 0
-        self._last_log = -1e9
+        self._rlog = RateLimitedLog(log, 5.0)  # a model failing at 500 Hz must not flood the log
         # The fused per-trigger graph (fsae_wheelload.fused): None = look beside the model file,
         # False = never (the reference path for every row).
         self.fused, self.fused_reason = (None, "disabled") if fused is False else (
@@ -231,10 +231,7 @@ class Estimator:
         return mu, sd, ok
 
     def _log_model(self, text: str) -> None:
-        now = time.monotonic()
-        if now - self._last_log > 5.0:  # rate-limited: a model failing at 500 Hz must not flood the log
-            self._last_log = now
-            log.warning(text)
+        self._rlog("model", text)
 
     # ------------------------------------------------------------------ estimate
     def _estimate_fused_row(self, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:

@@ -57,6 +57,7 @@ from .canio.encode import EstimatorMode, OutputEncoder
 from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
 from .live import WindowAssembler
+from .ratelog import RateLimitedLog
 from .window import SensorWindow
 
 __all__ = ["EstimatorService", "RateLimitedLog", "ServiceConfig", "ServiceListener", "ServiceStats", "make_bus_factory"]
@@ -126,25 +127,6 @@ class ServiceStats:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
-
-
-class RateLimitedLog:
-    """At most one line per key per interval, with the number suppressed in between."""
-
-    def __init__(self, logger: logging.Logger, interval_s: float) -> None:
-        self.logger, self.interval = logger, interval_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-
-    def __call__(self, key: str, text: str, level: int = logging.WARNING) -> None:
-        now = time.monotonic()
-        last = self._last.get(key)
-        if last is not None and now - last < self.interval:
-            self._suppressed[key] = self._suppressed.get(key, 0) + 1
-            return
-        n = self._suppressed.pop(key, 0)
-        self._last[key] = now
-        self.logger.log(level, "%s%s", text, f" ({n} more suppressed)" if n else "")
 
 
 class ServiceListener(can.Listener):
