@@ -52,7 +52,7 @@ import can
 
 from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, offsets_frames
 from .canio.database import load_database
-from .canio.decode import FrameDecoder
+from .canio.decode import DecodeCounters, FrameDecoder
 from .canio.encode import EstimatorMode, OutputEncoder
 from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
@@ -101,11 +101,12 @@ class ServiceConfig:
 
 @dataclass
 class ServiceStats:
-    """Everything the service counts; ``frames_in == decoded + rejected`` always."""
+    """Everything the service counts; ``frames_in == decoded + rejected`` always.
 
-    frames_in: int = 0
-    decoded: int = 0
-    rejected: int = 0
+    The frame accounting is the decoder's own `DecodeCounters` (``decode``), read through
+    properties, not a second count of the same frames."""
+
+    decode: DecodeCounters = field(default_factory=DecodeCounters)
     triggers: int = 0
     estimates: int = 0
     dropped: int = 0
@@ -123,10 +124,29 @@ class ServiceStats:
     inference_us_last: int = 0
     inference_us_max: int = 0
     mode_counts: dict[str, int] = field(default_factory=lambda: {m.name: 0 for m in EstimatorMode})
-    reject_reasons: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def frames_in(self) -> int:
+        return self.decode.received
+
+    @property
+    def decoded(self) -> int:
+        return self.decode.decoded
+
+    @property
+    def rejected(self) -> int:
+        return self.decode.rejected
+
+    @property
+    def reject_reasons(self) -> dict[str, int]:
+        """Rejected frames by reason (unknown_id, bad_dlc, error_frame, ...), non-zero ones only."""
+        return {k: n for k, n in self.decode.as_dict().items() if k not in ("received", "decoded") and n}
 
     def as_dict(self) -> dict[str, Any]:
-        return asdict(self)
+        d = asdict(self)
+        del d["decode"]
+        return {"frames_in": self.frames_in, "decoded": self.decoded, "rejected": self.rejected, **d,
+                "reject_reasons": self.reject_reasons}
 
 
 class ServiceListener(can.Listener):
@@ -178,7 +198,7 @@ class EstimatorService:
         self.bus: can.BusABC | None = None
         self.notifier: can.Notifier | None = None
         self.listener = ServiceListener(self)
-        self.stats = ServiceStats()
+        self.stats = ServiceStats(decode=self.decoder.counters)
         self.on_estimate = on_estimate
         self.rlog = RateLimitedLog(log, self.config.log_interval_s)
         self._lock = threading.Lock()
@@ -289,14 +309,11 @@ class EstimatorService:
     def handle(self, msg: can.Message) -> None:
         """Process one received frame; never raises (see module doc)."""
         st = self.stats
-        st.frames_in += 1
         try:
-            frame = self.decoder.decode(msg)
+            frame = self.decoder.decode(msg)  # counts the frame (stats.frames_in / decoded / rejected)
             if frame is None:
-                st.rejected += 1
                 self._rejected(msg)
                 return
-            st.decoded += 1
             with self._lock:
                 ts = self._clock(frame.timestamp)
                 if ts != frame.timestamp:
@@ -343,8 +360,6 @@ class EstimatorService:
         else:
             known = (getattr(msg, "arbitration_id", None), bool(getattr(msg, "is_extended_id", False)))
             reason = "wrong DLC" if known in self.decoder.layouts else "unknown ID"
-        r = self.stats.reject_reasons
-        r[reason] = r.get(reason, 0) + 1
         self.rlog(reason, f"rejected {reason} (id {getattr(msg, 'arbitration_id', '?')!r}); "
                   f"rejected so far {c.rejected}", logging.INFO)
 
