@@ -191,6 +191,16 @@ class Estimator:
             ms.required, tuple(c for c in ms.optional if c in logger.channels), f"model on {logger.source}")
         lags = getattr(self.model, "lags", None)
         self.history: History | None = History(lags, N_FEATURES) if lags else None
+        if self.fused is not None and (self.history is None or tuple(self.fused.lags) != tuple(self.history.lags)):
+            self.fused, self.fused_reason = None, (f"{self.fused.path}: history lags {list(self.fused.lags)} differ "
+                                                   f"from the model's {list(lags or ())}: re-export it")
+        # The fused row's presence-mask input: groups the sensor set has (optional or required), less the
+        # ones the tracker flags (per trigger); required groups must be present for a MODEL row.
+        self._mask_groups = [(j, frozenset(S.GROUPS[g])) for j, g in enumerate(S.MASK_GROUPS)
+                             if self.sensor_set.status(g) != "absent"]
+        self._mask_base = np.array([[0.0 if self.sensor_set.status(g) == "absent" else 1.0
+                                     for g in S.MASK_GROUPS]], np.float32)
+        self._required_groups = [j for j, g in enumerate(S.MASK_GROUPS) if self.sensor_set.status(g) == "required"]
 
     def reset(self) -> None:
         """Start a new contiguous run (a new log, a gap): the model's history restarts."""
@@ -238,10 +248,13 @@ class Estimator:
         """The common live case in one onnxruntime call, or None for the reference path.
 
         Taken only where the rule's answer is MODEL without a doubt: no rule channel invalid in
-        the tracker, every model input finite and inside the table (the graph's model_valid, then
-        the rule's exact bounds on damper and rack travel), finite output with sigma >= 0. Then
-        mode MODEL and stale bits = the tracker's bitmask, as `estimate` gives; anything else
-        (NaN, stale, out of range, a failing graph) goes through the reference path unchanged.
+        the tracker, every model input and past history row finite and inside the table (the
+        graph's model_valid, then the rule's exact bounds on damper and rack travel), every group
+        the model requires present, finite output with sigma >= 0. Then mode MODEL and stale bits
+        = the tracker's bitmask (+ ENVELOPE where the graph blended toward physics), as `estimate`
+        gives, and the row's features go to the history ring; anything else (the run's first row,
+        NaN, stale, out of range, a failing graph) goes through the reference path unchanged,
+        which pushes its own row.
         """
         if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
             return None
@@ -254,6 +267,15 @@ class Estimator:
             f.lock.release()
 
     def _fused_row(self, f: Any, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:
+        h = self.history
+        if h is None or not h.past_into(f.past[0]):  # a run's first row: its lagged rows are itself
+            return None
+        if status is None or not status.invalid_channels:
+            f.mask[:] = self._mask_base
+        else:  # sensor_set.presence: a group the tracker flags is absent (the graph adds the finiteness test)
+            f.mask[:] = 0.0
+            for j, chans in self._mask_groups:
+                f.mask[0, j] = 0.0 if status.invalid_channels & chans else 1.0
         b = f.sensors[0]
         b[0:4] = w.x_d[0]
         b[4:8] = w.v_d[0]
@@ -282,8 +304,14 @@ class Estimator:
         sd = out["fz_sigma"][0].tolist()
         if not (math.isfinite(sum(mu) + sum(sd)) and min(sd) >= 0.0):
             return None
+        for j in self._required_groups:
+            if not out["presence"][0, j] > 0.0:
+                return None
+        h.append(out["features"][0])
         self.fused_rows += 1
         bits = 0 if status is None else int(status.bitmask)
+        if out["blend"][0] > 0.0:
+            bits |= int(StaleBits.ENVELOPE)
         if w.time_gap is not None and w.time_gap[0]:  # as `estimate`: the time base saw samples missing
             bits |= int(StaleBits.TIME_GAP)
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
@@ -308,8 +336,7 @@ class Estimator:
                  ) -> EstimateResult:
         """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
         n = window.n
-        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity) \
-                and self.history is None:  # the fused graph predates the history/mask interface
+        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity):
             res = self._estimate_fused_row(window, validity_status)
             if res is not None:
                 return res
@@ -350,7 +377,7 @@ class Estimator:
 
         # physics (never sees NaN: features.sensor_state substitutes them)
         fused_out = self._fused_batch(window) if n > 1 and self.fused is not None and self.model is not None \
-            and self.history is None else None  # the fused graph predates the history/mask interface
+            and self.history is None else None  # batches with history: the reference path (left for now)
         try:
             mask = S.presence(window, self.sensor_set, invalid)
             if fused_out is not None:  # the same graph in large batches: physics and model in one pass

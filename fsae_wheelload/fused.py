@@ -8,11 +8,19 @@ reference (tests/test_physics_graph.py holds the two equal) - wrapped around the
 that `tools.train` exported, with the MC noise as a seeded constant bank (model card).
 
 Graph inputs  : ``sensors`` (B, len(SENSOR_NAMES)) float64 raw SI, NaN where missing;
-                ``dpc_prev`` (B, DPC_DIM) float64, the DPC state of the previous trigger.
-Graph outputs : ``fz_mean``, ``fz_sigma`` (B,4) the model (clamped >= 0, like OnnxBackend);
-                ``fz_phys`` (B,4) the physics Fz (NaN inputs replaced as `features.sensor_state`
-                does); ``in_range`` (B,4) bool; ``model_valid`` (B,) bool (every model input finite
-                and in the table: `ModelInputs.valid`).
+                ``dpc_prev`` (B, DPC_DIM) float64, the DPC state of the previous trigger;
+                ``mask`` (B, len(MASK_GROUPS)) float32, 1 where the sensor set has the optional
+                group and the validity tracker does not flag it (the graph adds the finiteness
+                test of `sensor_set.presence`); ``past`` (B, L-1, N_FEATURES) float32, the feature
+                rows at the model's history lags[1:] (`History.past_into`).
+Graph outputs : ``fz_mean``, ``fz_sigma`` (B,4) the model (clamped >= 0, blended toward physics
+                outside the training envelope, like OnnxBackend); ``fz_phys`` (B,4) the physics Fz
+                (NaN inputs replaced as `features.sensor_state` does); ``in_range`` (B,4) bool;
+                ``model_valid`` (B,) bool (every model input and past row finite and in the table:
+                `ModelInputs.valid` and the history test of `Estimator.estimate`); ``features``
+                (B, N_FEATURES) float32, this row's features (what the History ring keeps);
+                ``presence`` (B, G) the effective mask; ``blend`` (B,) the weight toward physics
+                (> 0: ENVELOPE bit).
 
 The runtime never builds this graph (no torch on the logger); it only checks that the
 file was made from the network it sits beside (``network_sha256``) and for the same
@@ -30,15 +38,15 @@ import numpy as np
 
 from .window import CORNERS
 
-FUSED_FORMAT_VERSION = 1
+FUSED_FORMAT_VERSION = 2  # 2: history (past) + presence mask inputs, features/presence/blend outputs
 SENSOR_NAMES: tuple[str, ...] = (
     tuple(f"x_d_{c}" for c in CORNERS) + tuple(f"v_d_{c}" for c in CORNERS) + ("x_a",)
     + ("accel_x", "accel_y", "accel_z", "roll_rate", "pitch_rate", "yaw_rate", "speed")
     + tuple(f"upright_accel_{c}" for c in CORNERS) + tuple(f"wheel_speed_{c}" for c in CORNERS)
 )
 N_SENSORS = len(SENSOR_NAMES)
-FUSED_OUTPUTS = ("fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid")
-PHYSICS_OUTPUTS = ("fz_phys", "in_range", "model_valid")
+FUSED_INPUTS = ("sensors", "dpc_prev", "mask", "past")
+FUSED_OUTPUTS = ("fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid", "features", "presence", "blend")
 
 
 def fused_path(model_path: str | Path) -> Path:
@@ -61,35 +69,41 @@ def sensor_rows(w) -> np.ndarray:
 class FusedGraph:
     """The fused ONNX file run with onnxruntime: ``run`` for batches, ``run_row`` for one trigger.
 
-    ``run_row`` reads the preallocated float64 buffers ``sensors`` (1, N_SENSORS) and
-    ``dpc_prev`` (1, DPC_DIM) - the caller writes them in place - and writes the outputs
-    into preallocated arrays through an IOBinding: no feed dict, no allocation per trigger.
-    ``lock`` guards those buffers: a caller that cannot take it at once uses its other path.
-    Any mismatch with the runtime (format, sensor layout, feature order, vehicle, table, the
-    network file it was made from) raises `model.ModelError` naming the file.
+    ``run_row`` reads the preallocated buffers ``sensors`` (1, N_SENSORS) float64, ``dpc_prev``
+    (1, DPC_DIM) float64, ``mask`` (1, G) float32 and ``past`` (1, L-1, N_FEATURES) float32 - the
+    caller writes them in place - and writes the outputs into preallocated arrays through an
+    IOBinding: no feed dict, no allocation per trigger. ``lock`` guards those buffers: a caller
+    that cannot take it at once uses its other path. Any mismatch with the runtime (format,
+    sensor layout, feature order, mask groups, history lags, vehicle, table, the network file it
+    was made from) raises `model.ModelError` naming the file.
     """
 
     def __init__(self, path: str | Path, vehicle, lut, network_path: str | Path | None = None, threads: int = 1):
         import onnxruntime as ort
 
-        from .features import FEATURE_NAMES
+        from .features import FEATURE_NAMES, N_FEATURES
         from .model import ModelError, _session, lut_hash
+        from .sensor_set import MASK_GROUPS
         from .window import DPC_DIM
 
         self.path = p = Path(path)
         self.sess, meta = _session(p, threads)
         self.meta = meta = dict(meta)
-        need = ("fused_format_version", "sensor_names", "feature_names", "vehicle_hash", "lut_hash", "n_samples")
+        need = ("fused_format_version", "sensor_names", "feature_names", "vehicle_hash", "lut_hash", "n_samples",
+                "history_lags", "mask_groups")
         missing = [k for k in need if k not in meta]
         if missing:
             raise ModelError(f"{p}: fused-graph metadata lacks {', '.join(missing)} (not a fused fsae-wheelload model?)")
         if meta["fused_format_version"] != str(FUSED_FORMAT_VERSION):
-            raise ModelError(f"{p}: fused format {meta['fused_format_version']}, this runtime reads {FUSED_FORMAT_VERSION}")
+            raise ModelError(f"{p}: fused format {meta['fused_format_version']}, this runtime reads {FUSED_FORMAT_VERSION}"
+                             f": re-export it (`python -m tools.train.physics_graph --model {network_path or '...'}`)")
         if tuple(json.loads(meta["sensor_names"])) != SENSOR_NAMES:
             raise ModelError(f"{p}: sensor layout differs from this runtime's: re-export it "
                              f"(`python -m tools.train.physics_graph --model {network_path or '...'}`)")
         if tuple(json.loads(meta["feature_names"])) != FEATURE_NAMES:
             raise ModelError(f"{p}: feature names/order differ from this runtime: re-export it")
+        if tuple(json.loads(meta["mask_groups"])) != MASK_GROUPS:
+            raise ModelError(f"{p}: presence-mask groups differ from this runtime's {MASK_GROUPS}: re-export it")
         if meta["vehicle_hash"] != vehicle.file_hash:
             raise ModelError(f"{p}: made for vehicle hash {meta['vehicle_hash']}, {vehicle.path} has {vehicle.file_hash}")
         if meta["lut_hash"] != lut_hash(lut):
@@ -101,29 +115,42 @@ class FusedGraph:
                                  f"{network_path} has {h}: stale, re-export it "
                                  f"(`python -m tools.train.physics_graph --model {network_path}`)")
         inputs = {i.name for i in self.sess.get_inputs()}
-        if inputs != {"sensors", "dpc_prev"}:
-            raise ModelError(f"{p}: graph inputs {sorted(inputs)}, this runtime feeds sensors and dpc_prev")
+        if inputs != set(FUSED_INPUTS):
+            raise ModelError(f"{p}: graph inputs {sorted(inputs)}, this runtime feeds {', '.join(FUSED_INPUTS)}")
         outputs = tuple(o.name for o in self.sess.get_outputs())
         if outputs != FUSED_OUTPUTS:
             raise ModelError(f"{p}: graph outputs {outputs}, expected {FUSED_OUTPUTS}")
+        try:
+            self.lags = tuple(int(x) for x in json.loads(meta["history_lags"]))
+        except (ValueError, TypeError) as e:
+            raise ModelError(f"{p}: corrupt history_lags metadata ({e})") from None
         self.n_samples = int(meta["n_samples"])
+        g = len(MASK_GROUPS)
         self.sensors = np.zeros((1, N_SENSORS))
         self.dpc_prev = np.zeros((1, DPC_DIM))
+        self.mask = np.zeros((1, g), np.float32)
+        self.past = np.zeros((1, len(self.lags) - 1, N_FEATURES), np.float32)
         self.out = {n: np.zeros((1, 4), np.float32) for n in ("fz_mean", "fz_sigma", "fz_phys")}
         self.out["in_range"] = np.zeros((1, 4), bool)
         self.out["model_valid"] = np.zeros(1, bool)
+        self.out["features"] = np.zeros((1, N_FEATURES), np.float32)
+        self.out["presence"] = np.zeros((1, g), np.float32)
+        self.out["blend"] = np.zeros(1, np.float32)
         b = self.sess.io_binding()
-        b.bind_cpu_input("sensors", self.sensors)  # bound by reference: the buffers are written in place
-        b.bind_cpu_input("dpc_prev", self.dpc_prev)
+        for n in FUSED_INPUTS:  # bound by reference: the buffers are written in place
+            b.bind_cpu_input(n, getattr(self, n))
         for n, a in self.out.items():
             b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
         self._binding = b
         self.lock = threading.Lock()  # the buffers are one trigger's: the estimator holds it around fill + run + read
 
-    def run(self, sensors: np.ndarray, dpc_prev: np.ndarray) -> dict[str, np.ndarray]:
-        """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64 rows."""
+    def run(self, sensors: np.ndarray, dpc_prev: np.ndarray, mask: np.ndarray, past: np.ndarray
+            ) -> dict[str, np.ndarray]:
+        """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64, (N, G), (N, L-1, F) float32 rows."""
         out = self.sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
-                                   "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64)})
+                                   "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64),
+                                   "mask": np.ascontiguousarray(mask, np.float32),
+                                   "past": np.ascontiguousarray(past, np.float32)})
         return dict(zip(FUSED_OUTPUTS, out))
 
     def run_row(self) -> dict[str, np.ndarray]:

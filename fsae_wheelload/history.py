@@ -56,6 +56,23 @@ class History:
     def count(self) -> int:
         return self._count
 
+    def past_into(self, out: np.ndarray) -> bool:
+        """Write the rows the next `push` of one row will see at ``lags[1:]`` into ``out``
+        (L-1, F) without pushing; False (``out`` untouched) at a run's first row, whose lagged
+        rows are the row itself. The fused per-trigger graph reads its history this way, then
+        `append`s the row it computed."""
+        t = self._count
+        if t == 0:
+            return False
+        np.take(self._ring, np.maximum(t - self.lags[1:], 0) % self.size, axis=0, out=out)
+        return True
+
+    def append(self, row: np.ndarray) -> None:
+        """`push` of one (F,) row without building its (1, L, F) output."""
+        t = self._count
+        self._ring[t % self.size] = row
+        self._count = t + 1
+
     def push(self, rows: np.ndarray) -> np.ndarray:
         """Append (N, F) rows; -> (N, L, F) float32 (for N = 1 a reused buffer: copy it to keep it)."""
         n = rows.shape[0]

@@ -10,6 +10,7 @@ back; the fast path must answer exactly the MODEL triggers.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -18,8 +19,10 @@ import pytest
 pytest.importorskip("onnxruntime")
 
 from test_faults import CASES, _mutate
+from test_faults import _drop as _drop_msg
 
 from fsae_wheelload.canio.encode import EstimatorMode
+from fsae_wheelload.canio.validity import StaleBits
 from fsae_wheelload.estimator import Estimator
 from fsae_wheelload.fused import FusedGraph, fused_path
 from fsae_wheelload.model import ModelError, OnnxBackend
@@ -107,6 +110,56 @@ def test_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
         assert any(int(r.mode[0]) != int(EstimatorMode.MODEL) for r in a)
 
 
+def _scale(msg, factor, *names):
+    def fn(name, ch):
+        if name == msg:
+            ch = {**ch, **{k: ch[k] * factor for k in names}}
+        return ch
+    return fn
+
+
+# Model-v2 paths: an optional group (wheel speeds) missing or flagged -> its presence-mask column 0, the
+# row stays MODEL; inputs beyond the training envelope -> blended toward physics, ENVELOPE bit 12.
+V2_CASES = {
+    "wheel speeds stale": _drop_msg("WheelSpeeds"),
+    "wheel speed NaN": lambda n, ch: {**ch, "wheel_speed_fr": math.nan} if n == "WheelSpeeds" else ch,
+    "outside the envelope": _scale("ImuAccel", 3.0, "accel_x", "accel_y"),
+}
+
+
+@pytest.mark.parametrize("case", list(V2_CASES))
+def test_fast_path_keeps_the_rule_model_v2(case, pair, rt_db, rt_messages):
+    fast, ref = pair
+    msgs = _mutate(rt_db, [m for m in rt_messages if 0.9 <= m.timestamp < 3.2], V2_CASES[case])
+    before = fast.fused_rows
+    a = _serve(fast, rt_db, msgs)
+    b = _serve(ref, rt_db, msgs)
+    _compare(a, b)
+    n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
+    assert fast.fused_rows - before == n_model > 0
+    env = [bool(int(r.stale_bits[0]) & int(StaleBits.ENVELOPE)) for r in a]
+    if case == "outside the envelope":
+        assert sum(env) > 10, sum(env)
+        assert any(e for e, r in zip(env, a) if int(r.mode[0]) == int(EstimatorMode.MODEL))
+
+
+def test_first_row_of_a_run_takes_the_reference_path(pair, rt_db, rt_messages):
+    """The run's first row has no past rows (its lagged rows are itself): the reference path answers
+    it and fills the history ring; the next trigger reads the ring and takes the fused graph."""
+    fast, _ = pair
+    svc = EstimatorService(fast, db=rt_db)
+    for m in [m for m in rt_messages if 0.9 <= m.timestamp < 1.1]:
+        svc.handle(m)
+    win = svc.assembler.window()
+    st = svc.tracker.status(float(win.t[0]))
+    fast.reset()
+    n0 = fast.fused_rows
+    r0 = fast.estimate(win, st)
+    assert fast.fused_rows == n0 and fast.history.count == 1 and int(r0.mode[0]) == int(EstimatorMode.MODEL)
+    r1 = fast.estimate(win, st)
+    assert fast.fused_rows == n0 + 1 and fast.history.count == 2 and int(r1.mode[0]) == int(EstimatorMode.MODEL)
+
+
 def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
     """A fused file made from another network (or anything unreadable) keeps the reference path."""
     import shutil
@@ -128,7 +181,10 @@ def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
 
 
 def test_batch_path_keeps_the_rule(pair):
-    """Replay-sized batches through the same graph: rule and numbers as the reference path."""
+    """Replay-sized batches of a history model take the reference path (a batch row's past rows are
+    the batch's own earlier rows, which the per-row graph cannot see): no fused row, no fused error,
+    the same modes, stale bits (ENVELOPE included: the blend is noise-free) and physics Fz as the
+    reference estimator; the model numbers differ only by the MC draws (fresh draws vs the bank)."""
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.canio.decode import decode_bulk
     from fsae_wheelload.canio.logs import read_log
@@ -147,18 +203,20 @@ def test_batch_path_keeps_the_rule(pair):
     w.accel[rng.random((n, 3)) < 0.005] = np.nan
     invalid = {"accel_y": rng.random(n) < 0.02, "damper_rl": rng.random(n) < 0.02, "rack": rng.random(n) < 0.01}
     val = RowValidity(np.where(invalid["accel_y"], int(StaleBits.IMU_ACCEL), 0), invalid)
+    assert fast.history is not None
     for v in (None, val):
-        errs0 = fast.fused_errors
+        errs0, rows0 = fast.fused_errors, fast.fused_rows
+        fast.reset()
+        ref.reset()
         a_res = fast.estimate_batched(w, v, batch=1500)
         b_res = ref.estimate_batched(w, v, batch=1500)
-        assert fast.fused_errors == errs0
+        assert fast.fused_errors == errs0 and fast.fused_rows == rows0
         np.testing.assert_array_equal(a_res.mode, b_res.mode)
         np.testing.assert_array_equal(a_res.stale_bits, b_res.stale_bits)
         assert len(set(a_res.mode.tolist())) >= 3
-        for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma), (a_res.physics_fz, b_res.physics_fz)):
+        np.testing.assert_array_equal(a_res.physics_fz, b_res.physics_fz)
+        for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma)):
             np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
-            f = np.isfinite(y)
-            assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all()
 
 
 def test_busy_buffers_take_the_reference_path(pair, rt_db, rt_messages):

@@ -31,3 +31,26 @@ def test_edge_padding_and_lags():
     assert off[59].ravel().tolist() == [59, 54, 9]
     with pytest.raises(ValueError):
         lagged(rows, (5, 10))
+
+
+def test_past_into_then_append_equals_push():
+    """The fused graph's way (read the past rows, compute the row, append it) == push, row by row,
+    mixed with pushes of slices; a run's first row has no past rows to read."""
+    rng = np.random.default_rng(1)
+    rows = rng.standard_normal((140, 5)).astype(np.float32)
+    off = lagged(rows, DEFAULT_LAGS)
+    h = History(DEFAULT_LAGS, 5)
+    past = np.full((len(DEFAULT_LAGS) - 1, 5), -1.0, np.float32)
+    assert not h.past_into(past) and (past == -1).all()
+    h.push(rows[:1])
+    i = 1
+    while i < rows.shape[0]:
+        if i % 37 == 0:  # a slice through push between single rows
+            h.push(rows[i:i + 3])
+            i += 3
+            continue
+        assert h.past_into(past)
+        np.testing.assert_array_equal(past, off[i, 1:])
+        h.append(rows[i])
+        i += 1
+    assert h.count == rows.shape[0]

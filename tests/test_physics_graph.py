@@ -23,8 +23,11 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from fsae_wheelload.features import FEATURE_NAMES, FEATURE_UNITS, model_inputs, sensor_state
-from fsae_wheelload.fused import FUSED_OUTPUTS, N_SENSORS, SENSOR_NAMES, sensor_rows
+from fsae_wheelload.features import FEATURE_NAMES, FEATURE_UNITS, N_FEATURES, group_presence, model_inputs, sensor_state
+from fsae_wheelload.fused import FUSED_INPUTS, FUSED_OUTPUTS, N_SENSORS, SENSOR_NAMES, sensor_rows
+from fsae_wheelload.history import DEFAULT_LAGS as LAGS
+from fsae_wheelload.history import lagged
+from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
@@ -52,8 +55,14 @@ def fs_linkage() -> LinkageModel:
     return LinkageModel(v, lut_for(v))
 
 
-def _run_physics(sess, w: SensorWindow) -> dict[str, np.ndarray]:
-    out = sess.run(None, {"sensors": sensor_rows(w), "dpc_prev": np.asarray(w.dpc_prev, np.float64)})
+def _run_physics(sess, w: SensorWindow, mask: np.ndarray | None = None, past: np.ndarray | None = None
+                 ) -> dict[str, np.ndarray]:
+    """Default mask: every group allowed (the graph's presence is then `features.group_presence`);
+    default past: zero rows (finite), so model_valid is `ModelInputs.valid`."""
+    feed = {"sensors": sensor_rows(w), "dpc_prev": np.asarray(w.dpc_prev, np.float64),
+            "mask": np.ones((w.n, len(MASK_GROUPS)), np.float32) if mask is None else mask,
+            "past": np.zeros((w.n, len(LAGS) - 1, N_FEATURES), np.float32) if past is None else past}
+    out = sess.run(None, feed)
     return dict(zip([o.name for o in sess.get_outputs()], out))
 
 
@@ -73,7 +82,8 @@ def _check(linkage: LinkageModel, w: SensorWindow, got: dict[str, np.ndarray]) -
     assert (err_fz <= 0.5 + 1e-4 * kappa * np.abs(ref.fz_phys)).all(), f"Fz error up to {err_fz.max():.3g} N"
     well = kappa < 2.0
     assert (err_fz[well] <= 0.5).all() and well.mean() > 0.9
-    fr, fg = ref.features, got["features_raw"].astype(np.float64)
+    np.testing.assert_array_equal(got["presence"], group_presence(w))
+    fr, fg = ref.features, got["features"].astype(np.float64)
     np.testing.assert_array_equal(np.isfinite(fr), np.isfinite(fg))
     fin = np.isfinite(fr)
     atol = np.array([0.5 if u == "N" else 1e-6 for u in FEATURE_UNITS])
@@ -85,8 +95,8 @@ def _check(linkage: LinkageModel, w: SensorWindow, got: dict[str, np.ndarray]) -
     bad = err > tol
     assert not bad.any(), {FEATURE_NAMES[j]: float(err[:, j].max()) for j in np.flatnonzero(bad.any(0))}
     # What the network is fed: invalid rows zeroed, NaN -> 0 in the DPC states.
-    assert (got["features"][~ref.valid] == 0).all()
-    np.testing.assert_allclose(got["features"][ref.valid], fg[ref.valid], rtol=0, atol=0)
+    assert (got["history"][~ref.valid] == 0).all()
+    np.testing.assert_allclose(got["history"][ref.valid, 0], fg[ref.valid], rtol=0, atol=0)
     np.testing.assert_allclose(got["dpc_now"], np.nan_to_num(ref.dpc_now, posinf=0, neginf=0), rtol=1e-6, atol=1e-6)
     return {"fz_max_abs_n": float(err_fz.max()),
             "fz_max_rel": float((err_fz / np.maximum(np.abs(ref.fz_phys), 1.0)).max())}
@@ -179,56 +189,81 @@ def test_physics_graph_batch_of_one(fs_linkage):
 def fused_file(tmp_path_factory, fs_linkage) -> Path:
     if not NETWORK.is_file():
         pytest.skip("no shipped network")
-    try:
-        return export_fused(NETWORK, fs_linkage, tmp_path_factory.mktemp("fused") / "fused.onnx", n_samples=16, seed=3)
-    except ValueError as e:  # the shipped network takes history + presence mask: not wired in the graph yet
-        pytest.skip(f"physics graph cannot feed the shipped network: {e}")
+    return export_fused(NETWORK, fs_linkage, tmp_path_factory.mktemp("fused") / "fused.onnx", n_samples=16, seed=3)
 
 
 def test_fused_graph_matches_reference_network(fused_file, fs_linkage):
     """Fused = physics graph + the shipped network with the constant noise bank, against the
-    plain network fed the numpy reference inputs and the same bank."""
+    plain network fed the numpy reference inputs (sensor set applied, presence mask, history of
+    one contiguous run) and the same bank; the envelope blend decides the same rows."""
     import json
+
+    from fsae_wheelload import sensor_set as S
 
     sess = _session(fused_file)
     assert [o.name for o in sess.get_outputs()] == list(FUSED_OUTPUTS)
-    assert {i.name for i in sess.get_inputs()} == {"sensors", "dpc_prev"}
+    assert {i.name for i in sess.get_inputs()} == set(FUSED_INPUTS)
     meta = sess.get_modelmeta().custom_metadata_map
     assert meta["n_samples"] == "16" and meta["noise_bank_seed"] == "3"
     assert json.loads(meta["sensor_names"]) == list(SENSOR_NAMES)
     net = _session(NETWORK)
     nmeta = net.get_modelmeta().custom_metadata_map
-    for k in ("vehicle_hash", "lut_hash", "training_data_hash", "feature_names"):
+    for k in ("vehicle_hash", "lut_hash", "training_data_hash", "feature_names", "history_lags", "mask_groups",
+              "envelope", "calibration"):
         assert meta[k] == nmeta[k]
+    lags = json.loads(nmeta["history_lags"])
+    sset = S.SensorSet.from_meta(nmeta, "shipped network")
+    allow = np.array([0.0 if sset.status(g) == "absent" else 1.0 for g in MASK_GROUPS], np.float32)
     noise, wnoise = noise_bank(16, int(nmeta["noise_dim"]), int(nmeta["wnoise_dim"]), float(nmeta["noise_sigma"]), 3)
     w = _demo_window().rows(slice(0, 6000))
-    # The demo rows jittered (inside the training envelope: far outside it the network's own
-    # output is meaningless, ~1e9 N, and so is its round-off), a few NaN rows among them.
+    # The demo rows jittered (around the training envelope: the blend toward physics is exercised),
+    # NaN damper samples (their rows and the next max(lags) rows are not model rows), wheel speeds
+    # missing on some rows (that optional group's trained 'absent' path), upright accelerometers
+    # the sensor set lacks (must be ignored).
     rng = np.random.default_rng(7)
     jw = w.rows(slice(0, 3000))
+    ws = jw.wheel_speed.copy()
+    ws[rng.random(jw.n) < 0.05, 1] = np.nan
     jw = SensorWindow(t=jw.t, x_d=jw.x_d + rng.normal(0, 2e-3, jw.x_d.shape), v_d=jw.v_d * rng.uniform(0.5, 1.5, (jw.n, 4)),
                       x_a=jw.x_a + rng.normal(0, 2e-3, jw.n), steer_wheel=jw.steer_wheel,
                       accel=jw.accel + rng.normal(0, 1.0, jw.accel.shape), gyro=jw.gyro, speed=jw.speed,
-                      wheel_speed=jw.wheel_speed, upright_accel=jw.upright_accel, dpc_prev=jw.dpc_prev.copy())
-    jw.x_d[rng.random((jw.n, 4)) < 0.005] = np.nan
+                      wheel_speed=ws, upright_accel=9.80665 + rng.normal(0, 20, (jw.n, 4)), dpc_prev=jw.dpc_prev.copy())
+    jw.x_d[rng.random((jw.n, 4)) < 0.002] = np.nan
     jw.dpc_prev[rng.random((jw.n, DPC_DIM)) < 0.002] = np.nan
-    for win in (w, jw):
-        got = dict(zip(FUSED_OUTPUTS, sess.run(None, {"sensors": sensor_rows(win), "dpc_prev": win.dpc_prev})))
-        ref = model_inputs(fs_linkage, win)
+    stats = {}
+    for name_w, win in (("demo", w), ("jittered", jw)):
         n = win.n
-        feed = {"features": np.where(ref.valid[:, None], ref.features, 0.0).astype(np.float32),
+        wa = S.apply(win, sset)
+        mask = S.presence(wa, sset)
+        ref = model_inputs(fs_linkage, wa, mask)
+        hist = lagged(ref.features, lags)
+        ok = ref.valid & np.isfinite(hist).all((1, 2))
+        got = dict(zip(FUSED_OUTPUTS, sess.run(None, {
+            "sensors": sensor_rows(win), "dpc_prev": win.dpc_prev, "mask": np.tile(allow, (n, 1)),
+            "past": np.ascontiguousarray(hist[:, 1:])})))
+        feed = {"history": np.where(ok[:, None, None], hist, 0.0).astype(np.float32),
                 "dpc_now": np.nan_to_num(ref.dpc_now, posinf=0, neginf=0).astype(np.float32),
                 "dpc_prev": np.nan_to_num(win.dpc_prev, posinf=0, neginf=0).astype(np.float32),
-                "fz_phys": ref.fz_phys.astype(np.float32),
+                "fz_phys": ref.fz_phys.astype(np.float32), "mask": mask,
                 "noise": np.broadcast_to(noise, (16, n, noise.shape[2])).copy(),
                 "wnoise": np.broadcast_to(wnoise, (16, n, wnoise.shape[2])).copy()}
-        mean, sigma = net.run(["fz_mean", "fz_sigma"], feed)
-        ok = ref.valid
+        mean, sigma, blend = net.run(["fz_mean", "fz_sigma", "blend"], feed)
         np.testing.assert_array_equal(got["model_valid"], ok)
+        np.testing.assert_array_equal(got["presence"], mask)
+        np.testing.assert_array_equal(np.isfinite(got["features"]), np.isfinite(ref.features))
+        assert ok.sum() > 0.8 * n
+        if name_w == "jittered":
+            assert (~ok[100:]).any() and (mask[:, 0] == 0).any() and (mask[:, 0] == 1).any() and (mask[:, 1] == 0).all()
         for name, a, b in (("mean", got["fz_mean"], np.maximum(mean, 0.0)), ("sigma", got["fz_sigma"], sigma)):
             e = np.abs(a[ok] - b[ok])
-            assert (e <= 0.5 + 1e-4 * np.abs(b[ok])).all(), f"{name}: error up to {e.max():.3g} N"
+            stats[f"{name_w} {name}"] = float(e.max())
+            assert (e <= 0.5 + 1e-4 * np.abs(b[ok])).all(), f"{name_w} {name}: error up to {e.max():.3g} N"
+        np.testing.assert_allclose(got["blend"][ok], blend[ok], rtol=0, atol=1e-3)
+        flips = int(((got["blend"] > 0) != (blend > 0))[ok].sum())
+        stats[f"{name_w} envelope rows"] = int((blend[ok] > 0).sum())
+        assert flips <= max(1, ok.sum() // 1000), flips  # only rows within round-off of the envelope edge
         assert (got["fz_mean"] >= 0).all()
+    print(stats)
 
 
 def test_fused_export_refuses_a_network_it_cannot_feed(tmp_path, fs_linkage):

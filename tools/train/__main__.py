@@ -260,8 +260,9 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         (f"* Prediction: {args.n_samples} MC samples (NS-Dropout noise + local-reparameterisation noise, drawn "
         "by the caller with a seeded numpy Generator and fed as graph inputs); sigma = sqrt(var of samples + "
         "mean aleatoric variance + sigma_data^2)."),
-        (f"* Live (and fused batch) path: `{fused_path(args.out).name}` is this network wrapped with the linkage "
-         f"physics in one ONNX graph (`tools.train.physics_graph`, parity-tested against the numpy reference), "
+        (f"* Live path: `{fused_path(args.out).name}` is this network wrapped with the linkage "
+         f"physics, the history (past rows from the runtime's ring) and the presence mask in one ONNX graph "
+         f"(`tools.train.physics_graph`, parity-tested against the numpy reference), "
          f"with the MC noise as a constant bank of {min(BANK_SAMPLES, args.n_samples)} draws (numpy default_rng({args.seed})) fixed "
          "at export and shared by every row and trigger: the estimate is a deterministic function of the "
          "inputs (no MC jitter between triggers); its `network_sha256` ties it to this file, and the runtime "

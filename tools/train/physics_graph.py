@@ -44,6 +44,7 @@ from fsae_wheelload.model import NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.physics import forces
 from fsae_wheelload.physics.equilibrium import INFLUENCE_FIELDS, LinkageModel
 from fsae_wheelload.physics.lut import FIELDS
+from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.window import CORNERS, DPC_DIM
 
 OPSET = 17
@@ -54,8 +55,9 @@ BANK_SAMPLES = 16
 # Table fields the statics and the features read (the rest of the 44 stay out of the constant).
 _GEO = ("carrier_angle", "wheel_travel")
 _COEF = ("l_fx", "l_fy", "l_fz", "g_axis", "g_torque", "l_x_contact", "l_x_centre", "l_y")
-PHYSICS_GRAPH_OUTPUTS = ("features", "dpc_now", "dpc_prev_clean", "fz_phys", "in_range", "model_valid",
-                         "features_raw", "f_axis")
+PHYSICS_GRAPH_INPUTS = ("sensors", "dpc_prev", "mask", "past")
+PHYSICS_GRAPH_OUTPUTS = ("history", "dpc_now", "dpc_prev_clean", "fz_phys", "in_range", "model_valid",
+                         "features", "f_axis", "presence")
 
 
 def _f64(a) -> torch.Tensor:
@@ -143,6 +145,7 @@ class PhysicsGraph(nn.Module):
         reg("dpc_idx", torch.as_tensor([pool.index(n) for n in feat.DPC_NAMES], dtype=torch.int64))
         self.i_up = SENSOR_NAMES.index("upright_accel_fl")
         self.i_ws = SENSOR_NAMES.index("wheel_speed_fl")
+        self.m_ws, self.m_up = MASK_GROUPS.index("wheel_speed"), MASK_GROUPS.index("upright_accel")
         fixed = {"x_d_fl": 0, "v_d_fl": 4, "x_a": 8, "accel_x": 9, "accel_y": 10, "accel_z": 11, "speed": 15}
         assert all(SENSOR_NAMES.index(n) == i for n, i in fixed.items()), "forward() slices SENSOR_NAMES by position"
         reg("zero", torch.zeros(()))
@@ -199,7 +202,10 @@ class PhysicsGraph(nn.Module):
         c_x = torch.clamp(fx_share / fz_axle, -3.0, 3.0)
         return c_x, torch.clamp(c_y, -3.0, 3.0)
 
-    def forward(self, sensors: torch.Tensor, dpc_prev: torch.Tensor):
+    def forward(self, sensors: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor, past: torch.Tensor):
+        """mask (B, G) float32: 1 where the sensor set has the optional group and the validity tracker
+        does not flag it (`sensor_set.presence` less its finiteness test, which is done here);
+        past (B, L-1, F) float32: the feature rows at the model's lags[1:] (`History.past_into`)."""
         fin = (sensors - sensors) == 0.0  # isfinite in two nodes
         s64 = torch.where(fin, sensors, self.fill)
         geo, in_range = self.interpolate(s64)
@@ -212,9 +218,12 @@ class PhysicsGraph(nn.Module):
         up = self.i_up
         # An optional group (features.model_inputs) is present only with all four channels finite: then the
         # physics uses the upright z, else the chassis IMU's; an absent group's features read 0.
-        up_on = fin[:, up:up + 4].all(1, keepdim=True)
+        allow = mask > 0.0
+        up_on = fin[:, up:up + 4].all(1, keepdim=True) & allow[:, self.m_up:self.m_up + 1]
         ws = self.i_ws
-        ws_on = fin[:, ws:ws + 4].all(1, keepdim=True)
+        ws_on = fin[:, ws:ws + 4].all(1, keepdim=True) & allow[:, self.m_ws:self.m_ws + 1]
+        presence = torch.cat([ws_on, up_on], 1).float() if (self.m_ws, self.m_up) == (0, 1) else None
+        assert presence is not None, "MASK_GROUPS order changed: extend tools/train/physics_graph.py"
         az_u = torch.where(up_on, s[:, up:up + 4], az)  # upright z where fitted
         ca, wt, lfx, lfy, lfz, g_axis, g_torque, lxc, lxw, ly = (geo[i] for i in range(10))
         f_axis = self.axis_force(x_d, v_d)
@@ -243,23 +252,29 @@ class PhysicsGraph(nn.Module):
         # and every corner inside the table.
         finite = ((feats * 0.0).sum(1) + (dpc_prev * 0.0).sum(1)) == 0.0
         valid = finite & in_range.all(1)
+        # The model's history (fsae_wheelload.history): this row, then the past rows; a row whose history
+        # holds a non-finite value is not a model row (Estimator.estimate, OnnxBackend.predict).
+        hist = torch.cat([feats.unsqueeze(1), past], 1)
+        valid = valid & ((past * 0.0).sum((1, 2)) == 0.0)
         # What OnnxBackend.predict feeds the network: invalid rows zeroed, NaN -> 0.
-        feats_in = torch.where(valid.unsqueeze(1), feats, self.zero)
+        hist_in = torch.where(valid.unsqueeze(1).unsqueeze(2), hist, self.zero)
         dpc_now_in = torch.where((dpc_now - dpc_now) == 0.0, dpc_now, self.zero)
         dpc_prev_in = torch.where((dpc_prev - dpc_prev) == 0.0, dpc_prev, self.zero)
-        return feats_in, dpc_now_in, dpc_prev_in, fz, in_range, valid, feats, f_axis
+        return hist_in, dpc_now_in, dpc_prev_in, fz, in_range, valid, feats, f_axis, presence
 
 
-def export_physics(model: LinkageModel) -> onnx.ModelProto:
-    """The physics graph alone as an ONNX model (inputs sensors, dpc_prev; PHYSICS_GRAPH_OUTPUTS)."""
+def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 50)) -> onnx.ModelProto:
+    """The physics graph alone as an ONNX model (PHYSICS_GRAPH_INPUTS -> PHYSICS_GRAPH_OUTPUTS), for a
+    network with history ``lags`` (the ``past`` input holds len(lags) - 1 rows)."""
     g = PhysicsGraph(model).eval()
     b = 3
-    args = (torch.zeros(b, N_SENSORS, dtype=torch.float64), torch.zeros(b, DPC_DIM, dtype=torch.float64))
-    axes = {n: {0: "B"} for n in ("sensors", "dpc_prev") + PHYSICS_GRAPH_OUTPUTS}
+    args = (torch.zeros(b, N_SENSORS, dtype=torch.float64), torch.zeros(b, DPC_DIM, dtype=torch.float64),
+            torch.ones(b, len(MASK_GROUPS)), torch.zeros(b, len(lags) - 1, feat.N_FEATURES))
+    axes = {n: {0: "B"} for n in PHYSICS_GRAPH_INPUTS + PHYSICS_GRAPH_OUTPUTS}
     buf = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        torch.onnx.export(g, args, buf, input_names=["sensors", "dpc_prev"], output_names=list(PHYSICS_GRAPH_OUTPUTS),
+        torch.onnx.export(g, args, buf, input_names=list(PHYSICS_GRAPH_INPUTS), output_names=list(PHYSICS_GRAPH_OUTPUTS),
                           dynamic_axes=axes, opset_version=OPSET, dynamo=False, do_constant_folding=True)
     return onnx.load_from_string(buf.getvalue())
 
@@ -277,14 +292,21 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
                  n_samples: int | None = None, seed: int = 0) -> Path:
     """Physics graph + the exported network (+ a constant noise bank) -> one ONNX file.
 
-    The network file is used as is (its inputs features, dpc_now, dpc_prev, fz_phys are fed
-    by the physics graph, its noise inputs by the bank); its metadata is copied, and
+    The network file (model format 2: inputs history, dpc_now, dpc_prev, fz_phys, mask and the
+    noise; outputs incl. fz_mean, fz_sigma, blend) is used as is: the physics graph feeds it the
+    history (this row's features + the ``past`` rows), the DPC states, the physics Fz and the
+    effective presence mask; its noise inputs become the bank. Its metadata is copied, and
     ``network_sha256`` ties the fused file to it (the runtime ignores a stale fused file).
     """
     network_path = Path(network_path)
     out = fused_path(network_path) if out is None else Path(out)
     net = onnx.load(str(network_path))
     meta = {p.key: p.value for p in net.metadata_props}
+    if "history_lags" not in meta:
+        raise ValueError(f"{network_path}: no history_lags metadata (model format 2 needed; retrain the network)")
+    lags = tuple(int(x) for x in json.loads(meta["history_lags"]))
+    if len(lags) < 2:
+        raise ValueError(f"{network_path}: history lags {list(lags)}: the fused graph needs at least one past row")
     k = int(n_samples if n_samples is not None else BANK_SAMPLES)
     noise, wnoise = noise_bank(k, int(meta["noise_dim"]), int(meta.get("wnoise_dim", "0")),
                                float(meta["noise_sigma"]), seed)
@@ -295,23 +317,27 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
     net.graph.input.extend(keep)
     for name, arr in bank.items():
         net.graph.initializer.append(numpy_helper.from_array(arr, name))
-    phys = export_physics(model)
+    phys = export_physics(model, lags)
     phys.ir_version = net.ir_version = min(phys.ir_version, net.ir_version)
     phys = compose.add_prefix(phys, "phys/", rename_inputs=False, rename_outputs=False)
     net = compose.add_prefix(net, "net/", rename_inputs=False, rename_outputs=False)
-    io_map = [("features", "features"), ("dpc_now", "dpc_now"), ("dpc_prev_clean", "dpc_prev"),
-              ("fz_phys", "fz_phys")]
+    io_map = [("history", "history"), ("dpc_now", "dpc_now"), ("dpc_prev_clean", "dpc_prev"),
+              ("fz_phys", "fz_phys"), ("presence", "mask")]
     net_inputs = {i.name for i in net.graph.input}
     unfed = net_inputs - {b for _, b in io_map}
     if unfed:
         raise ValueError(f"{network_path}: network inputs {sorted(unfed)} are not produced by the physics graph")
-    # The network's dpc_prev input name collides with the physics graph's: rename it first.
+    net_outputs = {o.name for o in net.graph.output}
+    if not {"fz_mean", "fz_sigma", "blend"} <= net_outputs:
+        raise ValueError(f"{network_path}: network outputs {sorted(net_outputs)} lack fz_mean, fz_sigma or blend")
+    # The network's input names collide with the physics graph's (dpc_prev, mask): rename them first.
     net = compose.add_prefix(net, "net_in/", rename_nodes=False, rename_edges=False, rename_initializers=False,
                              rename_value_infos=False, rename_functions=False, rename_inputs=True,
                              rename_outputs=False)
     io_map = [(a, "net_in/" + b) for a, b in io_map]
     fused = compose.merge_models(phys, net, io_map=io_map,
-                                 outputs=["fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid"])
+                                 outputs=["fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid", "features",
+                                          "presence", "blend"])
     # OnnxBackend clamps the mean at 0: the same, in the graph.
     g = fused.graph
     for node in g.node:
@@ -333,6 +359,13 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
         "n_samples": str(k),
         "noise_bank_seed": str(seed),
         "noise": f"constant bank of {k} MC draws (numpy default_rng({seed})), shared by every row and trigger",
+        "fused_inputs": "sensors (B,S) float64 raw SI, NaN where missing; dpc_prev (B,D) float64; mask (B,G) float32 "
+                        "1 = the sensor set has the group and the tracker does not flag it; past (B,L-1,F) float32 "
+                        "the feature rows at history_lags[1:]",
+        "fused_outputs": "fz_mean, fz_sigma (B,4) N (model, blended toward physics outside the envelope); fz_phys "
+                         "(B,4) N; in_range (B,4); model_valid (B,) every input and past row finite, in the table; "
+                         "features (B,F) float32 this row (push it to the history); presence (B,G) the effective "
+                         "mask; blend (B,) weight toward physics (> 0: ENVELOPE bit)",
     })
     del fused.metadata_props[:]
     for key, val in meta.items():
