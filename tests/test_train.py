@@ -51,6 +51,12 @@ def test_cli_on_fake_dataset(tmp_path):
     assert out.stat().st_size < 2_000_000
     assert "Held-out test metrics" in (tmp_path / "model_card.md").read_text()
     assert read_metadata(out)["training_data_hash"]
+    # training writes the fused per-trigger graph (model v2: history + presence mask) beside the network
+    from fsae_wheelload.fused import file_sha256, fused_path
+
+    fused_meta = read_metadata(fused_path(out))
+    assert fused_meta["network_sha256"] == file_sha256(out) and fused_meta["history_lags"]
+    assert f"`{fused_path(out).name}`" in (tmp_path / "model_card.md").read_text()
 
 
 def test_same_data_and_seed_give_identical_onnx_bytes(tmp_path):
