@@ -27,11 +27,12 @@ import numpy as np
 
 from .canio.database import load_database
 from .canio.decode import FrameDecoder
-from .canio.encode import EstimatorMode, encode_bulk
+from .canio.encode import encode_bulk
 from .canio.logs import arrays_to_messages, read_log, write_messages
 from .canio.signals import ChannelMap
 from .estimator import Estimator
 from .features import sensor_state
+from .mode import EstimatorMode
 from .physics.basic import BasicModel
 from .physics.equilibrium import LinkageModel
 from .physics.vehicle import G

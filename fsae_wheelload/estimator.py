@@ -73,11 +73,11 @@ import numpy as np
 
 from . import sensor_set as S
 from .backend import Backend, BackendOutput, PhysicsBackend
-from .canio.encode import EstimatorMode
 from .canio.signals import ChannelMap
 from .canio.validity import StaleBits, ValidityStatus
 from .features import N_FEATURES, ModelInputs, model_inputs
 from .history import History
+from .mode import EstimatorMode
 from .physics.basic import BasicModel
 from .physics.equilibrium import LinkageModel
 from .physics.lut import LookupTable

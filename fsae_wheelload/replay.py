@@ -27,10 +27,10 @@ import numpy as np
 from .calibration import CalRows, SelfCalConfig, SelfCalibration, estimate_calibrated
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
-from .canio.encode import EstimatorMode
 from .canio.validity import StaleBits, ValidityConfig, ValidityTracker, channel_bit
 from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
+from .mode import EstimatorMode
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
 __all__ = ["ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]

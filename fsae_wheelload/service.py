@@ -53,10 +53,11 @@ import can
 from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, offsets_frames
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, FrameDecoder
-from .canio.encode import EstimatorMode, OutputEncoder
+from .canio.encode import OutputEncoder
 from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
 from .live import WindowAssembler
+from .mode import EstimatorMode
 from .ratelog import RateLimitedLog
 from .window import SensorWindow
 

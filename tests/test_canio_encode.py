@@ -12,7 +12,6 @@ from hypothesis import strategies as st
 
 from fsae_wheelload.canio import (
     ChannelMap,
-    EstimatorMode,
     FrameDecoder,
     OutputEncoder,
     crc8_sae_j1850,
@@ -21,6 +20,7 @@ from fsae_wheelload.canio import (
     encode_sensor_frame,
     load_database,
 )
+from fsae_wheelload.mode import EstimatorMode
 
 SENSOR_MESSAGES = ["Dampers", "Steering", "ImuAccel", "ImuGyro", "WheelSpeeds", "VehicleSpeed", "UprightAccel",
                    "WheelForceTransducer"]

@@ -13,9 +13,10 @@ from hypothesis import strategies as st
 
 from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import FrameDecoder
-from fsae_wheelload.canio.encode import EstimatorMode, encode_sensor_frame
+from fsae_wheelload.canio.encode import encode_sensor_frame
 from fsae_wheelload.canio.validity import StaleBits
 from fsae_wheelload.estimator import Estimator
+from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.service import EstimatorService
 
 M = EstimatorMode

@@ -21,10 +21,10 @@ pytest.importorskip("onnxruntime")
 from test_faults import CASES, _mutate
 from test_faults import _drop as _drop_msg
 
-from fsae_wheelload.canio.encode import EstimatorMode
 from fsae_wheelload.canio.validity import StaleBits
 from fsae_wheelload.estimator import Estimator
 from fsae_wheelload.fused import FusedGraph, fused_path
+from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.model import ModelError, OnnxBackend
 from fsae_wheelload.service import EstimatorService
 

@@ -10,10 +10,10 @@ import pytest
 from fsae_wheelload import sensor_set as S
 from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import decode_bulk, frames_to_arrays
-from fsae_wheelload.canio.encode import EstimatorMode
 from fsae_wheelload.canio.validity import StaleBits
 from fsae_wheelload.estimator import Estimator, RowValidity
 from fsae_wheelload.features import N_FEATURES
+from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.physics.vehicle import VehicleConfigError, load_vehicle
 from fsae_wheelload.window import UPRIGHT_CHANNELS, WHEEL_SPEED_CHANNELS, windows_from_streams
 

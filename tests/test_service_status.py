@@ -24,8 +24,8 @@ import can
 import pytest
 from conftest import crc8_j1850
 
-from fsae_wheelload.canio.encode import EstimatorMode
 from fsae_wheelload.canio.validity import StaleBits, ValidityConfig
+from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.service import EstimatorService, ServiceConfig
 
 DAMPERS, IMU_ACCEL, STATUS = 256, 258, 770

@@ -19,7 +19,6 @@ from .decode import (
 )
 from .encode import (
     EncodeStats,
-    EstimatorMode,
     OutputEncoder,
     crc8_sae_j1850,
     encode_bulk,
@@ -58,7 +57,6 @@ __all__ = [
     "DecodedFrame",
     "DecodedMessage",
     "EncodeStats",
-    "EstimatorMode",
     "FrameDecoder",
     "IncompleteLogError",
     "LogArrays",

@@ -22,33 +22,23 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from enum import IntEnum
 from typing import Any
 
 import can
 import numpy as np
 
+from ..mode import EstimatorMode
 from .database import DatabaseError
 from .decode import MessageLayout, SignalLayout, _compile_message, compile_database
 from .signals import DEFAULT_CHANNEL_MAP, ChannelMap
 
 __all__ = [
     "EncodeStats",
-    "EstimatorMode",
     "OutputEncoder",
     "crc8_sae_j1850",
     "encode_bulk",
     "encode_sensor_frame",
 ]
-
-
-class EstimatorMode(IntEnum):
-    """``EstimatorStatus.Mode`` value table."""
-
-    MODEL = 0
-    PHYSICS_FALLBACK = 1
-    DEGRADED = 2
-    NO_OUTPUT = 3
 
 
 # ---------------------------------------------------------------- CRC-8/SAE-J1850

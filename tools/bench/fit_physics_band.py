@@ -29,9 +29,9 @@ import numpy as np
 
 from fsae_wheelload.backend import BAND_FILE, PhysicsBackend
 from fsae_wheelload.canio.decode import decode_bulk, read_log
-from fsae_wheelload.canio.encode import EstimatorMode
 from fsae_wheelload.estimator import build_estimator
 from fsae_wheelload.metrics import Z95
+from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.timebase import RATE_ORDER, RATE_SAMPLES
 from fsae_wheelload.window import windows_from_streams
 

@@ -1,4 +1,4 @@
-"""One rate-limited logger for the service and the estimator (fsae_wheelload.ratelog)."""
+"""One home per idea (issue 11): the rate-limited logger, the estimator's output mode."""
 
 from __future__ import annotations
 
@@ -23,3 +23,14 @@ def test_one_line_per_key_per_interval_with_the_suppressed_count(caplog):
 
 def test_the_estimator_uses_it(rt_estimator):
     assert isinstance(rt_estimator._rlog, RateLimitedLog)
+
+
+def test_estimator_mode_is_the_estimators_not_the_encoders():
+    """issue 11: the estimator owns its output mode; the CAN encoder only imports it."""
+    from fsae_wheelload import canio
+    from fsae_wheelload.canio import encode
+    from fsae_wheelload.mode import EstimatorMode
+
+    assert EstimatorMode.__module__ == "fsae_wheelload.mode"
+    assert "EstimatorMode" not in encode.__all__ and not hasattr(canio, "EstimatorMode")
+    assert [m.value for m in EstimatorMode] == [0, 1, 2, 3]
