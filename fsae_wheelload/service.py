@@ -56,10 +56,10 @@ from .canio.decode import DecodeCounters, FrameDecoder
 from .canio.encode import OutputEncoder
 from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
-from .live import WindowAssembler
 from .mode import EstimatorMode
 from .ratelog import RateLimitedLog
 from .window import SensorWindow
+from .window_assembler import WindowAssembler
 
 __all__ = ["EstimatorService", "RateLimitedLog", "ServiceConfig", "ServiceListener", "ServiceStats", "make_bus_factory"]
 

@@ -5,7 +5,7 @@ every input channel (sample-and-hold), the damper rate from the trigger stream's
 time base (`timebase`: sample index x the DBC period, a causal Savitzky-Golay fit over
 the current contiguous run, never arrival stamps), and the DPC state of the previous
 *sample* of the run (x_{t-1}, paper Sec. III-D; x_t itself at a run start). Live,
-`live.WindowAssembler` fills one row per frame; offline, `windows_from_streams` fills all
+`window_assembler.WindowAssembler` fills one row per frame; offline, `windows_from_streams` fills all
 rows of a log at once. Both use the same rule (`timebase.SampleClock` / `sample_clock`,
 `DamperRateFilter` / `damper_rate_offline`, bit-identical) and `dpc_state`, so the
 features cannot drift apart.

@@ -11,11 +11,11 @@ from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import FrameDecoder, decode_bulk, frames_to_arrays
 from fsae_wheelload.canio.validity import StaleBits, ValidityStatus
 from fsae_wheelload.estimator import Estimator, RowValidity
-from fsae_wheelload.live import WindowAssembler
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.physics.basic import BasicModel, BasicParams
 from fsae_wheelload.physics.vehicle import G
 from fsae_wheelload.window import windows_from_streams
+from fsae_wheelload.window_assembler import WindowAssembler
 
 MODEL_BIT = int(StaleBits.MODEL)
 

@@ -91,7 +91,7 @@ def test_elbo_terms_present():
     b = 16
     x = {k: torch.tensor(v, dtype=torch.float32) for k, v in _inputs(b).items()}
     x["fz_true"] = x["fz_phys"] + 10.0
-    x["fz_link"] = x["fz_phys"]
+    x["fz_prior"] = x["fz_phys"]
     x["f_vert"] = x["fz_phys"].sum(-1)
     x["labelled"] = torch.arange(b) % 2 == 0
     out = elbo_terms(net, x, 1000, PhysicsWeights([50.0] * 4, 100.0), torch.randn(1, b, net.n_noise),

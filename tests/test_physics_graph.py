@@ -23,14 +23,21 @@ import pytest
 torch = pytest.importorskip("torch")
 ort = pytest.importorskip("onnxruntime")
 
-from fsae_wheelload.features import FEATURE_NAMES, FEATURE_UNITS, N_FEATURES, group_presence, model_inputs, sensor_state
+from fsae_wheelload.features import (
+    FEATURE_NAMES,
+    FEATURE_UNITS,
+    N_FEATURES,
+    group_presence,
+    model_inputs,
+    sensor_state,
+)
 from fsae_wheelload.fused import FUSED_INPUTS, FUSED_OUTPUTS, N_SENSORS, SENSOR_NAMES, sensor_rows
 from fsae_wheelload.history import DEFAULT_LAGS as LAGS
 from fsae_wheelload.history import lagged
-from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
+from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.window import DPC_DIM, SensorWindow
 from tools.train.physics_graph import PHYSICS_GRAPH_OUTPUTS, export_fused, export_physics, noise_bank
 

@@ -17,8 +17,8 @@ from conftest import FS_CAR, REPO, crc8_j1850
 from fsae_wheelload.canio.decode import FrameDecoder
 from fsae_wheelload.canio.encode import OutputEncoder
 from fsae_wheelload.canio.validity import StaleBits, ValidityTracker
-from fsae_wheelload.live import WindowAssembler
 from fsae_wheelload.service import EstimatorService, ServiceConfig, make_bus_factory
+from fsae_wheelload.window_assembler import WindowAssembler
 
 OUT_IDS = {768, 769, 770}
 CLI = [sys.executable, "-c", "import sys; from fsae_wheelload.cli import main; sys.exit(main())"]

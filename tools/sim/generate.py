@@ -15,9 +15,9 @@ import numpy as np
 
 from fsae_wheelload.physics.vehicle import load_vehicle
 
-from .model import SimConfig, Simulator
 from .scenarios import SCENARIOS, STYLES, driver_inputs, pad_spec, programme, static_asymmetry
 from .sensors import MESSAGES, T0_UNIX, SensorConfig, frames, save_npz, sensor_signals, write_json, write_log
+from .vehicle_model import SimConfig, Simulator
 
 REPO = Path(__file__).resolve().parents[2]
 PRE_ROLL = 1.0

@@ -14,8 +14,8 @@ import numpy as np
 
 from fsae_wheelload.physics.vehicle import G
 
-from .model import DriverInputs, Simulator, StaticAsymmetry
 from .road import road_pair
+from .vehicle_model import DriverInputs, Simulator, StaticAsymmetry
 
 SCENARIOS = ("skidpad", "acceleration", "autocross", "endurance", "slalom", "double_lane_change",
              "step_steer", "sine_with_dwell", "braking_in_turn", "rough_road")

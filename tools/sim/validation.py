@@ -19,9 +19,9 @@ from fsae_wheelload.physics.load_transfer import (
 )
 from fsae_wheelload.physics.vehicle import G, load_vehicle
 
-from .model import SimConfig, Simulator, StaticAsymmetry
 from .road import ISO8608, psd_slope, road_pair
 from .scenarios import manual_inputs
+from .vehicle_model import SimConfig, Simulator, StaticAsymmetry
 
 FS = "models/fs_car/vehicle.toml"
 

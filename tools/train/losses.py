@@ -6,8 +6,10 @@
   head (exp(logvar) s^2) + sigma_data^2;
 * physics term at collocation points (every row, labelled or not, unlabelled segments
   included): Gaussian NLL of the physics residual vector with precision 1/sigma_phy^2:
-    r_link_i = (Fz_i - Fz_linkage_i) / sigma_link_i    the network's departure from the
-                                                       linkage statics of corner i
+    r_link_i = (Fz_i - Fz_prior_i) / sigma_link_i      the network's departure from the
+                                                       physics prior of corner i (batch key
+                                                       "fz_prior": the linkage statics, or the
+                                                       basic model's Fz in that ablation)
     r_vert   = (sum_i Fz_i - F_vert) / sigma_vert      whole-car vertical balance:
                                                        F_vert = m a_z + downforce(v)
   (F_vert comes from `tools.train.data`, computed once in numpy per row.)
@@ -95,7 +97,7 @@ def elbo_terms(net, batch: dict, n_train: int, phys: PhysicsWeights | PhysicsSig
         phys = PhysicsSigma(phys)
     if phys is not None and phys.weight > 0:
         # Gaussian NLL of the physics residuals (the log sigma term matters only when sigma is learned)
-        r_link = (fz - batch["fz_link"]) * torch.exp(-phys.log_link)
+        r_link = (fz - batch["fz_prior"]) * torch.exp(-phys.log_link)
         r_vert = (fz.sum(-1) - batch["f_vert"]) * torch.exp(-phys.log_vert)
         out["physics"] = phys.weight * ((0.5 * r_link ** 2 + phys.log_link).sum(-1)
                                         + 0.5 * r_vert ** 2 + phys.log_vert).mean()
