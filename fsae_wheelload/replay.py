@@ -3,11 +3,8 @@
 The same `Estimator` as the live service, fed thousands of rows per call instead of one.
 Each log is one *segment* (the paper's MaxError averages each segment's largest error).
 
-Offline validity mirrors the live `ValidityTracker` where it can be vectorised: a message
-older than its timeout (the tracker's own per-message timeouts from the DBC cycle times)
-at a trigger is stale (its bit set, its channels unusable), a value outside the DBC range
-sets OUT_OF_RANGE, NaN (SNA) is seen by the estimator itself. The *stuck* check needs the
-per-frame history and is live-only.
+Offline validity is the live one: `canio.validity.ValidityRule.rows` evaluates the rule the live
+`ValidityTracker` evaluates per frame (stale, SNA, out of range, stuck) at every trigger.
 """
 
 from __future__ import annotations
@@ -27,7 +24,7 @@ import numpy as np
 from .calibration import CalRows, SelfCalConfig, SelfCalibration, estimate_calibrated
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
-from .canio.validity import StaleBits, ValidityConfig, ValidityTracker, channel_bit
+from .canio.validity import ValidityConfig, ValidityTracker
 from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
 from .mode import EstimatorMode
@@ -68,53 +65,12 @@ def needed_messages(estimator: Estimator) -> list[str]:
 
 
 def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: ValidityTracker,
-                 estimator: Estimator, db: Any, lag: np.ndarray | None = None) -> RowValidity:
-    """Vectorised staleness / range flags at the trigger times ``t``; ``lag`` (the trigger
-    stream's backlog, `SensorWindow.clock_lag`) is taken off message ages, as live."""
-    cm = estimator.channel_map
-    bits = np.zeros(t.shape, np.int64)
-    invalid: dict[str, np.ndarray] = {}
-    for mname in tracker.monitored_messages:
-        specs = [s for s in cm.by_message(mname) if not s.name.startswith("fz_true")]
-        msg = decoded.get(mname)
-        timeout = tracker.timeout_of(mname)
-        required = any(s.name in cm.required for s in specs)
-        if msg is None or len(msg.t) == 0:
-            if required:
-                bit = 0
-                for s in specs:
-                    bit |= int(channel_bit(s.name))
-                bits |= bit
-                for s in specs:
-                    invalid[s.name] = np.ones(t.shape, bool)
-            continue
-        idx = np.searchsorted(msg.t, t, side="right") - 1
-        last = np.where(idx >= 0, msg.t[np.clip(idx, 0, None)], -np.inf)
-        stale = ((t if lag is None else t - lag) - last) > timeout
-        stale &= idx >= 0 if not required else np.ones(t.shape, bool)
-        bit = 0
-        for s in specs:
-            bit |= int(channel_bit(s.name))
-        bits |= np.where(stale, bit, 0)
-        try:
-            dbmsg = db.get_message_by_name(mname)
-        except KeyError:
-            dbmsg = None
-        for s in specs:
-            bad = stale.copy()
-            sig = next((g for g in dbmsg.signals if g.name == s.signal), None) if dbmsg is not None else None
-            if sig is not None and sig.minimum is not None and sig.maximum is not None and s.name in msg.channels:
-                a, b = s.to_si(sig.minimum), s.to_si(sig.maximum)
-                lo, hi = min(a, b), max(a, b)
-                tol = 1e-9 * max(1.0, hi - lo)
-                vals = msg.channels[s.name][np.clip(idx, 0, None)]
-                with np.errstate(invalid="ignore"):
-                    oor = (idx >= 0) & np.isfinite(vals) & ((vals < lo - tol) | (vals > hi + tol))
-                if oor.any():
-                    bits |= np.where(oor, int(StaleBits.OUT_OF_RANGE), 0)
-                    bad |= oor
-            invalid[s.name] = bad
-    return RowValidity(bits, invalid)
+                 estimator: Estimator | None = None, db: Any = None, lag: np.ndarray | None = None) -> RowValidity:
+    """The tracker's rule at the trigger times ``t`` (`ValidityRule.rows`); ``lag`` (the trigger
+    stream's backlog, `SensorWindow.clock_lag`) is taken off message ages, as live.
+    ``estimator`` and ``db`` are unused (the tracker holds the compiled rule); kept for callers."""
+    f = tracker.rule.rows(decoded, t, lag)
+    return RowValidity(f.bitmask, f.invalid)
 
 
 def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: str = "log",

@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 
 from fsae_wheelload.canio import (
@@ -17,6 +19,11 @@ from fsae_wheelload.canio import (
     encode_sensor_frame,
     load_database,
 )
+from fsae_wheelload.canio.decode import decode_bulk
+from fsae_wheelload.canio.logs import LogArrays, arrays_to_messages, read_log, write_messages
+from fsae_wheelload.replay import row_validity
+from fsae_wheelload.window import trigger_timebase, windows_from_streams
+from fsae_wheelload.window_assembler import WindowAssembler
 
 CMAP = ChannelMap.default()
 INPUTS = {  # message -> a plausible SI sample
@@ -223,3 +230,130 @@ def test_decoder_to_tracker_with_sna_on_the_wire(db):
     assert "damper_fl" in st.nan_channels and st.bitmask & StaleBits.NAN_INPUT
     assert math.isnan(dec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=raw)).channels[
         "damper_fl"])
+
+
+# -- one rule: live (per frame) == offline (vectorised) ----------------------------------------
+DEMO_LOG = Path(__file__).resolve().parents[1] / "models" / "fs_car" / "demo" / "autocross_demo.blf"
+
+
+def _live_and_offline(arr, db, cfg=None):
+    """The same frames through the live path (FrameDecoder -> ValidityTracker.status at each
+    trigger, lag from the WindowAssembler, as the service does) and the offline one
+    (decode_bulk -> replay.row_validity / ValidityRule.rows at the windows' trigger times)."""
+    decoded = decode_bulk(arr.t, arr.ids, arr.data, arr.dlc, flags=arr.flags, db=db, channel_map=CMAP)
+    win = windows_from_streams(decoded, timebase=trigger_timebase(db, "Dampers"))
+    vt = ValidityTracker(db, CMAP, cfg)
+    offline = row_validity(decoded, win.t, vt, None, db, win.clock_lag)
+    flags = vt.rule.rows(decoded, win.t, win.clock_lag)
+    dec, asm = FrameDecoder(db, CMAP), WindowAssembler()
+    live = []
+    for m in arrays_to_messages(arr):
+        fr = dec.decode(m)
+        if fr is None:
+            continue
+        vt.update(fr)
+        if asm.update(fr):
+            live.append(vt.status(fr.timestamp, asm.clock_lag))
+    assert len(live) == win.n
+    return live, offline, flags, win
+
+
+def _assert_same(live, offline, flags):
+    """Bit for bit: the bitmask and invalid channels (what the estimator reads), and every
+    field of the status (stale/absent messages, NaN, out-of-range, stuck channels)."""
+    np.testing.assert_array_equal(np.array([s.bitmask for s in live]), offline.bitmask)
+    for i, s in enumerate(live):
+        inv = frozenset(c for c, v in offline.invalid.items() if v[i])
+        assert s.invalid_channels == inv, (i, s, inv)
+        assert s == flags.status(i), (i, s, flags.status(i))
+
+
+@pytest.fixture(scope="module")
+def demo_arrays():
+    return read_log(DEMO_LOG)
+
+
+def _slice(arr, t1):
+    k = int(np.searchsorted(arr.t, arr.t[0] + t1))
+    return LogArrays(*(a[:k] for a in arr))
+
+
+def _frames_of(arr, db, message, t_from, t_to):
+    fid = db.get_message_by_name(message).frame_id
+    rel = arr.t - arr.t[0]
+    return (arr.ids == fid) & (rel >= t_from) & (rel < t_to)
+
+
+def _set_raw(arr, sel, byte, raw):
+    """Write a little-endian int16 raw value at ``byte`` of the selected frames (Intel signals)."""
+    arr.data[sel, byte:byte + 2] = np.frombuffer(np.int16(raw).tobytes(), np.uint8)
+
+
+def test_live_equals_offline_on_demo_log(db, demo_arrays):
+    live, offline, flags, _ = _live_and_offline(demo_arrays, db)
+    _assert_same(live, offline, flags)
+    assert (offline.bitmask == 0).mean() > 0.99  # a clean log: only the first trigger (nothing else seen yet)
+
+
+def _fault(kind, arr, db):
+    """Inject one fault into a copy of ``arr``; (arrays, config, rows it must flag, bit)."""
+    arr = LogArrays(*(a.copy() for a in arr))
+    cfg = None
+    if kind == "silent":  # the gyro stops for 0.1 s, the upright accelerometers for good after 2 s
+        keep = ~_frames_of(arr, db, "ImuGyro", 1.0, 1.1) & ~_frames_of(arr, db, "UprightAccel", 2.0, 99.0)
+        arr = LogArrays(*(a[keep] for a in arr))
+        return arr, cfg, (1.02, 1.09), StaleBits.IMU_GYRO
+    if kind == "sna":  # DamperFR = SNA (raw -32768) for 0.2 s
+        _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 1.2), 2, -32768)
+        return arr, cfg, (1.0, 1.19), StaleBits.NAN_INPUT
+    if kind == "stuck":  # DamperRL frozen at one raw value for 1 s (stuck after 0.5 s)
+        _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 2.0), 4, 1234)
+        return arr, cfg, (1.51, 1.99), StaleBits.STUCK
+    if kind == "out_of_range":  # DamperFL 300 mm, outside a configured 200 mm physical limit
+        _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 1.2), 0, 30000)
+        cfg = ValidityConfig(physical_limits={"damper_fl": (-0.2, 0.2)})
+        return arr, cfg, (1.0, 1.19), StaleBits.OUT_OF_RANGE
+    raise AssertionError(kind)
+
+
+@pytest.mark.parametrize("kind", ["silent", "sna", "stuck", "out_of_range"])
+def test_live_equals_offline_with_faults(db, demo_arrays, kind):
+    arr, cfg, (a, b), bit = _fault(kind, _slice(demo_arrays, 3.0), db)
+    live, offline, flags, win = _live_and_offline(arr, db, cfg)
+    _assert_same(live, offline, flags)
+    rel = win.t - arr.t[0]
+    inside = (rel >= a) & (rel <= b)
+    assert inside.sum() > 10
+    assert (offline.bitmask[inside] & bit).all(), kind  # replay flags the fault (stuck / SNA / limits: new)
+    assert not (offline.bitmask[rel > 2.6] & bit).any() or kind == "silent"  # and recovers
+    if kind == "silent":
+        assert (offline.bitmask[rel > 2.1] & StaleBits.UPRIGHT_ACCEL).all()  # optional, once seen: stale
+
+
+def test_training_rows_use_the_same_rule(db, demo_arrays, tmp_path):
+    """A row the runtime would not trust (here: a stuck damper) is not a valid training row."""
+    from fsae_wheelload.physics.basic import BasicModel
+    from fsae_wheelload.physics.equilibrium import LinkageModel
+    from fsae_wheelload.physics.lut import load_lut
+    from fsae_wheelload.physics.vehicle import load_vehicle
+    from tools.train.data import compute_arrays
+
+    arr, _, (a, b), _ = _fault("stuck", _slice(demo_arrays, 3.0), db)
+    log = write_messages(arrays_to_messages(arr), tmp_path / "stuck.blf")
+    models = Path(__file__).resolve().parents[1] / "models" / "fs_car"
+    v = load_vehicle(models / "vehicle.toml")
+    linkage = LinkageModel(v, load_lut(models / "hardpoints_lut.npz", v))
+    rows = compute_arrays(log, linkage, BasicModel(v, linkage=linkage))
+    la = read_log(log)
+    _, offline, _, win = _live_and_offline(la, db)
+    np.testing.assert_array_equal(rows["t"], win.t)
+    rel = win.t - la.t[0]
+    stuck = (rel >= a) & (rel <= b)
+    assert (offline.invalid["damper_rl"][stuck]).all()
+    assert not rows["valid"][stuck].any()
+    core = np.zeros(win.n, bool)
+    for c in ("damper_fl", "damper_fr", "damper_rl", "damper_rr", "rack", "accel_x", "accel_y", "accel_z",
+              "roll_rate", "pitch_rate", "yaw_rate", "speed"):
+        core |= offline.invalid.get(c, np.zeros(win.n, bool))
+    assert not (rows["valid"] & core).any()
+    assert rows["valid"][(rel > 0.1) & (rel < 0.9)].all()  # the clean part stays valid

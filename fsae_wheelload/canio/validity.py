@@ -10,9 +10,16 @@ decoded frames into the ``EstimatorStatus.StaleInputs`` bitmask:
 * **NaN/SNA** - the latest value of a channel is NaN (SNA on the bus).
 * **out of range** - outside the DBC ``[min|max]`` (converted to SI) or the
   configured physical limits.
-* **stuck** - raw value unchanged for more than ``stuck_after_s`` while the
+* **stuck** - value unchanged for more than ``stuck_after_s`` while the
   message keeps arriving; only for channels that are noisy in practice
   (dampers, accelerometers), where a constant value means a dead ADC.
+
+One rule, two evaluations: `ValidityRule` states it as a pure function of (time, frames) and
+evaluates it over a whole log (`ValidityRule.rows`, numpy: replay's ``row_validity`` and the
+training rows' ``valid``); `ValidityTracker` evaluates the same rule incrementally, per frame, in
+pure Python (the live service). tests/test_validity.py checks both agree bit for bit on the demo
+log and on logs with injected faults. The lookup-table range of damper and rack travel is the
+estimator's own check (it applies to the self-calibrated travel, estimator.py).
 
 Everything recovers by itself: a fresh frame clears stale, a valid value
 clears NaN/range, a changed value clears stuck.  :meth:`ValidityTracker.update`
@@ -32,10 +39,13 @@ from dataclasses import dataclass, field
 from enum import IntFlag
 from typing import Any
 
+import numpy as np
+
 from .decode import DecodedFrame
 from .signals import CORNERS, DEFAULT_CHANNEL_MAP, REQUIRED_CHANNELS, ChannelMap
 
-__all__ = ["StaleBits", "ValidityConfig", "ValidityStatus", "ValidityTracker", "bits_to_names", "channel_bit"]
+__all__ = ["MessageRule", "RowFlags", "StaleBits", "ValidityConfig", "ValidityRule", "ValidityStatus", "ValidityTracker",
+           "bits_to_names", "channel_bit"]
 
 
 class StaleBits(IntFlag):
@@ -118,24 +128,68 @@ class ValidityStatus:
         return self.bitmask == 0
 
 
-@dataclass
-class _MsgInfo:
-    timeout: float
-    bit: int
+@dataclass(frozen=True)
+class MessageRule:
+    """One monitored message of the rule: its timeout, its bit and its channels' limits."""
+
+    name: str
+    timeout: float  # [s] max(timeout_factor x GenMsgCycleTime, min_timeout_s), or the override
+    bit: int  # StaleBits of its channels
     channels: tuple[str, ...]
-    required: bool
-    last_seen: float | None = None
+    required: bool  # never seen = stale (else: absent)
+    limits: tuple[tuple[float, float], ...]  # SI [lo, hi] per channel (DBC range ∩ physical_limits)
+    stuck: tuple[bool, ...]  # per channel: watched by the stuck check
 
 
-class ValidityTracker:
-    """Tracks message ages and channel health from decoded frames."""
+@dataclass(frozen=True)
+class RowFlags:
+    """The rule evaluated at N instants (offline): every field of `ValidityStatus`, per row.
+
+    ``bitmask`` (N,); the others map a message or a channel to an (N,) bool column."""
+
+    bitmask: np.ndarray
+    invalid: dict[str, np.ndarray]
+    stale: dict[str, np.ndarray]
+    absent: dict[str, np.ndarray]
+    nan: dict[str, np.ndarray]
+    out_of_range: dict[str, np.ndarray]
+    stuck: dict[str, np.ndarray]
+
+    def status(self, i: int) -> ValidityStatus:
+        """Row ``i`` as the live snapshot (what `ValidityTracker.status` returns at that instant)."""
+        def on(d: dict[str, np.ndarray]) -> frozenset[str]:
+            return frozenset(k for k, v in d.items() if v[i])
+        return ValidityStatus(int(self.bitmask[i]), on(self.stale), on(self.absent), on(self.nan),
+                              on(self.out_of_range), on(self.stuck), on(self.invalid))
+
+
+class ValidityRule:
+    """The one validity rule, compiled from the DBC, the channel map and the config.
+
+    A pure function of (time, frames): at instant ``t`` (sensor time ``t - lag``) it reads only
+    the frames with timestamp <= ``t``. Per monitored message, with ``last`` its latest frame:
+
+    * stale  - never seen and required, or ``(t - lag) - last.t > timeout``;
+      absent - never seen and optional (no bit);
+    * per channel of ``last`` (value ``v``, SI):
+      NaN (SNA) - ``v`` is NaN; out of range - ``v`` not NaN and not ``lo <= v <= hi``;
+      stuck - watched channel, message not stale, ``v`` not NaN, and ``last.t - start > stuck_after_s``
+      where ``start`` is the timestamp of the first frame of the run of consecutive frames whose
+      value equals ``v`` (a NaN frame ends a run);
+    * ``invalid`` = the channels of stale messages, NaN, out of range and stuck channels; bits: the
+      stale messages' bits, NAN_INPUT, OUT_OF_RANGE, STUCK (BUS_ERROR is live-only: bus events).
+
+    `ValidityTracker` evaluates it incrementally, per frame (pure Python, O(channels) a frame);
+    `rows` evaluates it over a whole bulk-decoded log (numpy). tests/test_validity.py checks
+    that the two agree bit for bit. Live frames are judged in arrival order, so the two agree
+    where frames arrive in timestamp order (ties between messages: live has not yet seen a
+    frame that arrives after the trigger with the trigger's own timestamp).
+    """
 
     def __init__(self, db: Any, channel_map: ChannelMap | None = None, config: ValidityConfig | None = None) -> None:
         self.config = cfg = config if config is not None else ValidityConfig()
         cmap = channel_map if channel_map is not None else DEFAULT_CHANNEL_MAP
-        self._msgs: dict[str, _MsgInfo] = {}
-        self._limits: dict[str, tuple[float, float]] = {}
-        self._chan_msg: dict[str, str] = {}
+        msgs: list[MessageRule] = []
         for mname in cmap.messages():
             specs = [s for s in cmap.by_message(mname) if s.name not in cfg.ignore_channels]
             if not specs:
@@ -154,13 +208,11 @@ class ValidityTracker:
             bit = 0
             for s in specs:
                 bit |= int(channel_bit(s.name))
-                self._chan_msg[s.name] = mname
-                self._limits[s.name] = self._range(s, msg)
-            self._msgs[mname] = _MsgInfo(
-                timeout, bit, tuple(s.name for s in specs), any(s.name in REQUIRED_CHANNELS for s in specs)
-            )
-        self._stuck_watch = frozenset(c for c in cfg.stuck_channels if c in self._chan_msg)
-        self.reset()
+            msgs.append(MessageRule(
+                mname, timeout, bit, tuple(s.name for s in specs), any(s.name in REQUIRED_CHANNELS for s in specs),
+                tuple(self._range(s, msg) for s in specs), tuple(s.name in cfg.stuck_channels for s in specs)))
+        self.messages: tuple[MessageRule, ...] = tuple(msgs)
+        self.by_name: dict[str, MessageRule] = {m.name: m for m in msgs}
 
     def _range(self, spec: Any, msg: Any) -> tuple[float, float]:
         lo, hi = -math.inf, math.inf
@@ -176,6 +228,109 @@ class ValidityTracker:
             lo, hi = max(lo, float(plo)), min(hi, float(phi))
         return lo, hi
 
+    @property
+    def channels(self) -> tuple[str, ...]:
+        return tuple(c for m in self.messages for c in m.channels)
+
+    def rows(self, decoded: Mapping[str, Any], t: np.ndarray, lag: np.ndarray | float | None = None) -> RowFlags:
+        """The rule at every instant ``t`` (N,) of a bulk-decoded log (`decode_bulk`: per message
+        ``.t`` sorted and ``.channels``); ``lag`` (N,) or scalar, as `ValidityTracker.status`."""
+        t = np.asarray(t, np.float64).reshape(-1)
+        tt = t if lag is None else t - np.asarray(lag, np.float64)
+        n = t.shape[0]
+        bits = np.zeros(n, np.int64)
+        invalid: dict[str, np.ndarray] = {}
+        stale_d: dict[str, np.ndarray] = {}
+        absent_d: dict[str, np.ndarray] = {}
+        nan_d: dict[str, np.ndarray] = {}
+        oor_d: dict[str, np.ndarray] = {}
+        stuck_d: dict[str, np.ndarray] = {}
+        after = self.config.stuck_after_s
+        no = np.zeros(n, bool)
+        for m in self.messages:
+            msg = decoded.get(m.name)
+            tm = np.asarray(msg.t, np.float64) if msg is not None else np.zeros(0)
+            if tm.shape[0] == 0:
+                stale = np.full(n, m.required)
+                stale_d[m.name], absent_d[m.name] = stale, ~stale
+                if m.required:
+                    bits |= m.bit
+                for ch in m.channels:
+                    invalid[ch] = stale.copy()
+                continue
+            idx = np.searchsorted(tm, t, side="right") - 1
+            seen = idx >= 0
+            j = np.clip(idx, 0, None)
+            stale = np.where(seen, (tt - tm[j]) > m.timeout, m.required)
+            stale_d[m.name], absent_d[m.name] = stale, ~seen & ~stale
+            bits |= np.where(stale, m.bit, 0)
+            for ch, (lo, hi), watch in zip(m.channels, m.limits, m.stuck):
+                bad = stale.copy()
+                if ch in msg.channels:
+                    vf = np.asarray(msg.channels[ch], np.float64)
+                    v = vf[j]
+                    isnan = np.isnan(v)
+                    with np.errstate(invalid="ignore"):
+                        nan = seen & isnan
+                        oor = seen & ~isnan & ~((v >= lo) & (v <= hi))
+                    nan_d[ch], oor_d[ch] = nan, oor
+                    bad |= nan | oor
+                    if watch:
+                        st = seen & ~stale & _stuck_frames(tm, vf, after)[j]
+                        stuck_d[ch] = st
+                        bad |= st
+                invalid[ch] = bad
+        def any_of(d: dict[str, np.ndarray]) -> np.ndarray:
+            out = no.copy()
+            for v in d.values():
+                out |= v
+            return out
+        bits |= np.where(any_of(nan_d), int(StaleBits.NAN_INPUT), 0)
+        bits |= np.where(any_of(oor_d), int(StaleBits.OUT_OF_RANGE), 0)
+        bits |= np.where(any_of(stuck_d), int(StaleBits.STUCK), 0)
+        return RowFlags(bits, invalid, stale_d, absent_d, nan_d, oor_d, stuck_d)
+
+
+def _stuck_frames(tm: np.ndarray, v: np.ndarray, after: float) -> np.ndarray:
+    """Per frame: stuck by the rule (value not NaN, equal to the previous frames' for more than
+    ``after`` seconds of frame time; a NaN frame ends a run)."""
+    nan = np.isnan(v)
+    new = np.ones(v.shape, bool)
+    if v.shape[0] > 1:
+        new[1:] = nan[:-1] | (v[1:] != v[:-1])
+    start = tm[np.maximum.accumulate(np.where(new, np.arange(v.shape[0]), 0))]
+    return ~nan & ((tm - start) > after)
+
+
+@dataclass
+class _MsgInfo:
+    timeout: float
+    bit: int
+    channels: tuple[str, ...]
+    required: bool
+    last_seen: float | None = None
+
+
+class ValidityTracker:
+    """`ValidityRule` evaluated live: message ages and channel health from decoded frames."""
+
+    def __init__(self, db: Any, channel_map: ChannelMap | None = None, config: ValidityConfig | None = None) -> None:
+        self.rule = rule = ValidityRule(db, channel_map, config)
+        self.config = rule.config
+        self._msgs: dict[str, _MsgInfo] = {}
+        self._limits: dict[str, tuple[float, float]] = {}
+        self._chan_msg: dict[str, str] = {}
+        watch: set[str] = set()
+        for m in rule.messages:
+            for ch, lim, w in zip(m.channels, m.limits, m.stuck):
+                self._chan_msg[ch] = m.name
+                self._limits[ch] = lim
+                if w:
+                    watch.add(ch)
+            self._msgs[m.name] = _MsgInfo(m.timeout, m.bit, m.channels, m.required)
+        self._stuck_watch = frozenset(watch)
+        self.reset()
+
     # -- state ----------------------------------------------------------
     def reset(self) -> None:
         """Forget everything seen (e.g. when a replay seeks)."""
@@ -183,7 +338,7 @@ class ValidityTracker:
             m.last_seen = None
         self._nan: set[str] = set()
         self._range_bad: set[str] = set()
-        self._last_raw: dict[str, Any] = {}
+        self._last_val: dict[str, float] = {}
         self._last_change: dict[str, float] = {}
         self._last_bus_error: float | None = None
         self.errors = 0  # frames update() could not use
@@ -208,16 +363,14 @@ class ValidityTracker:
             t = float(frame.timestamp)
             info.last_seen = t
             chans = frame.channels
-            raws = frame.raw
             for ch in info.channels:
                 if ch not in chans:
                     continue
                 v = chans[ch]
-                if math.isnan(v):
+                if math.isnan(v):  # SNA: not out of range, ends a stuck run (never "stuck")
                     self._nan.add(ch)
                     self._range_bad.discard(ch)
-                    self._last_change[ch] = t  # SNA is reported as NaN, not as stuck
-                    self._last_raw.pop(ch, None)
+                    self._last_val.pop(ch, None)
                     continue
                 self._nan.discard(ch)
                 lo, hi = self._limits[ch]
@@ -225,17 +378,15 @@ class ValidityTracker:
                     self._range_bad.discard(ch)
                 else:
                     self._range_bad.add(ch)
-                if ch in self._stuck_watch:
-                    raw = raws.get(ch, v)
-                    if ch not in self._last_raw or self._last_raw[ch] != raw:
-                        self._last_raw[ch] = raw
-                        self._last_change[ch] = t
+                if ch in self._stuck_watch and self._last_val.get(ch) != v:
+                    self._last_val[ch] = v
+                    self._last_change[ch] = t
         except Exception:  # noqa: BLE001 - never let a malformed frame stop the estimator
             self.errors += 1
 
     def status(self, now: float, lag: float = 0.0) -> ValidityStatus:
-        """Validity at time ``now`` (same clock as frame timestamps); ``lag`` >= 0 [s] is
-        taken off message ages (staleness only)."""
+        """The rule at time ``now`` (same clock as frame timestamps) over the frames fed so far;
+        ``lag`` >= 0 [s] is taken off message ages (staleness only)."""
         try:
             return self._status(float(now), float(lag))
         except Exception:  # noqa: BLE001 - fail safe: everything stale
@@ -270,7 +421,7 @@ class ValidityTracker:
             for ch in m.channels:
                 if (
                     ch in self._stuck_watch
-                    and ch in self._last_raw
+                    and ch in self._last_val
                     and m.last_seen - self._last_change[ch] > stuck_after
                 ):
                     stuck.add(ch)

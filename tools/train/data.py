@@ -9,6 +9,10 @@ Besides the model inputs each row carries what the losses and the baselines need
 fz_true (NaN when unlabelled), fz_basic (whole-vehicle model) and f_vert (the whole-car
 vertical balance sum_i Fz_i = m a_z + downforce, i.e. the sum of the basic model's loads,
 which has that sum by construction).
+
+``valid`` is the runtime's trust, not only finiteness: a row where the validity rule the live
+service and replay apply (`canio.validity.ValidityRule`: stale, SNA, out of range, stuck) flags a
+core channel is not a valid row, and an optional group it flags is absent (presence 0), as live.
 """
 
 from __future__ import annotations
@@ -18,12 +22,15 @@ import hashlib
 import json
 import os
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
 
 from fsae_wheelload import sensor_set as S
+from fsae_wheelload.canio.database import load_database
 from fsae_wheelload.canio.decode import decode_bulk, read_log
+from fsae_wheelload.canio.validity import ValidityRule
 from fsae_wheelload.errors import ConfigError
 from fsae_wheelload.features import GROUP_FEATURES, group_presence, model_inputs
 from fsae_wheelload.history import DEFAULT_LAGS
@@ -238,6 +245,28 @@ def drop_channels(decoded: dict, channels: tuple[str, ...]) -> dict:
     return out
 
 
+@lru_cache(maxsize=1)
+def _validity_rule() -> ValidityRule:
+    return ValidityRule(load_database())
+
+
+def trusted_rows(decoded: dict, w) -> dict[str, np.ndarray]:
+    """Channel -> (N,) True where the runtime's validity rule (`ValidityRule.rows`, the same
+    function replay uses; live evaluates it per frame) does not trust the channel at the row's
+    trigger: stale message, SNA, out of range, stuck."""
+    return _validity_rule().rows(decoded, w.t, w.clock_lag).invalid
+
+
+def untrusted_core(invalid: dict[str, np.ndarray], n: int) -> np.ndarray:
+    """(N,) True where a channel the model cannot do without (`sensor_set.MODEL_CORE`) is
+    untrusted: the runtime answers those rows with physics (or worse), so they are not valid rows."""
+    bad = np.zeros(n, bool)
+    for c in S.MODEL_CORE:
+        if c in invalid:
+            bad |= invalid[c]
+    return bad
+
+
 def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel, drop: tuple[str, ...] = (),
                    upright: bool = True) -> dict[str, np.ndarray]:
     """One log's rows. The log holds every channel; `drop` removes channels as a logger without them
@@ -249,12 +278,17 @@ def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel, drop: tu
     w = windows_from_streams(dec)
     if not upright:
         w = S.apply(w, S.SensorSet(S.MODEL_CORE, S.GROUPS["wheel_speed"] + ("steer_wheel",), "no upright"))
+    invalid = trusted_rows(dec, w)
     pres = group_presence(w)
+    for j, g in enumerate(S.MASK_GROUPS):  # a group the runtime would not trust is absent, as live
+        for c in S.GROUPS[g]:
+            if c in invalid:
+                pres[invalid[c], j] = 0.0
     mi = model_inputs(linkage, w, pres)
     fzb = basic.fz(w.accel, w.speed)
     truth = w.fz_true if w.fz_true is not None else np.full((w.n, 4), np.nan)
     return {"t": w.t, "features": mi.features, "dpc_now": mi.dpc_now, "dpc_prev": mi.dpc_prev, "fz_phys": mi.fz_phys,
-                "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid, "accel": w.accel, "gyro": w.gyro,
+                "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid & ~untrusted_core(invalid, w.n), "accel": w.accel, "gyro": w.gyro,
                 "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a, "upright_accel": w.upright_accel,
             "presence": pres}
 
