@@ -19,7 +19,7 @@ from fsae_wheelload.canio import (
     encode_sensor_frame,
     load_database,
 )
-from fsae_wheelload.canio.decode import decode_bulk
+from fsae_wheelload.canio.decode import DecodedMessage, decode_bulk
 from fsae_wheelload.canio.logs import LogArrays, arrays_to_messages, read_log, write_messages
 from fsae_wheelload.replay import row_validity
 from fsae_wheelload.window import trigger_timebase, windows_from_streams
@@ -357,3 +357,41 @@ def test_training_rows_use_the_same_rule(db, demo_arrays, tmp_path):
         core |= offline.invalid.get(c, np.zeros(win.n, bool))
     assert not (rows["valid"] & core).any()
     assert rows["valid"][(rel > 0.1) & (rel < 0.9)].all()  # the clean part stays valid
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_rule_live_equals_rows_random_streams(db, seed):
+    """Random streams (runs of equal values, NaN breaking runs, out-of-range values, gaps longer
+    than the timeouts, a required message that starts late, random lags): the per-frame tracker
+    and the vectorised rule agree at every frame."""
+    rng = np.random.default_rng(seed)
+    cfg = ValidityConfig(stuck_after_s=0.05, physical_limits={"damper_fl": (-0.01, 0.01), "accel_y": (-5.0, 5.0)})
+    vt = ValidityTracker(db, CMAP, cfg)
+    frames, cols = [], {}
+    for m, sample in INPUTS.items():
+        t, t_end = (0.3 if m == "ImuGyro" else 0.0), 2.0
+        ts, vals = [], {k: [] for k in sample}
+        cur = dict(sample)
+        while t < t_end:
+            t += rng.choice([0.002, 0.004, 0.05], p=[0.9, 0.08, 0.02]) + rng.uniform(0, 1e-4)  # gaps
+            for k in sample:
+                r = rng.random()
+                if r < 0.03:
+                    cur[k] = math.nan
+                elif r < 0.10:
+                    cur[k] = float(rng.choice([0.0, 0.005, 0.02, 7.0]))  # runs; some out of the limits
+            ts.append(t)
+            for k in sample:
+                vals[k].append(cur[k])
+            frames.append(DecodedFrame(m, 0, t, dict(cur)))
+        cols[m] = DecodedMessage(np.array(ts), {k: np.array(v) for k, v in vals.items()})
+    frames.sort(key=lambda f: f.timestamp)
+    t_q = np.array([f.timestamp for f in frames])
+    lag = rng.uniform(0, 0.02, t_q.shape)
+    flags = vt.rule.rows(cols, t_q, lag)
+    for i, f in enumerate(frames):
+        vt.update(f)
+        assert vt.status(f.timestamp, float(lag[i])) == flags.status(i), i
+    assert flags.stuck and any(v.any() for v in flags.stuck.values())
+    assert any(v.any() for v in flags.nan.values()) and any(v.any() for v in flags.out_of_range.values())
+    assert any(v.any() for v in flags.stale.values())
