@@ -41,8 +41,9 @@ from fsae_wheelload.physics.lut import LookupTable
 from fsae_wheelload.physics.vehicle import Vehicle
 from fsae_wheelload.window import windows_from_streams
 
-CACHE_VERSION = 4  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py); 4: 40 features
-#                   (wheel speed, upright accel), presence, upright variants
+CACHE_VERSION = 5  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py); 4: 40 features
+#                   (wheel speed, upright accel), presence, upright variants; 5: valid/presence from the
+#                   runtime's validity rule (stale, SNA, out of range, stuck: canio.validity.ValidityRule)
 ARRAYS = ("t", "features", "dpc_now", "dpc_prev", "fz_phys", "fz_basic", "f_vert", "fz_true", "valid",
           "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel", "presence")
 UPRIGHT = S.MASK_GROUPS.index("upright_accel")
