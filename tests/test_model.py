@@ -86,20 +86,53 @@ def test_kl_positive_and_zero_at_prior():
     assert abs(float(layer.kl())) < 1e-4
 
 
-def test_elbo_terms_present():
-    net = _net()
+def test_elbo_terms_each_follow_their_input():
+    """Each term of the negative ELBO responds to its own input and not to the others', and the
+    loss moves with each term (behaviour, not the constructor's sum re-added)."""
+    net = _net().eval()
     b = 16
     x = {k: torch.tensor(v, dtype=torch.float32) for k, v in _inputs(b).items()}
-    x["fz_true"] = x["fz_phys"] + 10.0
-    x["fz_prior"] = x["fz_phys"]
+    x["fz_prior"] = x["fz_phys"].clone()
     x["f_vert"] = x["fz_phys"].sum(-1)
     x["labelled"] = torch.arange(b) % 2 == 0
-    out = elbo_terms(net, x, 1000, PhysicsWeights([50.0] * 4, 100.0), torch.randn(1, b, net.n_noise),
-                     torch.randn(1, b, net.n_out))
-    for k in ("data", "physics", "kl", "loss"):
-        assert torch.isfinite(out[k]) and k in out
-    assert float(out["kl"]) > 0 and float(out["physics"]) > 0
-    assert float(out["loss"]) == pytest.approx(float(out["data"] + out["physics"] + out["kl"]), rel=1e-6)
+    noise, wnoise = torch.randn(1, b, net.n_noise), torch.randn(1, b, net.n_out)
+    phys = PhysicsWeights([50.0] * 4, 100.0)
+
+    def terms(n_train=1000, phys=phys, kl_weight=1.0, **change):
+        batch = {**x, **change}
+        with torch.no_grad():
+            out = elbo_terms(net, batch, n_train, phys, noise, wnoise, kl_weight)
+        return {k: float(out[k]) for k in ("data", "physics", "kl", "loss")}
+
+    with torch.no_grad():
+        fz = elbo_terms(net, {**x, "fz_true": x["fz_phys"]}, 1000, phys, noise, wnoise)["fz"]
+    # the physics targets at the prediction: any move away from them must cost
+    x["fz_prior"], x["f_vert"] = fz.clone(), fz.sum(-1)
+    base = terms(fz_true=fz + 5.0)
+    assert all(np.isfinite(v) for v in base.values())
+    assert base == terms(fz_true=fz + 5.0)  # deterministic given the noise: the differences below are real
+    # data: grows with the labelled error, ignores unlabelled rows' truth, zero without labels
+    far = terms(fz_true=fz + 300.0)
+    assert far["data"] > base["data"] + 1.0 and far["physics"] == base["physics"] and far["kl"] == base["kl"]
+    assert far["loss"] > base["loss"] + 1.0
+    unlab = fz + 5.0
+    unlab[~x["labelled"]] += 300.0
+    assert terms(fz_true=unlab)["data"] == pytest.approx(base["data"], rel=1e-6)
+    assert terms(fz_true=fz + 5.0, labelled=torch.zeros(b, dtype=torch.bool))["data"] == 0.0
+    # physics: grows when the physics prior Fz or the vertical balance moves away, zero without physics
+    off_prior = terms(fz_true=fz + 5.0, fz_prior=x["fz_prior"] + 200.0)
+    off_vert = terms(fz_true=fz + 5.0, f_vert=x["f_vert"] + 800.0)
+    for off in (off_prior, off_vert):
+        assert off["physics"] > base["physics"] + 1.0 and off["data"] == base["data"] and off["kl"] == base["kl"]
+        assert off["loss"] > base["loss"] + 1.0
+    assert terms(fz_true=fz + 5.0, phys=None)["physics"] == 0.0
+    # kl: the weights' divergence per training row (halves with twice the rows), scaled by kl_weight
+    assert base["kl"] > 0
+    assert terms(n_train=2000, fz_true=fz + 5.0)["kl"] == pytest.approx(base["kl"] / 2, rel=1e-5)
+    assert terms(kl_weight=0.0, fz_true=fz + 5.0)["kl"] == 0.0
+    with torch.no_grad():  # weights further from the prior: a larger divergence
+        net.out.w_mu.add_(2.0)
+    assert terms(fz_true=fz + 5.0)["kl"] > base["kl"]
 
 
 def test_export_parity_torch_vs_ort(onnx_file):
