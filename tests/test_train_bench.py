@@ -4,7 +4,6 @@ and `--quick` end to end on a tiny fake two-vehicle dataset."""
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import replace
 from pathlib import Path
 
@@ -57,12 +56,31 @@ def test_plan_covers_every_column_and_orders_dependencies():
     assert len(set(tasks)) == len(tasks)
 
 
-def test_budget_is_steps_not_a_clock():
-    """The bench's TrainConfig has no wall-clock cut-off; the cap and the convergence rule stop runs,
-    the same rule in the library's `fit` and in the bench's LSTM."""
+class _HourPerRead:
+    """A wall clock that moves an hour on every read: a run that read a time limit stops at once."""
+
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def time(self) -> float:
+        self.t += 3600.0
+        return self.t
+
+    perf_counter = time
+
+
+def test_budget_is_steps_not_a_clock(monkeypatch):
+    """The bench's runs are stopped by the step cap and the convergence rule, never by the clock:
+    under a clock that races ahead they run exactly as many steps (the same rule in the library's
+    `fit` and in the bench's LSTM); the library's own time limit does see that clock."""
+    from tools.train import train as T
+
+    clock = _HourPerRead()
+    monkeypatch.setattr(T, "time", clock)
+    monkeypatch.setattr(M, "time", clock)
     env = R.Env(budget=R.Budget(max_steps=30, eval_every=10, patience=100, batch=32, min_delta_rel=0.0))
     tc = M.train_config(env, 0)
-    assert getattr(tc, "max_minutes", math.inf) == math.inf and tc.max_steps == 30 and tc.batch == 32
+    assert tc.max_steps == 30 and tc.batch == 32
     tr = [_seg("t0", "train", 400, 0), _seg("t1", "train", 400, 1)]
     va = [_seg("v0", "val", 200, 2)]
     _, h = M.train_lstm(tr, va, tc)
@@ -73,6 +91,11 @@ def test_budget_is_steps_not_a_clock():
     assert h2["stopped"] == "early_stop" and h2["steps"] == 30
     _, hf = fit(default_config(), _fit_arrays(tr), _fit_arrays(va), tc2, progress=False)
     assert hf["stopped"] == "early_stop" and hf["steps"] == 30
+    _, hc = fit(default_config(), _fit_arrays(tr), _fit_arrays(va), tc, progress=False)
+    assert hc["stopped"] == "max_steps" and hc["steps"] == 30
+    # the control: a run that does set a time limit stops at its first evaluation under this clock
+    _, ht = fit(default_config(), _fit_arrays(tr), _fit_arrays(va), replace(tc, max_minutes=30.0), progress=False)
+    assert ht["stopped"] == "time_budget" and ht["steps"] == 10
 
 
 def _fit_arrays(segs) -> dict:
