@@ -164,23 +164,41 @@ def test_history_is_in_sample_order_and_nan_keeps_rows_off_model(rt_estimator, c
 
 
 def test_shipped_model_loads_without_torch_for_the_shipped_logger():
-    """models/fs_car: the ONNX file, vehicle and table go together, with onnxruntime alone (torch blocked),
-    and the model was trained for the shipped [logger] (no upright accelerometers)."""
+    """models/fs_car: the ONNX file, vehicle and table go together, with onnxruntime alone (torch
+    made impossible to import), the model was trained for the shipped logger (no upright
+    accelerometers), and it estimates the shipped demo log in MODEL mode."""
     import subprocess
     import sys
 
     code = (
         "import sys, json; sys.modules['torch'] = None\n"
+        "import numpy as np\n"
+        "from fsae_wheelload.canio.logs import LogArrays, read_log\n"
         "from fsae_wheelload.estimator import build_estimator\n"
-        "est = build_estimator('models/fs_car/vehicle.toml')\n"
+        "from fsae_wheelload.replay import replay_arrays\n"
+        "est = build_estimator('models/fs_car/vehicle.toml', lut_path='models/fs_car/hardpoints_lut.npz',\n"
+        "                    model_path='models/fs_car/damper_b_pinn.onnx', strict_model=True)\n"
         "m = est.model\n"
         "assert m is not None, est.model_unavailable_reason\n"
+        "a = read_log('models/fs_car/demo/autocross_demo.blf')\n"
+        "k = a.t < a.t[0] + 6.0\n"
+        "_, r = replay_arrays(LogArrays(*(x[k] for x in a)), est)\n"
         "assert 'torch' not in [k for k, v in sys.modules.items() if v is not None]\n"
-        "print(json.dumps({'req': m.sensor_set.required, 'opt': m.sensor_set.optional, 'lags': m.lags}))\n")
-    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120, check=False)
+        "ok = r.mode == 0\n"
+        "print(json.dumps({'req': m.sensor_set.required, 'opt': m.sensor_set.optional, 'lags': m.lags,\n"
+        "    'backend': r.backend_name, 'n': int(r.n), 'model_rows': int(ok.sum()),\n"
+        "    'finite': bool(np.isfinite(r.fz[ok]).all() and (r.sigma[ok] > 0).all()),\n"
+        "    'vs_physics_n': float(np.nanmax(np.abs(r.fz[ok] - r.physics_fz[ok]))),\n"
+        "    'total_n': float(np.median(r.fz[ok].sum(1)))}))\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300, check=False)
     assert r.returncode == 0, r.stderr[-2000:]
     import json
     d = json.loads(r.stdout.strip().splitlines()[-1])
     assert set(d["req"]) == set(S.MODEL_CORE)
     assert not any(c.startswith("upright_accel") for c in d["req"] + d["opt"])
     assert max(d["lags"]) >= 50  # >= 100 ms of history at 500 Hz
+    # 6 s of Dampers at 500 Hz; all but the history warm-up answered by the model
+    assert d["backend"] == "damper_b_pinn" and d["n"] >= 2900 and d["model_rows"] >= 0.95 * d["n"]
+    assert d["finite"] and d["vs_physics_n"] > 1.0  # the model's own answer, not the physics passed through
+    v = load_vehicle(ROOT / "models" / "fs_car" / "vehicle.toml")
+    assert 0.8 < d["total_n"] / (v.total_mass * 9.80665) < 1.5  # the car's weight plus its downforce
