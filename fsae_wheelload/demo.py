@@ -6,10 +6,8 @@ channel exactly as it would on ``can0``, and a reader decodes the estimates it s
 (plus the transducer truth in the log), prints a per-wheel table a few times a second and
 plots truth vs estimate at the end.
 
-The shipped log is ``models/fs_car/demo/autocross_demo.blf`` (from the simulator). Where
-it is missing, `synthetic_messages` makes a short plausible one: a slalom with braking and
-acceleration, whose damper travel is solved from the linkage statics so that the sensor
-frames and the transducer loads are consistent (plus road noise on the truth).
+The shipped log is ``models/fs_car/demo/autocross_demo.blf``, written by the simulator
+(``python -m tools.sim demo-log``); the runtime carries no test-data generator of its own.
 """
 
 from __future__ import annotations
@@ -18,6 +16,7 @@ import os
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,138 +26,22 @@ import numpy as np
 
 from .canio.database import load_database
 from .canio.decode import FrameDecoder
-from .canio.encode import encode_bulk
-from .canio.logs import arrays_to_messages, read_log, write_messages
+from .canio.logs import LogReadError, arrays_to_messages, read_log, write_messages
 from .canio.signals import ChannelMap
 from .estimator import Estimator
-from .features import sensor_state
 from .mode import EstimatorMode
-from .physics.basic import BasicModel
-from .physics.equilibrium import LinkageModel
-from .physics.vehicle import G
 from .service import EstimatorService, ServiceConfig, make_bus_factory
-from .window import DPC_DIM, SensorWindow
 
-__all__ = ["DemoResult", "demo_messages", "run_demo", "shipped_demo_log", "synthetic_messages", "write_log"]
+__all__ = ["DemoResult", "demo_messages", "messages_from_log", "require_demo_log", "run_demo", "shipped_demo_log", "write_log"]
 
 REPO = Path(__file__).resolve().parent.parent
 DEMO_LOG = REPO / "models" / "fs_car" / "demo" / "autocross_demo.blf"
 DEMO_VEHICLE = REPO / "models" / "fs_car" / "vehicle.toml"
-
-# message -> rate [Hz], phase offset [s] inside the period (distinct stamps, like a real bus)
-_RATES = {"Dampers": (500, 0.0002), "ImuAccel": (500, 0.0004), "ImuGyro": (500, 0.0006),
-          "Steering": (200, 0.0010), "WheelSpeeds": (200, 0.0020), "VehicleSpeed": (100, 0.0030),
-          "WheelForceTransducer": (500, 0.0008)}
+DEMO_LOG_COMMAND = "python -m tools.sim demo-log"  # tools/sim/generate.py demo_log
 
 
 def shipped_demo_log() -> Path | None:
     return DEMO_LOG if DEMO_LOG.is_file() else None
-
-
-def _manoeuvre(t: np.ndarray, seed: int) -> dict[str, np.ndarray]:
-    """Slalom + braking/acceleration cycle; SI channel values on the time grid ``t`` (noise-free)."""
-    speed = 13.0 + 4.0 * np.sin(2 * np.pi * t / 9.0) + 1.5 * np.sin(2 * np.pi * t / 3.7)
-    ax = np.gradient(speed, t) if t.size > 1 else np.zeros_like(t)
-    ay = 11.0 * np.sin(2 * np.pi * t / 4.5) * np.clip(speed / 13.0, 0, 1.5)
-    az = G + 0.6 * np.sin(2 * np.pi * 2.1 * t)
-    yaw = ay / np.maximum(speed, 1.0)
-    return {"speed": speed, "accel_x": ax, "accel_y": ay, "accel_z": az, "yaw_rate": yaw,
-            "roll_rate": 0.02 * np.gradient(ay, t) if t.size > 1 else 0 * t,
-            "pitch_rate": -0.01 * np.gradient(ax, t) if t.size > 1 else 0 * t,
-            # rack + (left) steers the wheels right on the FS car (arms behind the axle), so a
-            # left turn (a_y > 0) is a negative rack; the steering-wheel angle is ISO (+ left)
-            "rack": np.clip(-0.0016 * ay, -0.025, 0.025), "steer_wheel": np.clip(0.0016 * ay, -0.025, 0.025) / 0.0159}
-
-
-def _solve_dampers(linkage: LinkageModel, target: np.ndarray, man: dict[str, np.ndarray], iters: int = 5
-                   ) -> np.ndarray:
-    """Damper travel (N,4) whose quasi-static physics Fz equals ``target`` (diagonal Newton)."""
-    n = target.shape[0]
-    accel = np.stack([man["accel_x"], man["accel_y"], man["accel_z"]], -1)
-    x0, _ = linkage.static_state()
-    x = np.tile(x0, (n, 1))
-    lo, hi = linkage.lut.xd_min + 1e-4, linkage.lut.xd_max - 1e-4
-
-    def fz(xd: np.ndarray) -> np.ndarray:
-        w = _window(xd, np.zeros_like(xd), man, accel)
-        return linkage.fz(sensor_state(w))
-
-    h = 1e-4
-    for _ in range(iters):
-        f = fz(x)
-        jac = np.empty((n, 4, 4))
-        for i in range(4):  # full Jacobian: the anti-roll bar couples left and right
-            xp = x.copy()
-            xp[:, i] += h
-            jac[:, :, i] = (fz(xp) - f) / h
-        jac += np.eye(4) * 1.0  # keeps a lifted wheel's (zero) row solvable
-        step = np.linalg.solve(jac, (f - target)[..., None])[..., 0]
-        x = np.clip(x - np.clip(step, -0.005, 0.005), lo, hi)
-    return x
-
-
-def _window(x_d: np.ndarray, v_d: np.ndarray, man: dict[str, np.ndarray], accel: np.ndarray) -> SensorWindow:
-    n = x_d.shape[0]
-    return SensorWindow(
-        t=np.zeros(n), x_d=x_d, v_d=v_d, x_a=man["rack"], steer_wheel=np.zeros(n), accel=accel,
-        gyro=np.stack([man["roll_rate"], man["pitch_rate"], man["yaw_rate"]], -1), speed=man["speed"],
-        wheel_speed=np.zeros((n, 4)), upright_accel=np.full((n, 4), np.nan), dpc_prev=np.zeros((n, DPC_DIM)))
-
-
-def synthetic_messages(estimator: Estimator, duration: float = 30.0, *, seed: int = 0, t0: float = 0.0,
-                       db: Any = None, transducer: bool = True) -> list[can.Message]:
-    """A plausible FS-car log (sensor + transducer frames), sorted by timestamp."""
-    db = db if db is not None else load_database()
-    cmap: ChannelMap = estimator.channel_map
-    rng = np.random.default_rng(seed + 1)
-    lk = estimator.linkage
-    basic = BasicModel(estimator.vehicle, estimator.lut, linkage=lk)
-    # quasi-static solve on a 100 Hz grid, interpolated to the 500 Hz damper rate
-    tc = np.arange(0.0, duration + 0.02, 0.01)
-    man_c = _manoeuvre(tc, seed)
-    accel_c = np.stack([man_c["accel_x"], man_c["accel_y"], man_c["accel_z"]], -1)
-    xd_c = _solve_dampers(lk, basic.fz(accel_c, man_c["speed"]), man_c)
-    out: list[tuple[float, int, bytes]] = []
-
-    def grid(name: str) -> np.ndarray:
-        rate, ph = _RATES[name]
-        return np.arange(0.0, duration, 1.0 / rate) + ph
-
-    def add(name: str, t: np.ndarray, values: dict[str, Any]) -> None:
-        data = encode_bulk(db, name, cmap, values)
-        fid = db.get_message_by_name(name).frame_id
-        out.extend(zip((t + t0).tolist(), [fid] * len(t), [bytes(r) for r in data]))
-
-    td = grid("Dampers")
-    xd = np.stack([np.interp(td, tc, xd_c[:, i]) for i in range(4)], -1)
-    # unsprung "road" bounce: 14 Hz-ish, shows in the dampers and in the truth
-    ph = rng.uniform(0, 2 * np.pi, (3, 4))
-    road = sum(a * np.sin(2 * np.pi * f * td[:, None] + ph[k])
-               for k, (a, f) in enumerate(((0.0004, 2.3), (0.0002, 5.9), (0.00006, 12.7))))
-    xd = np.clip(xd + road, lk.lut.xd_min + 1e-4, lk.lut.xd_max - 1e-4)
-    vd = np.gradient(xd, td, axis=0)
-    man_d = _manoeuvre(td, seed)
-    accel_d = np.stack([man_d["accel_x"], man_d["accel_y"], man_d["accel_z"]], -1)
-    truth = lk.fz(sensor_state(_window(xd, vd, man_d, accel_d)))
-    truth = np.maximum(truth + 25.0 * rng.standard_normal(truth.shape), 0.0)
-    add("Dampers", td, {f"damper_{c}": xd[:, i] + 2e-5 * rng.standard_normal(td.size)
-                        for i, c in enumerate(("fl", "fr", "rl", "rr"))})
-    for name, chans, noise in (("ImuAccel", ("accel_x", "accel_y", "accel_z"), 0.05),
-                               ("ImuGyro", ("roll_rate", "pitch_rate", "yaw_rate"), 0.002),
-                               ("Steering", ("rack", "steer_wheel"), 5e-5), ("VehicleSpeed", ("speed",), 0.02)):
-        tt = grid(name)
-        m = _manoeuvre(tt, seed)
-        add(name, tt, {c: m[c] + noise * rng.standard_normal(tt.size) for c in chans})
-    tw = grid("WheelSpeeds")
-    sp = _manoeuvre(tw, seed)["speed"] / 0.2
-    add("WheelSpeeds", tw, {f"wheel_speed_{c}": sp for c in ("fl", "fr", "rl", "rr")})
-    if transducer:
-        tf = grid("WheelForceTransducer")
-        add("WheelForceTransducer", tf, {f"fz_true_{c}": np.interp(tf, td, truth[:, i])
-                                         for i, c in enumerate(("fl", "fr", "rl", "rr"))})
-    out.sort(key=lambda r: r[0])
-    return [can.Message(timestamp=ts, arbitration_id=fid, is_extended_id=False, dlc=8, data=d)
-            for ts, fid, d in out]
 
 
 def write_log(messages: list[can.Message], path: str | os.PathLike[str]) -> Path:
@@ -171,20 +54,19 @@ def messages_from_log(path: str | os.PathLike[str]) -> list[can.Message]:
     return arrays_to_messages(read_log(path))
 
 
-def demo_messages(estimator: Estimator, log: str | os.PathLike[str] | None = None, duration: float | None = None
-                  ) -> tuple[list[can.Message], str]:
-    """(frames, where they came from): ``log``, else the shipped demo log, else a synthetic one
-    (at most 120 s, written to a temporary BLF so it can be replayed too)."""
-    import tempfile
+def require_demo_log() -> Path:
+    """The shipped demo log; missing, an error naming the file and the command that rebuilds it."""
+    path = shipped_demo_log()
+    if path is None:
+        raise LogReadError(f"demo log {DEMO_LOG}: not found; rebuild it with `{DEMO_LOG_COMMAND}` "
+                           "(or play another log with --log PATH)")
+    return path
 
-    path = log if log is not None else shipped_demo_log()
-    if path is not None:
-        return messages_from_log(path), str(path)
-    dur = min(duration or 30.0, 120.0)
-    msgs = synthetic_messages(estimator, duration=dur)
-    tmp = Path(tempfile.mkdtemp(prefix="fsae-demo-")) / "synthetic_demo.blf"
-    write_log(msgs, tmp)
-    return msgs, f"shipped demo log not found: a {dur:g} s synthetic FS-car log ({tmp})"
+
+def demo_messages(log: str | os.PathLike[str] | None = None) -> tuple[list[can.Message], str]:
+    """(frames, where they came from): ``log``, else the shipped demo log (`require_demo_log`)."""
+    path = log if log is not None else require_demo_log()
+    return messages_from_log(path), str(path)
 
 
 # ---------------------------------------------------------------------- reader side
@@ -229,6 +111,9 @@ class DemoResult:
         return out
 
 
+_OUTPUT_MESSAGES = ("WheelLoadEstimate", "WheelLoadSigma", "EstimatorStatus")
+
+
 class _Reader(can.Listener):
     """Decodes what the service sends (and the transducer truth), as a dash logger would."""
 
@@ -238,6 +123,7 @@ class _Reader(can.Listener):
         self._sigma: list[float] | None = None
         self._fz: list[float] | None = None
         self._alive: int | None = None
+        self.output_frames = 0  # the service's frames received (estimate, sigma, status)
         self.lock = threading.Lock()
 
     def on_message_received(self, msg: can.Message) -> None:
@@ -246,6 +132,8 @@ class _Reader(can.Listener):
             return
         ch = f.channels
         with self.lock:
+            if f.message in _OUTPUT_MESSAGES:
+                self.output_frames += 1
             if f.message == "WheelLoadEstimate":
                 self._fz = [ch[f"FzEst{c}"] for c in ("FL", "FR", "RL", "RR")]
             elif f.message == "WheelLoadSigma":
@@ -291,6 +179,22 @@ def _table(r: DemoResult, elapsed: float, total: float, service: EstimatorServic
     lines.append(f"frames in {s.frames_in}  rejected {s.rejected}  dropped {s.dropped}  "
                  f"inference {s.inference_us_last} us")
     return "\n".join(lines)
+
+
+def _wait_while_moving(count: Callable[[], int], target: int | Callable[[], int], alive: Callable[[], bool],
+                       stall_s: float = 5.0) -> bool:
+    """Sleep until ``count() >= target``; give up when the count has not moved for ``stall_s`` or
+    ``alive()`` is false. True when the target was reached."""
+    goal = target if callable(target) else (lambda: target)
+    last, moved = count(), time.monotonic()
+    while count() < goal():
+        if not alive() or time.monotonic() - moved > stall_s:
+            return False
+        time.sleep(0.02)
+        now = count()
+        if now != last:
+            last, moved = now, time.monotonic()
+    return True
 
 
 def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float = 1.0, duration: float | None = None,
@@ -349,11 +253,10 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
                 out.flush()
                 shown_lines = text.count("\n") + 1
         # let the service work off its queue (a loaded machine falls behind at speed > 1), then
-        # let the last answers arrive at the reader
-        drain_until = time.monotonic() + 5.0
-        while service.stats.frames_in < len(messages) and time.monotonic() < drain_until and th.is_alive():
-            time.sleep(0.02)
-        time.sleep(0.2)
+        # let every answer it sent arrive at the reader: wait on the counts, not on a clock (a
+        # give-up only when nothing moved for `stall_s`)
+        _wait_while_moving(lambda: service.stats.frames_in, len(messages), th.is_alive)
+        _wait_while_moving(lambda: reader.output_frames, lambda: service.stats.sent, th.is_alive)
     except KeyboardInterrupt:
         out.write("interrupted\n")
     finally:

@@ -39,19 +39,31 @@ def rt_estimator():
     return build_estimator(FS_CAR, physics_only=True)
 
 
-@pytest.fixture(scope="session")
-def rt_messages(rt_estimator, rt_db):
-    """4 s of synthetic FS-car traffic (sensors + transducer), timestamps from 0."""
-    from fsae_wheelload.demo import synthetic_messages
+RT_SECONDS = 4.0
 
-    return synthetic_messages(rt_estimator, duration=4.0, seed=3, db=rt_db)
+
+@pytest.fixture(scope="session")
+def rt_messages():
+    """The first 4 s of the shipped demo log (the simulator's FS car: sensors, upright
+    accelerometers and the transducer truth), timestamps from 0."""
+    from fsae_wheelload.demo import DEMO_LOG, messages_from_log
+
+    msgs = messages_from_log(DEMO_LOG)
+    t0 = msgs[0].timestamp
+    out = []
+    for m in msgs:
+        if m.timestamp - t0 >= RT_SECONDS:
+            break
+        m.timestamp -= t0
+        out.append(m)
+    return out
 
 
 @pytest.fixture(scope="session")
 def rt_log(rt_messages, tmp_path_factory) -> Path:
-    from fsae_wheelload.demo import write_log
+    from fsae_wheelload.canio.logs import write_messages
 
-    return write_log(rt_messages, tmp_path_factory.mktemp("rt_logs") / "synthetic.blf")
+    return write_messages(rt_messages, tmp_path_factory.mktemp("rt_logs") / "demo_4s.blf")
 
 
 def free_port() -> int:

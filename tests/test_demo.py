@@ -2,10 +2,16 @@
 
 from __future__ import annotations
 
+import json
+import shutil
+
 import numpy as np
+import pytest
+from conftest import REPO
 
 from fsae_wheelload.cli import main
 from fsae_wheelload.demo import run_demo
+from fsae_wheelload.model import read_metadata
 
 
 def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
@@ -19,19 +25,59 @@ def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
                         deadline_s=2.0)
     sent = sum(m.timestamp <= rt_messages[0].timestamp + 2.0 for m in rt_messages)
     assert len(res.t) > 200 and res.crc_errors == 0 and res.counter_errors == 0
-    # every frame fed is accounted for: the demo waits for the service to work off its queue
+    # every frame fed is accounted for: the demo waits for the service to work off its queue,
+    # and every estimate the service sent reached the reader (the demo waits on those counts)
     assert svc.stats.frames_in == svc.stats.decoded + svc.stats.rejected == sent
+    assert svc.stats.send_errors == 0 and len(res.t) == svc.stats.estimates
     assert res.truth and "FL" in buf.getvalue()
     fz = np.array(res.fz)
     assert np.isfinite(fz[10:]).all()
     assert png.stat().st_size > 10_000
 
 
-def test_demo_cli_no_arguments_style(tmp_path, capsys):
-    assert main(["demo", "--speed", "2", "--duration", "2", "--plot", str(tmp_path / "d.png")]) == 0
-    out = capsys.readouterr().out
-    assert "estimates received" in out and ("physics only" in out or "ONNX model" in out)
-    assert (tmp_path / "d.png").is_file()
+def _demo_json(args, capsys) -> tuple[dict, str]:
+    assert main(["demo", "--speed", "2", "--duration", "2", "--json", *args]) == 0
+    cap = capsys.readouterr()
+    return json.loads(cap.out.strip().splitlines()[-1]), cap.err
+
+
+def test_demo_cli_serves_the_shipped_model(tmp_path, capsys):
+    """No --vehicle/--model: the shipped FS car with its shipped model, and the live answers are MODEL."""
+    d, err = _demo_json(["--plot", str(tmp_path / "d.png")], capsys)
+    assert d["backend"] == "damper_b_pinn" and "backend: ONNX model damper_b_pinn" in err
+    # every answer is MODEL once the model's history has filled (a loaded machine skips late triggers,
+    # so count the warm-up in triggers, not in answers)
+    warmup = max(json.loads(read_metadata(REPO / "models" / "fs_car" / "damper_b_pinn.onnx")["history_lags"])) + 2
+    modes = d["service"]["mode_counts"]
+    assert d["estimates_received"] > 0 and modes["MODEL"] > 0
+    assert sum(modes.values()) - modes["MODEL"] <= warmup, modes
+    assert d["plot"] == str(tmp_path / "d.png") and (tmp_path / "d.png").is_file()
+
+
+def test_demo_cli_without_a_model_says_physics_only(tmp_path, capsys):
+    """A vehicle directory without a model: the demo says so and no answer claims MODEL."""
+    for f in ("vehicle.toml", "hardpoints_lut.npz", "physics_band.json"):
+        shutil.copy(REPO / "models" / "fs_car" / f, tmp_path / f)
+    d, err = _demo_json(["--vehicle", str(tmp_path / "vehicle.toml"), "--no-plot"], capsys)
+    assert "backend: physics only" in err and d["backend"] != "damper_b_pinn"
+    modes = d["service"]["mode_counts"]
+    assert d["estimates_received"] > 0 and modes["MODEL"] == 0
+    assert sum(modes.values()) - modes["PHYSICS_FALLBACK"] <= 2, modes  # DEGRADED only before the first data
+
+
+def test_missing_demo_log_names_the_file_and_the_command_that_rebuilds_it(tmp_path, monkeypatch, capsys):
+    """The runtime has no synthetic fallback: a missing shipped log is a config error (exit 3)."""
+    import fsae_wheelload.demo as D
+    from tools.sim.__main__ import main as sim_main
+
+    gone = tmp_path / "autocross_demo.blf"
+    monkeypatch.setattr(D, "DEMO_LOG", gone)
+    assert main(["demo", "--no-plot", "--duration", "1"]) == 3
+    err = capsys.readouterr().err
+    assert str(gone) in err and D.DEMO_LOG_COMMAND in err
+    with pytest.raises(SystemExit) as e:  # the command named exists
+        sim_main(D.DEMO_LOG_COMMAND.split()[3:] + ["--help"])
+    assert e.value.code == 0
 
 
 def test_python_dash_m_cli_has_the_plugin_commands():

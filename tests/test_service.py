@@ -74,6 +74,10 @@ def test_virtual_loopback_equals_estimator(rt_estimator, rt_db, rt_messages):
             r = reader.recv(timeout=0.5)
             if r is not None and r.arbitration_id in OUT_IDS:
                 got.append(r)
+        # the frames after the last trigger are still being handled when its answer arrives:
+        # stop only once the service has taken every frame sent (a condition, not a sleep)
+        while svc.stats.frames_in < len(msgs) and time.monotonic() < deadline:
+            time.sleep(0.01)
     finally:
         svc.stop()
         th.join(10)

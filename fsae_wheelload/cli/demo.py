@@ -40,7 +40,7 @@ def do_demo(a: argparse.Namespace) -> int:
     est = build_estimator(a.vehicle or DEMO_VEHICLE, model_path=a.model, strict_model=True)
     say(f"backend: ONNX model {est.backend_name}" if est.model is not None
         else f"backend: physics only ({est.model_unavailable_reason})")
-    msgs, source = demo_messages(est, a.log, a.duration)
+    msgs, source = demo_messages(a.log)
     say(f"playing {source} at {a.speed:g}x real time on a python-can virtual bus")
     res, svc = run_demo(est, msgs, speed=a.speed, duration=a.duration, plot=plot, quiet=a.json)
     summary = res.summary(svc)

@@ -29,11 +29,12 @@ from tools.bench.bench_replay import machine
 
 def run_one(est, rate: float, background: float, seconds: float, chan: str, deadline_s: float = 0.004) -> dict:
     from fsae_wheelload.canio.database import load_database
-    from fsae_wheelload.demo import synthetic_messages
+    from fsae_wheelload.demo import demo_messages
     from fsae_wheelload.service import EstimatorService, ServiceConfig, make_bus_factory
 
     db = load_database()
-    src = synthetic_messages(est, duration=min(seconds, 20.0), seed=5, transducer=False)
+    src, _ = demo_messages()  # the shipped demo log's sensor frames, replayed in a loop below
+    src = [m for m in src if m.timestamp < src[0].timestamp + min(seconds, 20.0)]
     by_id: dict[int, list[can.Message]] = {}
     for m in src:
         by_id.setdefault(m.arbitration_id, []).append(m)

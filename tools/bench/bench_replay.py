@@ -13,7 +13,8 @@ own) because it is ~20x slower. Naive: ``for msg in can.LogReader(f): db.decode_
 with a 1-row estimate per Dampers frame, on the first ``--naive-frames`` frames. Each figure is
 the best of ``--repeat`` runs; frames/s is frames of the log per wall second. ``--mf4-frames``:
 both readers also on an .mf4 of the log's first frames (asammdf vs python-can's MF4Reader).
-The log is the synthetic FS-car log (fsae_wheelload.demo.synthetic_messages) looped to >= --frames.
+The log is the shipped demo log (models/fs_car/demo/autocross_demo.blf, 30 s of the simulator's
+FS car, ~3000 frames/s with the upright accelerometers and the transducer) looped to >= --frames.
 """
 
 from __future__ import annotations
@@ -45,14 +46,16 @@ def machine() -> str:
 
 
 def make_log(est, path: Path, frames: int, exact: bool = False) -> Path:
-    """The 40 s synthetic log repeated (shifted by 40 s each time) to >= ``frames`` frames
-    (``exact``: its first ``frames`` frames)."""
-    from fsae_wheelload.canio.logs import frames_to_arrays, write_frames
-    from fsae_wheelload.demo import synthetic_messages
+    """The shipped demo log repeated (each copy shifted by its whole seconds) to >= ``frames``
+    frames (``exact``: its first ``frames`` frames). ``est`` is unused (kept for callers)."""
+    from fsae_wheelload.canio.logs import read_log, write_frames
+    from fsae_wheelload.demo import require_demo_log
 
-    base = frames_to_arrays(synthetic_messages(est, duration=40.0, seed=7))
-    reps = -(-frames // base.t.size)
-    t = (base.t[None, :] + 40.0 * np.arange(reps)[:, None]).reshape(-1)
+    base = read_log(require_demo_log())
+    t = base.t - base.t[0]
+    span = float(np.ceil(t[-1] + 1e-3))
+    reps = -(-frames // t.size)
+    t = (t[None, :] + span * np.arange(reps)[:, None]).reshape(-1)
     k = frames if exact else t.size
     return write_frames(path, t[:k], np.tile(base.ids, reps)[:k], np.tile(base.data, (reps, 1))[:k])
 
