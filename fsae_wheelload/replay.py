@@ -23,7 +23,7 @@ import numpy as np
 
 from .calibration import CalRows, SelfCalConfig, SelfCalibration, estimate_calibrated
 from .canio.database import load_database
-from .canio.decode import DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
+from .canio.decode import FLAG_ERROR, DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
 from .canio.validity import ValidityConfig, ValidityTracker
 from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
@@ -65,11 +65,13 @@ def needed_messages(estimator: Estimator) -> list[str]:
 
 
 def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: ValidityTracker,
-                 estimator: Estimator | None = None, db: Any = None, lag: np.ndarray | None = None) -> RowValidity:
+                 estimator: Estimator | None = None, db: Any = None, lag: np.ndarray | None = None, *,
+                 bus_errors: np.ndarray | None = None) -> RowValidity:
     """The tracker's rule at the trigger times ``t`` (`ValidityRule.rows`); ``lag`` (the trigger
-    stream's backlog, `SensorWindow.clock_lag`) is taken off message ages, as live.
+    stream's backlog, `SensorWindow.clock_lag`) is taken off message ages, as live; ``bus_errors``
+    the log's error-frame times (BUS_ERROR, as the live service marks them).
     ``estimator`` and ``db`` are unused (the tracker holds the compiled rule); kept for callers."""
-    f = tracker.rule.rows(decoded, t, lag)
+    f = tracker.rule.rows(decoded, t, lag, bus_errors)
     return RowValidity(f.bitmask, f.invalid)
 
 
@@ -86,7 +88,9 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
     trigger = estimator.channel_map["damper_fl"].message
     win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger))
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
-    val = row_validity(decoded, win.t, tracker, estimator, db, win.clock_lag)
+    errs = np.sort(np.asarray(arrays.t, np.float64)[(np.asarray(arrays.flags) & FLAG_ERROR) != 0]) \
+        if getattr(arrays, "flags", None) is not None else None
+    val = row_validity(decoded, win.t, tracker, estimator, db, win.clock_lag, bus_errors=errs)
     estimator.reset()  # a new log is a new run: the model's history starts afresh
     return win, estimate_calibrated(estimator, selfcal, win, val, batch)[0]
 

@@ -20,7 +20,7 @@ from fsae_wheelload.canio import (
     load_database,
 )
 from fsae_wheelload.canio.decode import DecodedMessage, decode_bulk
-from fsae_wheelload.canio.logs import LogArrays, arrays_to_messages, read_log, write_messages
+from fsae_wheelload.canio.logs import FLAG_ERROR, LogArrays, arrays_to_messages, read_log, write_messages
 from fsae_wheelload.replay import row_validity
 from fsae_wheelload.window import trigger_timebase, windows_from_streams
 from fsae_wheelload.window_assembler import WindowAssembler
@@ -243,13 +243,16 @@ def _live_and_offline(arr, db, cfg=None):
     decoded = decode_bulk(arr.t, arr.ids, arr.data, arr.dlc, flags=arr.flags, db=db, channel_map=CMAP)
     win = windows_from_streams(decoded, timebase=trigger_timebase(db, "Dampers"))
     vt = ValidityTracker(db, CMAP, cfg)
-    offline = row_validity(decoded, win.t, vt, None, db, win.clock_lag)
-    flags = vt.rule.rows(decoded, win.t, win.clock_lag)
+    errs = arr.t[(arr.flags & FLAG_ERROR) != 0]
+    offline = row_validity(decoded, win.t, vt, None, db, win.clock_lag, bus_errors=errs)
+    flags = vt.rule.rows(decoded, win.t, win.clock_lag, errs)
     dec, asm = FrameDecoder(db, CMAP), WindowAssembler()
     live = []
     for m in arrays_to_messages(arr):
         fr = dec.decode(m)
         if fr is None:
+            if m.is_error_frame:  # as EstimatorService._rejected marks it
+                vt.mark_bus_error(m.timestamp)
             continue
         vt.update(fr)
         if asm.update(fr):
@@ -313,10 +316,18 @@ def _fault(kind, arr, db):
         _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 1.2), 0, 30000)
         cfg = ValidityConfig(physical_limits={"damper_fl": (-0.2, 0.2)})
         return arr, cfg, (1.0, 1.19), StaleBits.OUT_OF_RANGE
+    if kind == "bus_error":  # two error frames on the bus, 0.3 s apart (BUS_ERROR held 0.5 s after the last)
+        te = arr.t[0] + np.array([1.0, 1.3]) + 1e-4
+        n = te.shape[0]
+        extra = LogArrays(te, np.zeros(n, arr.ids.dtype), np.zeros((n, 8), np.uint8), np.zeros(n, arr.dlc.dtype),
+                          np.full(n, FLAG_ERROR, arr.flags.dtype))
+        order = np.argsort(np.concatenate([arr.t, te]), kind="stable")
+        arr = LogArrays(*(np.concatenate([a, b])[order] for a, b in zip(arr, extra)))
+        return arr, cfg, (1.001, 1.79), StaleBits.BUS_ERROR
     raise AssertionError(kind)
 
 
-@pytest.mark.parametrize("kind", ["silent", "sna", "stuck", "out_of_range"])
+@pytest.mark.parametrize("kind", ["silent", "sna", "stuck", "out_of_range", "bus_error"])
 def test_live_equals_offline_with_faults(db, demo_arrays, kind):
     arr, cfg, (a, b), bit = _fault(kind, _slice(demo_arrays, 3.0), db)
     live, offline, flags, win = _live_and_offline(arr, db, cfg)

@@ -177,7 +177,8 @@ class ValidityRule:
       where ``start`` is the timestamp of the first frame of the run of consecutive frames whose
       value equals ``v`` (a NaN frame ends a run);
     * ``invalid`` = the channels of stale messages, NaN, out of range and stuck channels; bits: the
-      stale messages' bits, NAN_INPUT, OUT_OF_RANGE, STUCK (BUS_ERROR is live-only: bus events).
+      stale messages' bits, NAN_INPUT, OUT_OF_RANGE, STUCK; BUS_ERROR while ``t - e <= bus_error_hold_s``
+      for the latest bus error ``e <= t`` (live: `ValidityTracker.mark_bus_error`; a log: its error frames).
 
     `ValidityTracker` evaluates it incrementally, per frame (pure Python, O(channels) a frame);
     `rows` evaluates it over a whole bulk-decoded log (numpy). tests/test_validity.py checks
@@ -232,9 +233,12 @@ class ValidityRule:
     def channels(self) -> tuple[str, ...]:
         return tuple(c for m in self.messages for c in m.channels)
 
-    def rows(self, decoded: Mapping[str, Any], t: np.ndarray, lag: np.ndarray | float | None = None) -> RowFlags:
+    def rows(self, decoded: Mapping[str, Any], t: np.ndarray, lag: np.ndarray | float | None = None,
+             bus_errors: np.ndarray | None = None) -> RowFlags:
         """The rule at every instant ``t`` (N,) of a bulk-decoded log (`decode_bulk`: per message
-        ``.t`` sorted and ``.channels``); ``lag`` (N,) or scalar, as `ValidityTracker.status`."""
+        ``.t`` sorted and ``.channels``); ``lag`` (N,) or scalar, as `ValidityTracker.status`;
+        ``bus_errors``: sorted times of the log's error frames (BUS_ERROR for ``bus_error_hold_s``
+        after each, as the live service marks them)."""
         t = np.asarray(t, np.float64).reshape(-1)
         tt = t if lag is None else t - np.asarray(lag, np.float64)
         n = t.shape[0]
@@ -288,6 +292,11 @@ class ValidityRule:
         bits |= np.where(any_of(nan_d), int(StaleBits.NAN_INPUT), 0)
         bits |= np.where(any_of(oor_d), int(StaleBits.OUT_OF_RANGE), 0)
         bits |= np.where(any_of(stuck_d), int(StaleBits.STUCK), 0)
+        te = np.zeros(0) if bus_errors is None else np.asarray(bus_errors, np.float64).reshape(-1)
+        if te.shape[0]:
+            k = np.searchsorted(te, t, side="right") - 1
+            d = t - te[np.clip(k, 0, None)]
+            bits |= np.where((k >= 0) & (d >= 0) & (d <= self.config.bus_error_hold_s), int(StaleBits.BUS_ERROR), 0)
         return RowFlags(bits, invalid, stale_d, absent_d, nan_d, oor_d, stuck_d)
 
 
