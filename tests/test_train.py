@@ -39,12 +39,13 @@ def test_tiny_training_reduces_loss():
 
 
 @pytest.mark.slow
-def test_cli_on_fake_dataset(tmp_path):
+def test_cli_on_a_small_simulated_dataset(tmp_path):
     from fsae_wheelload.model import read_metadata
+    from tools.sim.generate import small_dataset
     from tools.train.__main__ import main
-    from tools.train.fake import make_dataset
 
-    data = make_dataset(tmp_path / "sim", n_segments=6, seconds=3.0)
+    data = tmp_path / "sim"
+    small_dataset(data, n_segments=6, duration=3.0)
     out = tmp_path / "m.onnx"
     assert main(["--data", str(data), "--out", str(out), "--cache", str(tmp_path / "cache"), "--max-steps", "200",
                  "--no-progress", "--checkpoint", str(tmp_path / "ck.pt")]) == 0

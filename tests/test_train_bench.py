@@ -1,9 +1,8 @@
 """Accuracy bench: the plan, the step budget (not a clock), tuned ridge, cached resumable runs,
-and `--quick` end to end on a tiny fake two-vehicle dataset."""
+and `--quick` end to end on a tiny simulated two-vehicle dataset."""
 
 from __future__ import annotations
 
-import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -142,20 +141,17 @@ def test_drop_channels_removes_a_sensor_set():
 
 
 @pytest.fixture(scope="module")
-def fake_two_cars(tmp_path_factory) -> Path:
-    from tools.train.fake import make_dataset
-    root = tmp_path_factory.mktemp("fake")
+def sim_two_cars(tmp_path_factory) -> Path:
+    """Six 2 s simulated segments of each of two cars (`tools.sim.generate.small_dataset`)."""
+    from tools.sim.generate import small_dataset
+    root = tmp_path_factory.mktemp("sim")
     for car, seed in (("fs_car", 0), ("compact", 50)):
-        make_dataset(root / car, f"models/{car}/vehicle.toml", n_segments=6, seconds=2.0, seed=seed)
-        for mf in (root / car).rglob("manifest.json"):
-            m = json.loads(mf.read_text())
-            m.update(vehicle=car, name=f"{car}/{m['name']}")
-            mf.write_text(json.dumps(m))
+        small_dataset(root, f"models/{car}/vehicle.toml", n_segments=6, duration=2.0, seed=seed)
     return root
 
 
-def test_run_one_is_cached_and_deterministic(fake_two_cars, tmp_path):
-    env = R.Env(data=str(fake_two_cars), cache=str(tmp_path / "cache"), runs=str(tmp_path / "runs"),
+def test_run_one_is_cached_and_deterministic(sim_two_cars, tmp_path):
+    env = R.Env(data=str(sim_two_cars), cache=str(tmp_path / "cache"), runs=str(tmp_path / "runs"),
                 budget=replace(A.QUICK, max_steps=40), vehicles=("fs_car", "compact"))
     a = R.run_one("det", 0, "fs_car@no_upright", env)
     assert not a.info["cached"] and a.info["steps"] <= a.info["cap"] == 40
@@ -170,8 +166,8 @@ def test_run_one_is_cached_and_deterministic(fake_two_cars, tmp_path):
     assert np.array_equal(lovo.mean, own.mean)
 
 
-def test_quick_bench_end_to_end_and_resume(fake_two_cars, tmp_path, capsys):
-    args = ["--quick", "--data", str(fake_two_cars), "--vehicles", "fs_car,compact", "--jobs", "1",
+def test_quick_bench_end_to_end_and_resume(sim_two_cars, tmp_path, capsys):
+    args = ["--quick", "--data", str(sim_two_cars), "--vehicles", "fs_car,compact", "--jobs", "1",
             "--cache", str(tmp_path / "cache"), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "r.md"),
             "--img", str(tmp_path / "img"), "--steps", "40", "--seeds", "0,1"]
     (tmp_path / "r.md").write_text("# old\n\n## Accuracy, FS car\n\nold table\n\n## Self-calibration (other tool)\n\n"

@@ -331,6 +331,30 @@ def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | N
     return index
 
 
+SMALL_SCENARIOS = ("autocross", "slalom", "braking_in_turn", "double_lane_change")
+
+
+def small_dataset(out: Path, vehicle: str = "models/fs_car/vehicle.toml", n_segments: int = 6,
+                  duration: float = 3.0, seed: int = 0, fmt: str = "blf") -> list[dict]:
+    """A handful of short simulated segments of one vehicle, for tests and smoke runs of the
+    training tools (the same files as `build_dataset`: CAN log + truth.npz + manifest.json).
+
+    Splits: the last four segments val, val, test, test, the rest train; every third train
+    segment has no transducer frames (unlabelled). Segments are named ``<vehicle>/seg<i>``.
+    One batch: `simulate` needs one vehicle and one duration."""
+    out = Path(out)
+    if n_segments < 1:
+        raise ValueError(f"small_dataset: n_segments must be >= 1, got {n_segments}")
+    car = Path(vehicle).parent.name
+    splits = (["train"] * max(0, n_segments - 4) + ["val", "val", "test", "test"])[-n_segments:]
+    segs = [Segment(vehicle, SMALL_SCENARIOS[i % len(SMALL_SCENARIOS)], STYLES[i % len(STYLES)], seed + i, duration,
+                    name=f"{car}/seg{i:03d}", split=sp) for i, sp in enumerate(splits)]
+    sim, truths = simulate(segs)
+    version = code_version()
+    return [write_segment(out / s.name, s, sim, tr, fmt, include_wft=not (s.split == "train" and i % 3 == 2),
+                          version=version) for i, (s, tr) in enumerate(zip(segs, truths))]
+
+
 DEMO_DIR = REPO / "models" / "fs_car" / "demo"
 
 
