@@ -19,11 +19,14 @@ def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
 
     buf = io.StringIO()
     png = tmp_path / "demo.png"
-    # a loose deadline: this checks what the demo collects, not how fast a shared CI machine is
-    # (at the demo's 50 ms a loaded 2-core runner shed all but ~190 of the 1000 triggers once)
+    # no deadline to speak of (30 s): this checks what the demo collects, not how fast a shared CI
+    # machine is (at the demo's 50 ms a loaded 2-core runner shed all but ~190 of the 1000 triggers
+    # once, and at 2 s it still could): every trigger is answered
     res, svc = run_demo(rt_estimator, rt_messages, speed=2.0, duration=2.0, plot=png, out=buf, refresh_s=0.1,
-                        deadline_s=2.0)
+                        deadline_s=30.0)
     sent = sum(m.timestamp <= rt_messages[0].timestamp + 2.0 for m in rt_messages)
+    n_trig = sum(m.timestamp <= rt_messages[0].timestamp + 2.0 and m.arbitration_id == 256 for m in rt_messages)
+    assert svc.stats.dropped == 0 and svc.stats.estimates == svc.stats.triggers == n_trig
     assert len(res.t) > 200 and res.crc_errors == 0 and res.counter_errors == 0
     # every frame fed is accounted for: the demo waits for the service to work off its queue,
     # and every estimate the service sent reached the reader (the demo waits on those counts)
