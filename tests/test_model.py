@@ -129,7 +129,9 @@ def test_elbo_terms_each_follow_their_input():
     # kl: the weights' divergence per training row (halves with twice the rows), scaled by kl_weight
     assert base["kl"] > 0
     assert terms(n_train=2000, fz_true=fz + 5.0)["kl"] == pytest.approx(base["kl"] / 2, rel=1e-5)
-    assert terms(kl_weight=0.0, fz_true=fz + 5.0)["kl"] == 0.0
+    no_kl = terms(kl_weight=0.0, fz_true=fz + 5.0)
+    assert no_kl["kl"] == 0.0 and no_kl["loss"] < base["loss"]
+    assert no_kl["data"] == base["data"] and no_kl["physics"] == base["physics"]
     with torch.no_grad():  # weights further from the prior: a larger divergence
         net.out.w_mu.add_(2.0)
     assert terms(fz_true=fz + 5.0)["kl"] > base["kl"]
