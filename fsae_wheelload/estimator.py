@@ -179,6 +179,7 @@ class Estimator:
         self.fused, self.fused_reason = (None, "disabled") if fused is False else (
             (fused, None) if fused is not None else _find_fused(self.model, vehicle, lut))
         self.fused_rows = 0  # triggers answered by the fused fast path
+        self.fused_batch_rows = 0  # batch rows (replay) run through the fused graph
         self.fused_errors = 0
         t = self.lut
         self._range = ([float(a) for a in t.xd_min], [float(b) for b in t.xd_max], float(t.xa_min[0]),
@@ -194,6 +195,8 @@ class Estimator:
         if self.fused is not None and (self.history is None or tuple(self.fused.lags) != tuple(self.history.lags)):
             self.fused, self.fused_reason = None, (f"{self.fused.path}: history lags {list(self.fused.lags)} differ "
                                                    f"from the model's {list(lags or ())}: re-export it")
+        if self.fused is not None:
+            self.fused.bind_ring(self.history.ring)
         # The fused row's presence-mask input: groups the sensor set has (optional or required), less the
         # ones the tracker flags (per trigger); required groups must be present for a MODEL row.
         self._mask_groups = [(j, frozenset(S.GROUPS[g])) for j, g in enumerate(S.MASK_GROUPS)
@@ -252,9 +255,9 @@ class Estimator:
         graph's model_valid, then the rule's exact bounds on damper and rack travel), every group
         the model requires present, finite output with sigma >= 0. Then mode MODEL and stale bits
         = the tracker's bitmask (+ ENVELOPE where the graph blended toward physics), as `estimate`
-        gives, and the row's features go to the history ring; anything else (the run's first row,
-        NaN, stale, out of range, a failing graph) goes through the reference path unchanged,
-        which pushes its own row.
+        gives, and the row's features go to the history ring; anything else (NaN, stale, out of range, a failing graph) goes through the reference path unchanged,
+        which pushes its own row. The graph reads the history ring in place (bound by reference)
+        at this row's lag rows, the row itself included (a run's first row: every lag).
         """
         if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
             return None
@@ -268,8 +271,9 @@ class Estimator:
 
     def _fused_row(self, f: Any, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:
         h = self.history
-        if h is None or not h.past_into(f.past[0]):  # a run's first row: its lagged rows are itself
-            return None
+        if f.ring is not h.ring:  # another estimator's ring was bound to this graph (a shared FusedGraph)
+            f.bind_ring(h.ring)
+        h.lag_index_into(f.lag_idx[0])
         if status is None or not status.invalid_channels:
             f.mask[:] = self._mask_base
         else:  # sensor_set.presence: a group the tracker flags is absent (the graph adds the finiteness test)
@@ -317,20 +321,37 @@ class Estimator:
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
 
-    def _fused_batch(self, w: SensorWindow, chunk: int = 1024) -> dict[str, np.ndarray] | None:
+    def _fused_batch(self, w: SensorWindow, mask: np.ndarray, chunk: int = 1024) -> dict[str, np.ndarray] | None:
         """FUSED_OUTPUTS for every row of ``w`` (chunks keep the K x rows activations in cache),
-        or None if the graph raised (then the reference path answers)."""
+        or None if the graph raised (then the reference path answers). Each chunk sees the run's
+        earlier rows (the history ring, then the earlier chunks' features); the batch's features
+        are pushed to the history only when every chunk ran."""
         from .fused import sensor_rows
 
+        h = self.history
         try:
             x = sensor_rows(w)
             p = np.asarray(w.dpc_prev, np.float64)
-            parts = [self.fused.run(x[i:i + chunk], p[i:i + chunk]) for i in range(0, w.n, chunk)]
-            return {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
+            tail = h.tail()
+            t0 = h.count
+            lags = h.lags
+            parts = []
+            for i in range(0, w.n, chunk):
+                m = min(chunk, w.n - i)
+                t = t0 + i + np.arange(m)
+                base = t0 + i - tail.shape[0]  # run index of tail[0]
+                idx = np.maximum(t[:, None] - lags[None, :], 0) - base
+                q = self.fused.run(x[i:i + m], p[i:i + m], mask[i:i + m], tail, idx)
+                parts.append(q)
+                tail = np.concatenate([tail, q["features"]])[-h.depth:] if h.depth else tail[:0]
+            out = {k: np.concatenate([q[k] for q in parts]) for k in parts[0]}
         except Exception as e:  # noqa: BLE001 - never fatal: the reference path is still there
             self.fused_errors += 1
             self._log_model(f"fused graph {self.fused.path} raised ({type(e).__name__}: {e}); reference path")
             return None
+        h.push(out["features"])
+        self.fused_batch_rows += w.n
+        return out
 
     def estimate(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None = None
                  ) -> EstimateResult:
@@ -376,10 +397,11 @@ class Estimator:
         all_ok = corner_ok.all(1)
 
         # physics (never sees NaN: features.sensor_state substitutes them)
-        fused_out = self._fused_batch(window) if n > 1 and self.fused is not None and self.model is not None \
-            and self.history is None else None  # batches with history: the reference path (left for now)
+        fused_out = None
         try:
             mask = S.presence(window, self.sensor_set, invalid)
+            if n > 1 and self.fused is not None and self.model is not None:
+                fused_out = self._fused_batch(window, mask)
             if fused_out is not None:  # the same graph in large batches: physics and model in one pass
                 inputs = ModelInputs(np.empty((n, 0)), np.empty((n, 0)), window.dpc_prev,
                                      fused_out["fz_phys"].astype(np.float64), fused_out["model_valid"], mask)
@@ -394,7 +416,7 @@ class Estimator:
             self.physics_errors += 1
             log.debug("physics failed: %s", e)
             inputs = None
-            if self.history is not None:  # keep the history in step with the samples
+            if self.history is not None and fused_out is None:  # keep the history in step with the samples
                 self.history.push(np.full((n, N_FEATURES), np.nan))
             phys_fz = phys_sig = np.full((n, 4), np.nan)
             corner_ok = np.zeros((n, 4), bool)
@@ -421,6 +443,7 @@ class Estimator:
             if want.any():
                 self._envelope = None
                 if fused_out is not None:
+                    self._envelope = fused_out["blend"][want] > 0
                     mu = fused_out["fz_mean"][want].astype(np.float64)
                     sd = fused_out["fz_sigma"][want].astype(np.float64)
                     ok = np.isfinite(mu).all(1) & np.isfinite(sd).all(1) & (sd >= 0).all(1)
@@ -473,7 +496,8 @@ class Estimator:
                 "model_bad_output": self.model_bad_output, "last_model_error": self.last_model_error,
                 "model_unavailable_reason": self.model_unavailable_reason,
                 "fused": str(self.fused.path) if self.fused is not None else None, "fused_reason": self.fused_reason,
-                "fused_rows": self.fused_rows, "fused_errors": self.fused_errors}
+                "fused_rows": self.fused_rows, "fused_batch_rows": self.fused_batch_rows,
+                "fused_errors": self.fused_errors}
 
 
 def _find_fused(model: Backend | None, vehicle: Vehicle, lut: LookupTable) -> tuple[Any, str | None]:

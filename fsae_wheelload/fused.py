@@ -11,8 +11,10 @@ Graph inputs  : ``sensors`` (B, len(SENSOR_NAMES)) float64 raw SI, NaN where mis
                 ``dpc_prev`` (B, DPC_DIM) float64, the DPC state of the previous trigger;
                 ``mask`` (B, len(MASK_GROUPS)) float32, 1 where the sensor set has the optional
                 group and the validity tracker does not flag it (the graph adds the finiteness
-                test of `sensor_set.presence`); ``past`` (B, L-1, N_FEATURES) float32, the feature
-                rows at the model's history lags[1:] (`History.past_into`).
+                test of `sensor_set.presence`); ``ring`` (P, N_FEATURES) float32, earlier feature
+                rows of the run (live: the `History` ring itself, bound by reference); ``lag_idx``
+                (B, L) int64, the row of [ring; this batch's features] at each history lag
+                (`History.lag_index_into`; a batch's rows see the batch's own earlier rows).
 Graph outputs : ``fz_mean``, ``fz_sigma`` (B,4) the model (clamped >= 0, blended toward physics
                 outside the training envelope, like OnnxBackend); ``fz_phys`` (B,4) the physics Fz
                 (NaN inputs replaced as `features.sensor_state` does); ``in_range`` (B,4) bool;
@@ -38,14 +40,14 @@ import numpy as np
 
 from .window import CORNERS
 
-FUSED_FORMAT_VERSION = 2  # 2: history (past) + presence mask inputs, features/presence/blend outputs
+FUSED_FORMAT_VERSION = 2  # 2: history (ring, lag_idx) + presence mask inputs, features/presence/blend outputs
 SENSOR_NAMES: tuple[str, ...] = (
     tuple(f"x_d_{c}" for c in CORNERS) + tuple(f"v_d_{c}" for c in CORNERS) + ("x_a",)
     + ("accel_x", "accel_y", "accel_z", "roll_rate", "pitch_rate", "yaw_rate", "speed")
     + tuple(f"upright_accel_{c}" for c in CORNERS) + tuple(f"wheel_speed_{c}" for c in CORNERS)
 )
 N_SENSORS = len(SENSOR_NAMES)
-FUSED_INPUTS = ("sensors", "dpc_prev", "mask", "past")
+FUSED_INPUTS = ("sensors", "dpc_prev", "mask", "ring", "lag_idx")
 FUSED_OUTPUTS = ("fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid", "features", "presence", "blend")
 
 
@@ -70,8 +72,8 @@ class FusedGraph:
     """The fused ONNX file run with onnxruntime: ``run`` for batches, ``run_row`` for one trigger.
 
     ``run_row`` reads the preallocated buffers ``sensors`` (1, N_SENSORS) float64, ``dpc_prev``
-    (1, DPC_DIM) float64, ``mask`` (1, G) float32 and ``past`` (1, L-1, N_FEATURES) float32 - the
-    caller writes them in place - and writes the outputs into preallocated arrays through an
+    (1, DPC_DIM) float64, ``mask`` (1, G) float32, ``lag_idx`` (1, L) int64 - the caller writes them
+    in place - and the History ring given to `bind_ring` (by reference), and writes the outputs into preallocated arrays through an
     IOBinding: no feed dict, no allocation per trigger. ``lock`` guards those buffers: a caller
     that cannot take it at once uses its other path. Any mismatch with the runtime (format,
     sensor layout, feature order, mask groups, history lags, vehicle, table, the network file it
@@ -129,7 +131,8 @@ class FusedGraph:
         self.sensors = np.zeros((1, N_SENSORS))
         self.dpc_prev = np.zeros((1, DPC_DIM))
         self.mask = np.zeros((1, g), np.float32)
-        self.past = np.zeros((1, len(self.lags) - 1, N_FEATURES), np.float32)
+        self.lag_idx = np.zeros((1, len(self.lags)), np.int64)
+        self.ring: np.ndarray | None = None  # bind_ring
         self.out = {n: np.zeros((1, 4), np.float32) for n in ("fz_mean", "fz_sigma", "fz_phys")}
         self.out["in_range"] = np.zeros((1, 4), bool)
         self.out["model_valid"] = np.zeros(1, bool)
@@ -137,20 +140,29 @@ class FusedGraph:
         self.out["presence"] = np.zeros((1, g), np.float32)
         self.out["blend"] = np.zeros(1, np.float32)
         b = self.sess.io_binding()
-        for n in FUSED_INPUTS:  # bound by reference: the buffers are written in place
+        for n in ("sensors", "dpc_prev", "mask", "lag_idx"):  # bound by reference: written in place
             b.bind_cpu_input(n, getattr(self, n))
         for n, a in self.out.items():
             b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
         self._binding = b
         self.lock = threading.Lock()  # the buffers are one trigger's: the estimator holds it around fill + run + read
 
-    def run(self, sensors: np.ndarray, dpc_prev: np.ndarray, mask: np.ndarray, past: np.ndarray
-            ) -> dict[str, np.ndarray]:
-        """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64, (N, G), (N, L-1, F) float32 rows."""
+    def bind_ring(self, ring: np.ndarray) -> None:
+        """Bind the History ring (size, F) float32 as the ``ring`` input of `run_row`, by reference."""
+        if ring.dtype != np.float32 or not ring.flags.c_contiguous:
+            raise ValueError("the history ring must be C-contiguous float32")
+        self._binding.bind_cpu_input("ring", ring)
+        self.ring = ring
+
+    def run(self, sensors: np.ndarray, dpc_prev: np.ndarray, mask: np.ndarray, ring: np.ndarray,
+            lag_idx: np.ndarray) -> dict[str, np.ndarray]:
+        """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64, (N, G) float32 rows, the
+        run's earlier rows (P, F) float32 and (N, L) int64 lag rows of [ring; these rows]."""
         out = self.sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
                                    "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64),
                                    "mask": np.ascontiguousarray(mask, np.float32),
-                                   "past": np.ascontiguousarray(past, np.float32)})
+                                   "ring": np.ascontiguousarray(ring, np.float32),
+                                   "lag_idx": np.ascontiguousarray(lag_idx, np.int64)})
         return dict(zip(FUSED_OUTPUTS, out))
 
     def run_row(self) -> dict[str, np.ndarray]:

@@ -48,6 +48,7 @@ class History:
         self._ring = np.zeros((self.size, self.n_features), np.float32)
         self._out1 = np.zeros((1, self.lags.size, self.n_features), np.float32)
         self._count = 0  # rows pushed since reset
+        self._lag_list = [int(k) for k in self.lags]
 
     def reset(self) -> None:
         self._count = 0
@@ -56,19 +57,26 @@ class History:
     def count(self) -> int:
         return self._count
 
-    def past_into(self, out: np.ndarray) -> bool:
-        """Write the rows the next `push` of one row will see at ``lags[1:]`` into ``out``
-        (L-1, F) without pushing; False (``out`` untouched) at a run's first row, whose lagged
-        rows are the row itself. The fused per-trigger graph reads its history this way, then
-        `append`s the row it computed."""
-        t = self._count
-        if t == 0:
-            return False
-        np.take(self._ring, np.maximum(t - self.lags[1:], 0) % self.size, axis=0, out=out)
-        return True
+    @property
+    def ring(self) -> np.ndarray:
+        """The ring itself (size, F), never reallocated: the fused graph binds it by reference."""
+        return self._ring
+
+    def lag_index_into(self, out: np.ndarray) -> None:
+        """For the next row (before it is pushed): the row of [ring; that row] at each lag -> ``out`` (L,)
+        int64; the row itself is index ``size`` (and, at a run's first row, every lag: edge padding)."""
+        t, s = self._count, self.size
+        for j, k in enumerate(self._lag_list):
+            r = t - k if t > k else 0
+            out[j] = s if r == t else r % s
+
+    def tail(self) -> np.ndarray:
+        """The last min(count, depth) rows pushed, oldest first (a copy): rows count - len .. count - 1."""
+        keep = min(self._count, self.depth)
+        return self._ring[np.arange(self._count - keep, self._count) % self.size]
 
     def append(self, row: np.ndarray) -> None:
-        """`push` of one (F,) row without building its (1, L, F) output."""
+        """`push` of one (F,) row without building its (1, L, F) output (the fused row path)."""
         t = self._count
         self._ring[t % self.size] = row
         self._count = t + 1

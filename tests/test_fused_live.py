@@ -143,21 +143,24 @@ def test_fast_path_keeps_the_rule_model_v2(case, pair, rt_db, rt_messages):
         assert any(e for e, r in zip(env, a) if int(r.mode[0]) == int(EstimatorMode.MODEL))
 
 
-def test_first_row_of_a_run_takes_the_reference_path(pair, rt_db, rt_messages):
-    """The run's first row has no past rows (its lagged rows are itself): the reference path answers
-    it and fills the history ring; the next trigger reads the ring and takes the fused graph."""
-    fast, _ = pair
+def test_first_rows_of_a_run(pair, rt_db, rt_messages):
+    """A run's first row (every lag is the row itself: edge padding) and the rows before the deepest
+    lag take the fused graph too, with the reference path's answer; the ring counts every row."""
+    fast, ref = pair
+    msgs = [m for m in rt_messages if 0.9 <= m.timestamp < 1.1]
     svc = EstimatorService(fast, db=rt_db)
-    for m in [m for m in rt_messages if 0.9 <= m.timestamp < 1.1]:
+    for m in msgs:
         svc.handle(m)
     win = svc.assembler.window()
     st = svc.tracker.status(float(win.t[0]))
     fast.reset()
+    ref.reset()
     n0 = fast.fused_rows
-    r0 = fast.estimate(win, st)
-    assert fast.fused_rows == n0 and fast.history.count == 1 and int(r0.mode[0]) == int(EstimatorMode.MODEL)
-    r1 = fast.estimate(win, st)
-    assert fast.fused_rows == n0 + 1 and fast.history.count == 2 and int(r1.mode[0]) == int(EstimatorMode.MODEL)
+    for k in range(3):
+        a, b = fast.estimate(win, st), ref.estimate(win, st)
+        assert fast.fused_rows == n0 + k + 1 and fast.history.count == ref.history.count == k + 1
+        _compare([a], [b])
+        assert int(a.mode[0]) == int(EstimatorMode.MODEL)
 
 
 def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
@@ -181,10 +184,8 @@ def test_stale_fused_file_is_refused(tmp_path, rt_estimator):
 
 
 def test_batch_path_keeps_the_rule(pair):
-    """Replay-sized batches of a history model take the reference path (a batch row's past rows are
-    the batch's own earlier rows, which the per-row graph cannot see): no fused row, no fused error,
-    the same modes, stale bits (ENVELOPE included: the blend is noise-free) and physics Fz as the
-    reference estimator; the model numbers differ only by the MC draws (fresh draws vs the bank)."""
+    """Replay-sized batches through the same graph (each row's history from the ring and the batch's
+    own earlier rows, across chunk and batch boundaries): rule and numbers as the reference path."""
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.canio.decode import decode_bulk
     from fsae_wheelload.canio.logs import read_log
@@ -205,18 +206,21 @@ def test_batch_path_keeps_the_rule(pair):
     val = RowValidity(np.where(invalid["accel_y"], int(StaleBits.IMU_ACCEL), 0), invalid)
     assert fast.history is not None
     for v in (None, val):
-        errs0, rows0 = fast.fused_errors, fast.fused_rows
+        errs0, batch0 = fast.fused_errors, fast.fused_batch_rows
         fast.reset()
         ref.reset()
         a_res = fast.estimate_batched(w, v, batch=1500)
         b_res = ref.estimate_batched(w, v, batch=1500)
-        assert fast.fused_errors == errs0 and fast.fused_rows == rows0
+        assert fast.fused_errors == errs0 and fast.fused_batch_rows - batch0 == w.n
+        assert fast.history.count == ref.history.count == w.n
         np.testing.assert_array_equal(a_res.mode, b_res.mode)
         np.testing.assert_array_equal(a_res.stale_bits, b_res.stale_bits)
         assert len(set(a_res.mode.tolist())) >= 3
-        np.testing.assert_array_equal(a_res.physics_fz, b_res.physics_fz)
-        for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma)):
+        assert (a_res.stale_bits & int(StaleBits.ENVELOPE)).any()
+        for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma), (a_res.physics_fz, b_res.physics_fz)):
             np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
+            f = np.isfinite(y)
+            assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all(), np.abs(x[f] - y[f]).max()
 
 
 def test_busy_buffers_take_the_reference_path(pair, rt_db, rt_messages):

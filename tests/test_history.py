@@ -33,24 +33,24 @@ def test_edge_padding_and_lags():
         lagged(rows, (5, 10))
 
 
-def test_past_into_then_append_equals_push():
-    """The fused graph's way (read the past rows, compute the row, append it) == push, row by row,
-    mixed with pushes of slices; a run's first row has no past rows to read."""
+def test_lag_index_then_append_equals_push():
+    """The fused graph's way (gather [ring; row] at lag_index_into, compute the row, append it) ==
+    push, row by row from a run's first row, mixed with pushes of slices; tail() == the last rows."""
     rng = np.random.default_rng(1)
     rows = rng.standard_normal((140, 5)).astype(np.float32)
     off = lagged(rows, DEFAULT_LAGS)
     h = History(DEFAULT_LAGS, 5)
-    past = np.full((len(DEFAULT_LAGS) - 1, 5), -1.0, np.float32)
-    assert not h.past_into(past) and (past == -1).all()
-    h.push(rows[:1])
-    i = 1
+    idx = np.zeros(len(DEFAULT_LAGS), np.int64)
+    i = 0
     while i < rows.shape[0]:
-        if i % 37 == 0:  # a slice through push between single rows
+        if i % 37 == 36:  # a slice through push between single rows
             h.push(rows[i:i + 3])
             i += 3
             continue
-        assert h.past_into(past)
-        np.testing.assert_array_equal(past, off[i, 1:])
+        h.lag_index_into(idx)
+        np.testing.assert_array_equal(np.concatenate([h.ring, rows[i:i + 1]])[idx], off[i])
         h.append(rows[i])
         i += 1
+        keep = min(i, h.depth)
+        np.testing.assert_array_equal(h.tail(), rows[i - keep:i])
     assert h.count == rows.shape[0]

@@ -62,13 +62,14 @@ def fs_linkage() -> LinkageModel:
     return LinkageModel(v, lut_for(v))
 
 
-def _run_physics(sess, w: SensorWindow, mask: np.ndarray | None = None, past: np.ndarray | None = None
-                 ) -> dict[str, np.ndarray]:
-    """Default mask: every group allowed (the graph's presence is then `features.group_presence`);
-    default past: zero rows (finite), so model_valid is `ModelInputs.valid`."""
+def _run_physics(sess, w: SensorWindow) -> dict[str, np.ndarray]:
+    """Every group allowed (the graph's presence is then `features.group_presence`); the past rows
+    one zero ring row (finite), so model_valid is `ModelInputs.valid`."""
+    lag_idx = np.zeros((w.n, len(LAGS)), np.int64)
+    lag_idx[:, 0] = 1 + np.arange(w.n)  # row 0 of the history: this row ([ring; batch] index 1 + i)
     feed = {"sensors": sensor_rows(w), "dpc_prev": np.asarray(w.dpc_prev, np.float64),
-            "mask": np.ones((w.n, len(MASK_GROUPS)), np.float32) if mask is None else mask,
-            "past": np.zeros((w.n, len(LAGS) - 1, N_FEATURES), np.float32) if past is None else past}
+            "mask": np.ones((w.n, len(MASK_GROUPS)), np.float32), "ring": np.zeros((1, N_FEATURES), np.float32),
+            "lag_idx": lag_idx}
     out = sess.run(None, feed)
     return dict(zip([o.name for o in sess.get_outputs()], out))
 
@@ -245,9 +246,11 @@ def test_fused_graph_matches_reference_network(fused_file, fs_linkage):
         ref = model_inputs(fs_linkage, wa, mask)
         hist = lagged(ref.features, lags)
         ok = ref.valid & np.isfinite(hist).all((1, 2))
+        # one run from its first row: the graph gathers the lags from the batch's own rows (empty ring)
         got = dict(zip(FUSED_OUTPUTS, sess.run(None, {
             "sensors": sensor_rows(win), "dpc_prev": win.dpc_prev, "mask": np.tile(allow, (n, 1)),
-            "past": np.ascontiguousarray(hist[:, 1:])})))
+            "ring": np.zeros((0, N_FEATURES), np.float32),
+            "lag_idx": np.maximum(np.arange(n)[:, None] - np.asarray(lags)[None, :], 0)})))
         feed = {"history": np.where(ok[:, None, None], hist, 0.0).astype(np.float32),
                 "dpc_now": np.nan_to_num(ref.dpc_now, posinf=0, neginf=0).astype(np.float32),
                 "dpc_prev": np.nan_to_num(win.dpc_prev, posinf=0, neginf=0).astype(np.float32),

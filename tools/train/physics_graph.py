@@ -55,7 +55,7 @@ BANK_SAMPLES = 16
 # Table fields the statics and the features read (the rest of the 44 stay out of the constant).
 _GEO = ("carrier_angle", "wheel_travel")
 _COEF = ("l_fx", "l_fy", "l_fz", "g_axis", "g_torque", "l_x_contact", "l_x_centre", "l_y")
-PHYSICS_GRAPH_INPUTS = ("sensors", "dpc_prev", "mask", "past")
+PHYSICS_GRAPH_INPUTS = ("sensors", "dpc_prev", "mask", "ring", "lag_idx")
 PHYSICS_GRAPH_OUTPUTS = ("history", "dpc_now", "dpc_prev_clean", "fz_phys", "in_range", "model_valid",
                          "features", "f_axis", "presence")
 
@@ -202,10 +202,13 @@ class PhysicsGraph(nn.Module):
         c_x = torch.clamp(fx_share / fz_axle, -3.0, 3.0)
         return c_x, torch.clamp(c_y, -3.0, 3.0)
 
-    def forward(self, sensors: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor, past: torch.Tensor):
+    def forward(self, sensors: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor, ring: torch.Tensor,
+                lag_idx: torch.Tensor):
         """mask (B, G) float32: 1 where the sensor set has the optional group and the validity tracker
         does not flag it (`sensor_set.presence` less its finiteness test, which is done here);
-        past (B, L-1, F) float32: the feature rows at the model's lags[1:] (`History.past_into`)."""
+        ring (P, F) float32: earlier feature rows of the run (live: the `History` ring itself);
+        lag_idx (B, L) int64: row of [ring; this batch's features] at each of the model's lags
+        (`History.lag_index`), so a batch's rows see the batch's own earlier rows."""
         fin = (sensors - sensors) == 0.0  # isfinite in two nodes
         s64 = torch.where(fin, sensors, self.fill)
         geo, in_range = self.interpolate(s64)
@@ -252,10 +255,12 @@ class PhysicsGraph(nn.Module):
         # and every corner inside the table.
         finite = ((feats * 0.0).sum(1) + (dpc_prev * 0.0).sum(1)) == 0.0
         valid = finite & in_range.all(1)
-        # The model's history (fsae_wheelload.history): this row, then the past rows; a row whose history
+        # The model's history (fsae_wheelload.history): the rows at the lags; a row whose history
         # holds a non-finite value is not a model row (Estimator.estimate, OnnxBackend.predict).
-        hist = torch.cat([feats.unsqueeze(1), past], 1)
-        valid = valid & ((past * 0.0).sum((1, 2)) == 0.0)
+        comb = torch.cat([ring, feats], 0)
+        hist = torch.index_select(comb, 0, torch.reshape(lag_idx, (-1,)))
+        hist = torch.reshape(hist, (lag_idx.shape[0], lag_idx.shape[1], feats.shape[1]))
+        valid = valid & ((hist * 0.0).sum((1, 2)) == 0.0)
         # What OnnxBackend.predict feeds the network: invalid rows zeroed, NaN -> 0.
         hist_in = torch.where(valid.unsqueeze(1).unsqueeze(2), hist, self.zero)
         dpc_now_in = torch.where((dpc_now - dpc_now) == 0.0, dpc_now, self.zero)
@@ -265,12 +270,14 @@ class PhysicsGraph(nn.Module):
 
 def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 50)) -> onnx.ModelProto:
     """The physics graph alone as an ONNX model (PHYSICS_GRAPH_INPUTS -> PHYSICS_GRAPH_OUTPUTS), for a
-    network with history ``lags`` (the ``past`` input holds len(lags) - 1 rows)."""
+    network with history ``lags`` (``lag_idx`` holds len(lags) columns)."""
     g = PhysicsGraph(model).eval()
     b = 3
     args = (torch.zeros(b, N_SENSORS, dtype=torch.float64), torch.zeros(b, DPC_DIM, dtype=torch.float64),
-            torch.ones(b, len(MASK_GROUPS)), torch.zeros(b, len(lags) - 1, feat.N_FEATURES))
+            torch.ones(b, len(MASK_GROUPS)), torch.zeros(7, feat.N_FEATURES),
+            torch.full((b, len(lags)), 7, dtype=torch.int64))
     axes = {n: {0: "B"} for n in PHYSICS_GRAPH_INPUTS + PHYSICS_GRAPH_OUTPUTS}
+    axes["ring"] = {0: "P"}
     buf = io.BytesIO()
     with torch.no_grad(), warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -294,7 +301,7 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
 
     The network file (model format 2: inputs history, dpc_now, dpc_prev, fz_phys, mask and the
     noise; outputs incl. fz_mean, fz_sigma, blend) is used as is: the physics graph feeds it the
-    history (this row's features + the ``past`` rows), the DPC states, the physics Fz and the
+    history (rows of ``ring`` and the batch at ``lag_idx``), the DPC states, the physics Fz and the
     effective presence mask; its noise inputs become the bank. Its metadata is copied, and
     ``network_sha256`` ties the fused file to it (the runtime ignores a stale fused file).
     """
@@ -305,8 +312,6 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
     if "history_lags" not in meta:
         raise ValueError(f"{network_path}: no history_lags metadata (model format 2 needed; retrain the network)")
     lags = tuple(int(x) for x in json.loads(meta["history_lags"]))
-    if len(lags) < 2:
-        raise ValueError(f"{network_path}: history lags {list(lags)}: the fused graph needs at least one past row")
     k = int(n_samples if n_samples is not None else BANK_SAMPLES)
     noise, wnoise = noise_bank(k, int(meta["noise_dim"]), int(meta.get("wnoise_dim", "0")),
                                float(meta["noise_sigma"]), seed)
@@ -360,10 +365,11 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
         "noise_bank_seed": str(seed),
         "noise": f"constant bank of {k} MC draws (numpy default_rng({seed})), shared by every row and trigger",
         "fused_inputs": "sensors (B,S) float64 raw SI, NaN where missing; dpc_prev (B,D) float64; mask (B,G) float32 "
-                        "1 = the sensor set has the group and the tracker does not flag it; past (B,L-1,F) float32 "
-                        "the feature rows at history_lags[1:]",
+                        "1 = the sensor set has the group and the tracker does not flag it; ring (P,F) float32 earlier "
+                        "feature rows of the run; lag_idx (B,L) int64 row of [ring; this batch's features] at each "
+                        "of history_lags",
         "fused_outputs": "fz_mean, fz_sigma (B,4) N (model, blended toward physics outside the envelope); fz_phys "
-                         "(B,4) N; in_range (B,4); model_valid (B,) every input and past row finite, in the table; "
+                         "(B,4) N; in_range (B,4); model_valid (B,) every input and history row finite, in the table; "
                          "features (B,F) float32 this row (push it to the history); presence (B,G) the effective "
                          "mask; blend (B,) weight toward physics (> 0: ENVELOPE bit)",
     })
