@@ -255,9 +255,10 @@ class Estimator:
         graph's model_valid, then the rule's exact bounds on damper and rack travel), every group
         the model requires present, finite output with sigma >= 0. Then mode MODEL and stale bits
         = the tracker's bitmask (+ ENVELOPE where the graph blended toward physics), as `estimate`
-        gives, and the row's features go to the history ring; anything else (NaN, stale, out of range, a failing graph) goes through the reference path unchanged,
-        which pushes its own row. The graph reads the history ring in place (bound by reference)
-        at this row's lag rows, the row itself included (a run's first row: every lag).
+        gives, and the row's features go to the history ring; anything else (NaN, stale, out of
+        range, a failing graph) goes through the reference path unchanged, which pushes its own
+        row. The graph reads the history ring in place (bound by reference) at this row's lag
+        rows, the row itself included (a run's first row: every lag, edge padding as offline).
         """
         if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
             return None
