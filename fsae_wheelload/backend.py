@@ -20,7 +20,7 @@ from .features import ModelInputs
 class BackendOutput:
     mean: np.ndarray  # (N,4) Fz [N]
     sigma: np.ndarray  # (N,4) predictive standard deviation [N]
-    envelope: np.ndarray | None = None  # (N,) bool: outside the model's training envelope (StaleBits.ENVELOPE)
+    envelope: np.ndarray | None = None  # (N,) bool: outside the model's training envelope (StatusBits.ENVELOPE)
 
 
 class Backend(Protocol):

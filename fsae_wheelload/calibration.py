@@ -28,7 +28,7 @@ The state machine is one pure function of the rows in order (`SelfCalibration.pr
 floats per row), used live (one row per trigger) and in replay (all rows of a log), so both
 give the same offsets; the heavy solve runs once per detected standstill (~10 ms).
 
-Drift alarm (StaleBits.CAL_DRIFT): r = sum Fz_physics - m f_z - downforce, low-passed
+Drift alarm (StatusBits.CAL_DRIFT): r = sum Fz_physics - m f_z - downforce, low-passed
 (time constant `drift_tau_s`); set while |r| > drift_k x sigma_r for longer than
 `drift_sustain_s`, sigma_r = sqrt(drift_sigma_n^2 + (drift_cla_rel x downforce)^2).
 """
@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from .canio.validity import StaleBits
+from .canio.validity import StatusBits
 from .physics.equilibrium import LinkageModel, SensorState
 from .physics.vehicle import G
 from .window import SensorWindow
@@ -272,7 +272,7 @@ class CalRows:
         return int(self.status.shape[0])
 
     def bits(self) -> np.ndarray:
-        return self.active * int(StaleBits.CAL_ACTIVE) | self.drift * int(StaleBits.CAL_DRIFT)
+        return self.active * int(StatusBits.CAL_ACTIVE) | self.drift * int(StatusBits.CAL_DRIFT)
 
     @staticmethod
     def concat(parts: list[CalRows]) -> CalRows:

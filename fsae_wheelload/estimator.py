@@ -74,7 +74,7 @@ import numpy as np
 from . import sensor_set as S
 from .backend import Backend, BackendOutput, PhysicsBackend
 from .canio.signals import ChannelMap
-from .canio.validity import StaleBits, ValidityStatus
+from .canio.validity import StatusBits, ValidityStatus
 from .features import N_FEATURES, ModelInputs, model_inputs
 from .history import History
 from .mode import EstimatorMode
@@ -316,9 +316,9 @@ class Estimator:
         self.fused_rows += 1
         bits = 0 if status is None else int(status.bitmask)
         if out["blend"][0] > 0.0:
-            bits |= int(StaleBits.ENVELOPE)
+            bits |= int(StatusBits.ENVELOPE)
         if w.time_gap is not None and w.time_gap[0]:  # as `estimate`: the time base saw samples missing
-            bits |= int(StaleBits.TIME_GAP)
+            bits |= int(StatusBits.TIME_GAP)
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
 
@@ -365,8 +365,8 @@ class Estimator:
         window = S.apply(window, self.sensor_set)
         bits, invalid = _invalid_masks(validity_status, n)
         bits = bits.copy()
-        nan_bit = int(StaleBits.NAN_INPUT)
-        rng_bit = int(StaleBits.OUT_OF_RANGE)
+        nan_bit = int(StatusBits.NAN_INPUT)
+        rng_bit = int(StatusBits.OUT_OF_RANGE)
 
         def usable(names: tuple[str, ...], values: np.ndarray) -> np.ndarray:
             """Finite and not flagged by the validity tracker, per column of ``values``."""
@@ -477,10 +477,10 @@ class Estimator:
             mode[none] = _MODE_NONE
 
         bits |= np.where(nan_seen, nan_bit, 0) | np.where(rng_bad, rng_bit, 0)
-        bits |= np.where(model_bit, int(StaleBits.MODEL), 0)
-        bits |= np.where(env_bit, int(StaleBits.ENVELOPE), 0)
+        bits |= np.where(model_bit, int(StatusBits.MODEL), 0)
+        bits |= np.where(env_bit, int(StatusBits.ENVELOPE), 0)
         if window.time_gap is not None:  # the trigger stream's own time base saw samples missing
-            bits |= np.where(window.time_gap, int(StaleBits.TIME_GAP), 0)
+            bits |= np.where(window.time_gap, int(StatusBits.TIME_GAP), 0)
         return EstimateResult(fz, sigma, mode, bits, phys_fz, self.backend_name, window.t)
 
     def estimate_batched(self, window: SensorWindow, validity: RowValidity | None = None,

@@ -32,7 +32,7 @@ Design for a small logger that must run for hours whatever the bus throws at it:
   an exception anywhere in the handler is caught and counted; `on_error` is implemented
   (python-can's Notifier thread otherwise dies silently on a bus error) and marks the
   bus failed, the supervisor loop then tears it down and reconnects with exponential
-  backoff. Send failures are counted and set StaleBits.BUS_ERROR (bit 11) for a while.
+  backoff. Send failures are counted and set StatusBits.BUS_ERROR (bit 11) for a while.
 * **Clean stop**: `stop()` (the CLI wires SIGINT/SIGTERM to it) stops the Notifier and
   shuts the bus down.
 """
@@ -54,7 +54,7 @@ from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, of
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, FrameDecoder
 from .canio.encode import OutputEncoder
-from .canio.validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker
+from .canio.validity import StatusBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
 from .mode import EstimatorMode
 from .ratelog import RateLimitedLog
@@ -213,10 +213,10 @@ class EstimatorService:
         self._jump_off = 0.0  # ... and their (stamp - monotonic) offset
         self._last_mode = int(EstimatorMode.NO_OUTPUT)
         self._last_bits = 0  # stale bits of the latest estimate
-        self._tracker_bits = int(StaleBits.DAMPERS | StaleBits.STEERING | StaleBits.IMU_ACCEL | StaleBits.IMU_GYRO
-                                 | StaleBits.WHEEL_SPEEDS | StaleBits.VEHICLE_SPEED | StaleBits.UPRIGHT_ACCEL
-                                 | StaleBits.NAN_INPUT | StaleBits.OUT_OF_RANGE | StaleBits.STUCK
-                                 | StaleBits.BUS_ERROR)
+        self._tracker_bits = int(StatusBits.DAMPERS | StatusBits.STEERING | StatusBits.IMU_ACCEL | StatusBits.IMU_GYRO
+                                 | StatusBits.WHEEL_SPEEDS | StatusBits.VEHICLE_SPEED | StatusBits.UPRIGHT_ACCEL
+                                 | StatusBits.NAN_INPUT | StatusBits.OUT_OF_RANGE | StatusBits.STUCK
+                                 | StatusBits.BUS_ERROR)
         self._last_trigger_mono = time.monotonic()  # when the trigger path last sent status
         self.watchdog_after_s, self.watchdog_period_s = self._watchdog_timing()
         if estimator.model is None and estimator.model_unavailable_reason:
@@ -397,7 +397,7 @@ class EstimatorService:
         frames go with it), the other bits as the tracker sees them now."""
         with self._lock:
             now = self.now()
-            bits = int(self.tracker.status(now).bitmask) | int(StaleBits.DAMPERS)
+            bits = int(self.tracker.status(now).bitmask) | int(StatusBits.DAMPERS)
         self._send_status(int(EstimatorMode.NO_OUTPUT), bits, now)
         self.stats.watchdog_status += 1
 
@@ -560,4 +560,4 @@ class EstimatorService:
                 f"({s.connect_failures} failed opens), status-only {s.status_only}, watchdog status "
                 f"{s.watchdog_status}, clock glitches {s.clock_glitches} (resyncs {s.clock_resyncs}), inference {s.inference_us_last} us "
                 f"(max {s.inference_us_max}), modes {modes or '-'}; stale bits now "
-                f"{int(self.tracker.status(self.now()).bitmask) | int(StaleBits.NONE):#06x}")
+                f"{int(self.tracker.status(self.now()).bitmask) | int(StatusBits.NONE):#06x}")

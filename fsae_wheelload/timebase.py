@@ -23,7 +23,7 @@ integer nanoseconds, so the two agree bit for bit):
   by more than ``gap_s`` (default 0.1 s: a 5, 20 or 50 ms stall + burst is absorbed as
   contiguous). Then the contiguous run restarts (history break: the rate starts afresh,
   the DPC's x_{t-1} is x_t), ``tau`` re-anchors to the stamp, and the row carries
-  ``time_gap`` (StaleBits.TIME_GAP, bit 15) for ``hold_s`` (~1 s) of samples.
+  ``time_gap`` (StatusBits.TIME_GAP, bit 15) for ``hold_s`` (~1 s) of samples.
 * Arrivals *ahead* of the clock (a log played at 2x, a clock glitch backwards) pull
   ``tau`` down to the stamp with no history break: no sample is missing.
 

@@ -16,13 +16,13 @@ from fsae_wheelload.calibration import (
     estimate_calibrated,
     solve_offsets,
 )
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.physics.vehicle import G
 from fsae_wheelload.window import CORNERS, DPC_DIM, SensorWindow
 
 RATE = 500.0
-ACTIVE = int(StaleBits.CAL_ACTIVE)
-DRIFT = int(StaleBits.CAL_DRIFT)
+ACTIVE = int(StatusBits.CAL_ACTIVE)
+DRIFT = int(StatusBits.CAL_DRIFT)
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ import pytest
 
 from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import FrameDecoder, decode_bulk, frames_to_arrays
-from fsae_wheelload.canio.validity import StaleBits, ValidityStatus
+from fsae_wheelload.canio.validity import StatusBits, ValidityStatus
 from fsae_wheelload.estimator import Estimator, RowValidity
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.physics.basic import BasicModel, BasicParams
@@ -17,7 +17,7 @@ from fsae_wheelload.physics.vehicle import G
 from fsae_wheelload.window import windows_from_streams
 from fsae_wheelload.window_assembler import WindowAssembler
 
-MODEL_BIT = int(StaleBits.MODEL)
+MODEL_BIT = int(StatusBits.MODEL)
 
 
 # ---------------------------------------------------------------------------- basic model
@@ -129,7 +129,7 @@ def test_invalid_model_input_falls_back_then_recovers(rt_estimator, clean):
     w.gyro[3:6, 2] = np.nan  # stale gyro on rows 3..5
     r = est.estimate(w)
     assert (r.mode[3:6] == EstimatorMode.PHYSICS_FALLBACK).all()
-    assert (r.stale_bits[3:6] & int(StaleBits.NAN_INPUT)).all()
+    assert (r.stale_bits[3:6] & int(StatusBits.NAN_INPUT)).all()
     assert (r.mode[6:] == EstimatorMode.MODEL).all() and (r.mode[:3] == EstimatorMode.MODEL).all()
 
 
@@ -161,7 +161,7 @@ def test_out_of_table_damper_sets_range_bit(rt_estimator, clean):
     w.x_d[:, 3] = 0.5  # 500 mm: outside the lookup table
     r = rt_estimator.estimate(w)
     assert (r.mode == EstimatorMode.DEGRADED).all()
-    assert (r.stale_bits & int(StaleBits.OUT_OF_RANGE)).all()
+    assert (r.stale_bits & int(StatusBits.OUT_OF_RANGE)).all()
 
 
 def test_no_dampers_no_accel_is_no_output(rt_estimator, clean):
@@ -177,11 +177,11 @@ def test_no_dampers_no_accel_is_no_output(rt_estimator, clean):
 
 
 def test_validity_status_invalidates_channels(rt_estimator, clean):
-    st = ValidityStatus(int(StaleBits.STUCK), frozenset(), frozenset(), frozenset(), frozenset(),
+    st = ValidityStatus(int(StatusBits.STUCK), frozenset(), frozenset(), frozenset(), frozenset(),
                         frozenset({"damper_fr"}), frozenset({"damper_fr"}))
     r = rt_estimator.estimate(clean.rows(slice(0, 1)), st)
     assert r.mode[0] == EstimatorMode.DEGRADED
-    assert r.stale_bits[0] & int(StaleBits.STUCK)
+    assert r.stale_bits[0] & int(StatusBits.STUCK)
     rv = RowValidity(np.zeros(clean.n, np.int64), {"damper_fr": np.arange(clean.n) % 2 == 0})
     r = rt_estimator.estimate(clean, rv)
     assert (r.mode[::2] == EstimatorMode.DEGRADED).all()

@@ -14,13 +14,13 @@ from hypothesis import strategies as st
 from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import FrameDecoder
 from fsae_wheelload.canio.encode import encode_sensor_frame
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.estimator import Estimator
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.service import EstimatorService
 
 M = EstimatorMode
-B = StaleBits
+B = StatusBits
 FAULT = (1.5, 2.5)  # fault active in [1.5, 2.5) s of the 4 s log
 
 

@@ -21,7 +21,7 @@ pytest.importorskip("onnxruntime")
 from test_faults import CASES, _mutate
 from test_faults import _drop as _drop_msg
 
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.estimator import Estimator
 from fsae_wheelload.fused import FusedGraph, fused_path
 from fsae_wheelload.mode import EstimatorMode
@@ -137,7 +137,7 @@ def test_fast_path_keeps_the_rule_model_v2(case, pair, rt_db, rt_messages):
     _compare(a, b)
     n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
     assert fast.fused_rows - before == n_model > 0
-    env = [bool(int(r.stale_bits[0]) & int(StaleBits.ENVELOPE)) for r in a]
+    env = [bool(int(r.stale_bits[0]) & int(StatusBits.ENVELOPE)) for r in a]
     if case == "outside the envelope":
         assert sum(env) > 10, sum(env)
         assert any(e for e, r in zip(env, a) if int(r.mode[0]) == int(EstimatorMode.MODEL))
@@ -189,7 +189,7 @@ def test_batch_path_keeps_the_rule(pair):
     from fsae_wheelload.canio.database import load_database
     from fsae_wheelload.canio.decode import decode_bulk
     from fsae_wheelload.canio.logs import read_log
-    from fsae_wheelload.canio.validity import StaleBits
+    from fsae_wheelload.canio.validity import StatusBits
     from fsae_wheelload.estimator import RowValidity
     from fsae_wheelload.window import windows_from_streams
 
@@ -203,7 +203,7 @@ def test_batch_path_keeps_the_rule(pair):
     w.x_d[rng.random((n, 4)) < 0.01] = 0.2  # beyond the table
     w.accel[rng.random((n, 3)) < 0.005] = np.nan
     invalid = {"accel_y": rng.random(n) < 0.02, "damper_rl": rng.random(n) < 0.02, "rack": rng.random(n) < 0.01}
-    val = RowValidity(np.where(invalid["accel_y"], int(StaleBits.IMU_ACCEL), 0), invalid)
+    val = RowValidity(np.where(invalid["accel_y"], int(StatusBits.IMU_ACCEL), 0), invalid)
     assert fast.history is not None
     for v in (None, val):
         errs0, batch0 = fast.fused_errors, fast.fused_batch_rows
@@ -216,7 +216,7 @@ def test_batch_path_keeps_the_rule(pair):
         np.testing.assert_array_equal(a_res.mode, b_res.mode)
         np.testing.assert_array_equal(a_res.stale_bits, b_res.stale_bits)
         assert len(set(a_res.mode.tolist())) >= 3
-        assert (a_res.stale_bits & int(StaleBits.ENVELOPE)).any()
+        assert (a_res.stale_bits & int(StatusBits.ENVELOPE)).any()
         for x, y in ((a_res.fz, b_res.fz), (a_res.sigma, b_res.sigma), (a_res.physics_fz, b_res.physics_fz)):
             np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
             f = np.isfinite(y)

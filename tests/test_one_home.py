@@ -34,3 +34,17 @@ def test_estimator_mode_is_the_estimators_not_the_encoders():
     assert EstimatorMode.__module__ == "fsae_wheelload.mode"
     assert "EstimatorMode" not in encode.__all__ and not hasattr(canio, "EstimatorMode")
     assert [m.value for m in EstimatorMode] == [0, 1, 2, 3]
+
+
+def test_every_status_bit_is_in_the_dbc_comment():
+    """The DBC comment of StaleInputs names every StatusBits bit (none 'reserved' that is in use)."""
+    from fsae_wheelload.canio.database import load_database
+    from fsae_wheelload.canio.validity import StatusBits
+
+    sig = load_database().get_message_by_name("EstimatorStatus").get_signal_by_name("StaleInputs")
+    comment = sig.comment or ""
+    for b in StatusBits:
+        if b.value:
+            bit = b.value.bit_length() - 1
+            assert f"bit{bit} " in comment, (b.name, comment)
+    assert "reserved" not in comment

@@ -10,7 +10,7 @@ import pytest
 from fsae_wheelload import sensor_set as S
 from fsae_wheelload.backend import BackendOutput
 from fsae_wheelload.canio.decode import decode_bulk, frames_to_arrays
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.estimator import Estimator, RowValidity
 from fsae_wheelload.features import N_FEATURES
 from fsae_wheelload.mode import EstimatorMode
@@ -98,13 +98,13 @@ def test_optional_group_absent_or_stale_takes_the_trained_absent_path(rt_estimat
     w.wheel_speed[5:, :] = np.nan  # wheel speeds lost mid-run
     bad = np.zeros(w.n, bool)
     bad[2:4] = True  # and flagged stale by the tracker on rows 2-3
-    val = RowValidity(np.where(bad, int(StaleBits.WHEEL_SPEEDS), 0), {c: bad for c in WHEEL_SPEED_CHANNELS})
+    val = RowValidity(np.where(bad, int(StatusBits.WHEEL_SPEEDS), 0), {c: bad for c in WHEEL_SPEED_CHANNELS})
     est.reset()
     r = est.estimate(w, val)
     mask = m.masks[-1][:, WS]
     assert mask[:2].all() and not mask[2:4].any() and mask[4] == 1 and not mask[5:].any()
     assert (r.mode == EstimatorMode.MODEL).all()  # the absent path was trained: still MODEL
-    assert (r.stale_bits[2:4] & int(StaleBits.WHEEL_SPEEDS)).all()
+    assert (r.stale_bits[2:4] & int(StatusBits.WHEEL_SPEEDS)).all()
 
 
 def test_channels_outside_the_set_are_never_used(rt_estimator, clean):
@@ -137,20 +137,20 @@ def test_required_group_missing_or_stale_is_not_model(rt_estimator, clean):
     # a required core channel (speed) stale: never MODEL, with the tracker's bit
     bad = np.zeros(w.n, bool)
     bad[:4] = True
-    val = RowValidity(np.where(bad, int(StaleBits.VEHICLE_SPEED), 0), {"speed": bad})
+    val = RowValidity(np.where(bad, int(StatusBits.VEHICLE_SPEED), 0), {"speed": bad})
     est2 = _est(rt_estimator, _Model(S.DEFAULT))
     r2 = est2.estimate(clean, val)
     assert (r2.mode[:4] == EstimatorMode.PHYSICS_FALLBACK).all() and (r2.mode[4:] == EstimatorMode.MODEL).all()
-    assert (r2.stale_bits[:4] & int(StaleBits.VEHICLE_SPEED)).all()
+    assert (r2.stale_bits[:4] & int(StatusBits.VEHICLE_SPEED)).all()
 
 
 def test_envelope_bit_set_on_rows_outside(rt_estimator, clean):
     est = _est(rt_estimator, _Model(S.DEFAULT, envelope_rows={3, 7}))
     r = est.estimate(clean)
-    env = (r.stale_bits & int(StaleBits.ENVELOPE)) > 0
+    env = (r.stale_bits & int(StatusBits.ENVELOPE)) > 0
     assert env[[3, 7]].all() and env.sum() == 2
     assert (r.mode == EstimatorMode.MODEL).all()
-    assert int(StaleBits.ENVELOPE) == 1 << 12
+    assert int(StatusBits.ENVELOPE) == 1 << 12
 
 
 def test_history_is_in_sample_order_and_nan_keeps_rows_off_model(rt_estimator, clean):

@@ -16,7 +16,7 @@ from conftest import FS_CAR, REPO, crc8_j1850
 
 from fsae_wheelload.canio.decode import FrameDecoder
 from fsae_wheelload.canio.encode import OutputEncoder
-from fsae_wheelload.canio.validity import StaleBits, ValidityTracker
+from fsae_wheelload.canio.validity import StatusBits, ValidityTracker
 from fsae_wheelload.service import EstimatorService, ServiceConfig, make_bus_factory
 from fsae_wheelload.window_assembler import WindowAssembler
 
@@ -184,7 +184,7 @@ def test_send_errors_are_counted_and_flagged(rt_estimator, rt_db, rt_messages):
     assert svc.stats.send_errors == 6 and svc.stats.handler_errors == 0
     status = [m for m in bus.sent if m.arbitration_id == 770]
     bits = [rt_db.decode_message(770, bytes(m.data), decode_choices=False)["StaleInputs"] for m in status]
-    assert bits and all(b & int(StaleBits.BUS_ERROR) for b in bits[:3])
+    assert bits and all(b & int(StatusBits.BUS_ERROR) for b in bits[:3])
     bus.shutdown()
 
 

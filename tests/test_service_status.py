@@ -24,7 +24,7 @@ import can
 import pytest
 from conftest import crc8_j1850
 
-from fsae_wheelload.canio.validity import StaleBits, ValidityConfig
+from fsae_wheelload.canio.validity import StatusBits, ValidityConfig
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.service import EstimatorService, ServiceConfig
 
@@ -98,7 +98,7 @@ def test_skipped_triggers_still_send_status(rt_estimator, rt_db, rt_messages):
     skipped = status[n_trig - n_late:]
     assert all(s["InferenceTimeUs"] == 0 for s in skipped)
     assert all(s["Mode"] == status[n_trig - n_late - 1]["Mode"] for s in skipped)  # the latest estimate's mode
-    assert not any(s["StaleInputs"] & int(StaleBits.DAMPERS) for s in status)
+    assert not any(s["StaleInputs"] & int(StatusBits.DAMPERS) for s in status)
     bus.shutdown()
 
 
@@ -142,22 +142,22 @@ def test_watchdog_status_while_dampers_missing(rt_estimator, rt_db, rt_messages)
 
     every = [s for _, s in phase(0, float("inf"))]
     assert _alive_ok(every)  # one counter across trigger, skipped and watchdog frames
-    wd = [s for s in every if s["StaleInputs"] & int(StaleBits.DAMPERS)]
+    wd = [s for s in every if s["StaleInputs"] & int(StatusBits.DAMPERS)]
     assert len(wd) == svc.stats.watchdog_status
     assert all(s["Mode"] == int(EstimatorMode.NO_OUTPUT) and s["InferenceTimeUs"] == 0 for s in wd)
     for name, lo, hi in (("A", marks["a"], marks["b"]), ("C", marks["c"] + 0.02, marks["end"])):
         frames = [s for _, s in phase(lo, hi)]
         nominal = (hi - lo - 0.010) / 0.002
         # all watchdog frames; the rate within loose bounds (a loaded CI box), never a burst above it
-        assert frames and all(s["StaleInputs"] & int(StaleBits.DAMPERS) for s in frames), name
+        assert frames and all(s["StaleInputs"] & int(StatusBits.DAMPERS) for s in frames), name
         assert 0.2 * nominal <= len(frames) <= 1.1 * nominal + 3, (name, len(frames), nominal)
     a_bits = [s["StaleInputs"] for _, s in phase(marks["a"], marks["b"])]
     c_bits = [s["StaleInputs"] for _, s in phase(marks["c"] + 0.02, marks["end"])]
-    assert all(b & int(StaleBits.IMU_ACCEL) for b in a_bits)  # nothing ever arrived: everything stale
+    assert all(b & int(StatusBits.IMU_ACCEL) for b in a_bits)  # nothing ever arrived: everything stale
     # only Dampers is missing (the in-process feeder thread may stall on a loaded box: most, not all)
-    assert sum(not b & int(StaleBits.IMU_ACCEL) for b in c_bits) >= 0.5 * len(c_bits)
+    assert sum(not b & int(StatusBits.IMU_ACCEL) for b in c_bits) >= 0.5 * len(c_bits)
     b = [s for _, s in phase(marks["b"] + 0.02, marks["c"])]
-    trig = [s for s in b if not s["StaleInputs"] & int(StaleBits.DAMPERS)]
+    trig = [s for s in b if not s["StaleInputs"] & int(StatusBits.DAMPERS)]
     assert len(trig) >= 0.5 * len(b)  # triggers answer; the watchdog only fills stalls of >= 10 ms
 
 
@@ -191,7 +191,7 @@ def test_future_stamped_frame_does_not_latch_the_clock(rt_estimator, rt_db, rt_m
         if t_end < m.timestamp < t_end + 2.5 and m.arbitration_id != IMU_ACCEL:
             svc.handle(m)
     svc.tick()
-    assert _status(rt_db, [m for _, m in bus.sent])[-1]["StaleInputs"] & int(StaleBits.IMU_ACCEL)
+    assert _status(rt_db, [m for _, m in bus.sent])[-1]["StaleInputs"] & int(StatusBits.IMU_ACCEL)
 
 
 def test_future_stamped_trigger_and_a_real_clock_step(rt_estimator, rt_db, rt_messages):

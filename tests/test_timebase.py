@@ -1,6 +1,6 @@
 """The trigger stream's time base (fsae_wheelload/timebase.py): live == offline bit for bit,
 arrival stalls / bursts / jitter do not move the estimate, a 2x replay equals 1x, a real gap
-sets StaleBits.TIME_GAP and restarts the history."""
+sets StatusBits.TIME_GAP and restarts the history."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import FS_CAR
 
-from fsae_wheelload.canio.validity import StaleBits
+from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.demo import messages_from_log, shipped_demo_log, write_log
 from fsae_wheelload.replay import replay_logs
 from fsae_wheelload.service import EstimatorService
@@ -23,7 +23,7 @@ from fsae_wheelload.timebase import (
 )
 
 T = 0.002
-GAP_BIT = int(StaleBits.TIME_GAP)
+GAP_BIT = int(StatusBits.TIME_GAP)
 DEMO_S = 6.0  # seconds of the demo log fed live (6 stalls per case)
 
 

@@ -12,7 +12,7 @@ from fsae_wheelload.canio import (
     ChannelMap,
     DecodedFrame,
     FrameDecoder,
-    StaleBits,
+    StatusBits,
     ValidityConfig,
     ValidityTracker,
     bits_to_names,
@@ -63,11 +63,11 @@ def rig(db):
 def test_bit_layout_matches_dbc_comment(db):
     comment = db.get_message_by_name("EstimatorStatus").get_signal_by_name("StaleInputs").comment
     expect = {
-        StaleBits.DAMPERS: "bit0 Dampers", StaleBits.STEERING: "bit1 Steering", StaleBits.IMU_ACCEL: "bit2 ImuAccel",
-        StaleBits.IMU_GYRO: "bit3 ImuGyro", StaleBits.WHEEL_SPEEDS: "bit4 WheelSpeeds",
-        StaleBits.VEHICLE_SPEED: "bit5 VehicleSpeed", StaleBits.UPRIGHT_ACCEL: "bit6 UprightAccel",
-        StaleBits.NAN_INPUT: "bit7 NaN", StaleBits.OUT_OF_RANGE: "bit8 out-of-range", StaleBits.STUCK: "bit9 stuck",
-        StaleBits.MODEL: "bit10 model", StaleBits.BUS_ERROR: "bit11",
+        StatusBits.DAMPERS: "bit0 Dampers", StatusBits.STEERING: "bit1 Steering", StatusBits.IMU_ACCEL: "bit2 ImuAccel",
+        StatusBits.IMU_GYRO: "bit3 ImuGyro", StatusBits.WHEEL_SPEEDS: "bit4 WheelSpeeds",
+        StatusBits.VEHICLE_SPEED: "bit5 VehicleSpeed", StatusBits.UPRIGHT_ACCEL: "bit6 UprightAccel",
+        StatusBits.NAN_INPUT: "bit7 NaN", StatusBits.OUT_OF_RANGE: "bit8 out-of-range", StatusBits.STUCK: "bit9 stuck",
+        StatusBits.MODEL: "bit10 model", StatusBits.BUS_ERROR: "bit11",
     }
     for bit, text in expect.items():
         assert text in comment
@@ -88,8 +88,8 @@ def test_timeouts_from_cycle_time(db):
 
 def test_initially_required_stale_optional_absent(db):
     st = ValidityTracker(db, CMAP).status(0.0)
-    req_bits = (StaleBits.DAMPERS | StaleBits.STEERING | StaleBits.IMU_ACCEL | StaleBits.IMU_GYRO
-                | StaleBits.WHEEL_SPEEDS)
+    req_bits = (StatusBits.DAMPERS | StatusBits.STEERING | StatusBits.IMU_ACCEL | StatusBits.IMU_GYRO
+                | StatusBits.WHEEL_SPEEDS)
     assert st.bitmask == req_bits
     assert st.absent_messages == {"VehicleSpeed", "UprightAccel"}
     assert "damper_fl" in st.invalid_channels and not st.ok
@@ -103,8 +103,8 @@ def test_stale_after_timeout_and_recovery(rig):
     st = vt.status(t_last + 0.005)
     assert st.ok and st.bitmask == 0 and not st.invalid_channels
     # Dampers timeout is 10 ms: fresh just before, stale just after
-    assert not vt.status(t_last + 0.0099).bitmask & StaleBits.DAMPERS
-    assert vt.status(t_last + 0.0101).bitmask & StaleBits.DAMPERS
+    assert not vt.status(t_last + 0.0099).bitmask & StatusBits.DAMPERS
+    assert vt.status(t_last + 0.0101).bitmask & StatusBits.DAMPERS
     # dampers stop; everything else keeps coming
     for i in range(1, 20):
         for m in ("Steering", "ImuAccel", "ImuGyro", "WheelSpeeds"):
@@ -112,7 +112,7 @@ def test_stale_after_timeout_and_recovery(rig):
     now = t_last + 19 * 0.002
     st = vt.status(now)
     assert st.stale_messages == {"Dampers"}
-    assert st.bitmask == StaleBits.DAMPERS
+    assert st.bitmask == StatusBits.DAMPERS
     assert {"damper_fl", "damper_rr"} <= st.invalid_channels and "rack" not in st.invalid_channels
     feed("Dampers", now)
     assert vt.status(now + 0.001).bitmask == 0
@@ -125,7 +125,7 @@ def test_optional_message_stale_once_seen(rig):
     assert vt.status(0.001).bitmask == 0
     feed_all(0.05)
     st = vt.status(0.05)
-    assert st.stale_messages == {"UprightAccel"} and st.bitmask == StaleBits.UPRIGHT_ACCEL
+    assert st.stale_messages == {"UprightAccel"} and st.bitmask == StatusBits.UPRIGHT_ACCEL
 
 
 def test_nan_sna_flagged_and_cleared(rig):
@@ -133,7 +133,7 @@ def test_nan_sna_flagged_and_cleared(rig):
     feed_all(0.0)
     feed("Dampers", 0.001, damper_fr=float("nan"))  # encoded as SNA on the bus
     st = vt.status(0.002)
-    assert st.nan_channels == {"damper_fr"} and st.bitmask == StaleBits.NAN_INPUT
+    assert st.nan_channels == {"damper_fr"} and st.bitmask == StatusBits.NAN_INPUT
     assert st.invalid_channels == {"damper_fr"}
     feed("Dampers", 0.003)
     assert vt.status(0.004).bitmask == 0
@@ -148,13 +148,13 @@ def test_out_of_range_flagged(db):
     assert vt.status(t).bitmask == 0
     vt.update(DecodedFrame("Dampers", 0x100, 0.001, {**INPUTS["Dampers"], "damper_fl": 0.08}))
     st = vt.status(0.002)
-    assert st.out_of_range_channels == {"damper_fl"} and st.bitmask == StaleBits.OUT_OF_RANGE
+    assert st.out_of_range_channels == {"damper_fl"} and st.bitmask == StatusBits.OUT_OF_RANGE
     vt.update(DecodedFrame("Dampers", 0x100, 0.003, dict(INPUTS["Dampers"])))
     assert vt.status(0.003).bitmask == 0
     # DBC range (converted to SI) applies even without physical limits
     vt.update(DecodedFrame("ImuAccel", 0x102, 0.004, {**INPUTS["ImuAccel"], "accel_y": 40.0}))
     st = vt.status(0.004)
-    assert st.out_of_range_channels == {"accel_y"} and st.bitmask == StaleBits.OUT_OF_RANGE
+    assert st.out_of_range_channels == {"accel_y"} and st.bitmask == StatusBits.OUT_OF_RANGE
     # the DBC limits themselves are valid (quantisation round-off tolerated)
     vt.update(DecodedFrame("ImuAccel", 0x102, 0.005, {"accel_x": 32.767, "accel_y": -32.767, "accel_z": 9.81}))
     assert vt.status(0.005).bitmask == 0
@@ -184,7 +184,7 @@ def test_stuck_flagged_and_cleared(rig):
             assert st.bitmask == 0, t - t0
         t += 0.002
     st = vt.status(t)
-    assert st.stuck_channels == {"damper_rl"} and st.bitmask == StaleBits.STUCK
+    assert st.stuck_channels == {"damper_rl"} and st.bitmask == StatusBits.STUCK
     assert "damper_rl" in st.invalid_channels
     # constant steering / wheel speeds are normal, never "stuck"
     assert not ({"rack", "wheel_speed_fl", "yaw_rate"} & st.stuck_channels)
@@ -208,7 +208,7 @@ def test_bus_error_bit_and_robustness(db):
     for m, si in INPUTS.items():
         vt.update(DecodedFrame(m, 0, 0.0, dict(si)))
     vt.mark_bus_error(0.001)
-    assert vt.status(0.002).bitmask == StaleBits.BUS_ERROR
+    assert vt.status(0.002).bitmask == StatusBits.BUS_ERROR
     # garbage never raises
     vt.update(DecodedFrame("Dampers", 0x100, "not a time", {"damper_fl": 1.0}))  # type: ignore[arg-type]
     vt.update(None)  # type: ignore[arg-type]
@@ -218,7 +218,7 @@ def test_bus_error_bit_and_robustness(db):
     st = vt.status(float("nan"))
     assert isinstance(st.bitmask, int)
     vt.reset()
-    assert vt.status(0.0).bitmask & StaleBits.DAMPERS
+    assert vt.status(0.0).bitmask & StatusBits.DAMPERS
 
 
 def test_decoder_to_tracker_with_sna_on_the_wire(db):
@@ -227,7 +227,7 @@ def test_decoder_to_tracker_with_sna_on_the_wire(db):
     raw = bytes([0x00, 0x80]) + bytes(6)  # DamperFL = SNA
     vt.update(dec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=raw, timestamp=0.0)))
     st = vt.status(0.001)
-    assert "damper_fl" in st.nan_channels and st.bitmask & StaleBits.NAN_INPUT
+    assert "damper_fl" in st.nan_channels and st.bitmask & StatusBits.NAN_INPUT
     assert math.isnan(dec.decode(can.Message(arbitration_id=0x100, is_extended_id=False, data=raw)).channels[
         "damper_fl"])
 
@@ -305,17 +305,17 @@ def _fault(kind, arr, db):
     if kind == "silent":  # the gyro stops for 0.1 s, the upright accelerometers for good after 2 s
         keep = ~_frames_of(arr, db, "ImuGyro", 1.0, 1.1) & ~_frames_of(arr, db, "UprightAccel", 2.0, 99.0)
         arr = LogArrays(*(a[keep] for a in arr))
-        return arr, cfg, (1.02, 1.09), StaleBits.IMU_GYRO
+        return arr, cfg, (1.02, 1.09), StatusBits.IMU_GYRO
     if kind == "sna":  # DamperFR = SNA (raw -32768) for 0.2 s
         _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 1.2), 2, -32768)
-        return arr, cfg, (1.0, 1.19), StaleBits.NAN_INPUT
+        return arr, cfg, (1.0, 1.19), StatusBits.NAN_INPUT
     if kind == "stuck":  # DamperRL frozen at one raw value for 1 s (stuck after 0.5 s)
         _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 2.0), 4, 1234)
-        return arr, cfg, (1.51, 1.99), StaleBits.STUCK
+        return arr, cfg, (1.51, 1.99), StatusBits.STUCK
     if kind == "out_of_range":  # DamperFL 300 mm, outside a configured 200 mm physical limit
         _set_raw(arr, _frames_of(arr, db, "Dampers", 1.0, 1.2), 0, 30000)
         cfg = ValidityConfig(physical_limits={"damper_fl": (-0.2, 0.2)})
-        return arr, cfg, (1.0, 1.19), StaleBits.OUT_OF_RANGE
+        return arr, cfg, (1.0, 1.19), StatusBits.OUT_OF_RANGE
     if kind == "bus_error":  # two error frames on the bus, 0.3 s apart (BUS_ERROR held 0.5 s after the last)
         te = arr.t[0] + np.array([1.0, 1.3]) + 1e-4
         n = te.shape[0]
@@ -323,7 +323,7 @@ def _fault(kind, arr, db):
                           np.full(n, FLAG_ERROR, arr.flags.dtype))
         order = np.argsort(np.concatenate([arr.t, te]), kind="stable")
         arr = LogArrays(*(np.concatenate([a, b])[order] for a, b in zip(arr, extra)))
-        return arr, cfg, (1.001, 1.79), StaleBits.BUS_ERROR
+        return arr, cfg, (1.001, 1.79), StatusBits.BUS_ERROR
     raise AssertionError(kind)
 
 
@@ -338,7 +338,7 @@ def test_live_equals_offline_with_faults(db, demo_arrays, kind):
     assert (offline.bitmask[inside] & bit).all(), kind  # replay flags the fault (stuck / SNA / limits: new)
     assert not (offline.bitmask[rel > 2.6] & bit).any() or kind == "silent"  # and recovers
     if kind == "silent":
-        assert (offline.bitmask[rel > 2.1] & StaleBits.UPRIGHT_ACCEL).all()  # optional, once seen: stale
+        assert (offline.bitmask[rel > 2.1] & StatusBits.UPRIGHT_ACCEL).all()  # optional, once seen: stale
 
 
 def test_training_rows_use_the_same_rule(db, demo_arrays, tmp_path):

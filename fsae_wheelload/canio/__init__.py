@@ -35,7 +35,7 @@ from .signals import (
     ChannelMapError,
     ChannelSpec,
 )
-from .validity import StaleBits, ValidityConfig, ValidityStatus, ValidityTracker, bits_to_names, channel_bit
+from .validity import StatusBits, ValidityConfig, ValidityStatus, ValidityTracker, bits_to_names, channel_bit
 
 __all__ = [
     "ALL_CHANNELS",
@@ -63,7 +63,7 @@ __all__ = [
     "LogReadError",
     "MissingMessagesError",
     "OutputEncoder",
-    "StaleBits",
+    "StatusBits",
     "ValidityConfig",
     "ValidityStatus",
     "ValidityTracker",

@@ -44,12 +44,14 @@ import numpy as np
 from .decode import DecodedFrame
 from .signals import CORNERS, DEFAULT_CHANNEL_MAP, REQUIRED_CHANNELS, ChannelMap
 
-__all__ = ["MessageRule", "RowFlags", "StaleBits", "ValidityConfig", "ValidityRule", "ValidityStatus", "ValidityTracker",
+__all__ = ["MessageRule", "RowFlags", "StatusBits", "ValidityConfig", "ValidityRule", "ValidityStatus", "ValidityTracker",
            "bits_to_names", "channel_bit"]
 
 
-class StaleBits(IntFlag):
-    """Bit layout of ``EstimatorStatus.StaleInputs`` (see the DBC comment)."""
+class StatusBits(IntFlag):
+    """Bit layout of ``EstimatorStatus.StaleInputs`` (see the DBC comment): stale inputs (bits 0-6) and
+    the estimator's other status (NaN, range, stuck, model, bus, envelope, calibration, time gap).
+    Named for all of it; the DBC signal keeps its name so existing logger configs still decode."""
 
     NONE = 0
     DAMPERS = 1 << 0
@@ -70,23 +72,23 @@ class StaleBits(IntFlag):
     TIME_GAP = 1 << 15  # a real gap (samples missing) in the Dampers stream in the last ~1 s (timebase.py)
 
 
-def channel_bit(channel: str) -> StaleBits:
+def channel_bit(channel: str) -> StatusBits:
     """Staleness bit of a logical channel (``NONE`` for ground truth ``fz_true_*``)."""
     if channel.startswith("damper_"):
-        return StaleBits.DAMPERS
+        return StatusBits.DAMPERS
     if channel in ("rack", "steer_wheel"):
-        return StaleBits.STEERING
+        return StatusBits.STEERING
     if channel.startswith("accel_"):
-        return StaleBits.IMU_ACCEL
+        return StatusBits.IMU_ACCEL
     if channel in ("roll_rate", "pitch_rate", "yaw_rate"):
-        return StaleBits.IMU_GYRO
+        return StatusBits.IMU_GYRO
     if channel.startswith("wheel_speed_"):
-        return StaleBits.WHEEL_SPEEDS
+        return StatusBits.WHEEL_SPEEDS
     if channel == "speed":
-        return StaleBits.VEHICLE_SPEED
+        return StatusBits.VEHICLE_SPEED
     if channel.startswith("upright_accel_"):
-        return StaleBits.UPRIGHT_ACCEL
-    return StaleBits.NONE
+        return StatusBits.UPRIGHT_ACCEL
+    return StatusBits.NONE
 
 
 _DEFAULT_STUCK = frozenset(
@@ -134,7 +136,7 @@ class MessageRule:
 
     name: str
     timeout: float  # [s] max(timeout_factor x GenMsgCycleTime, min_timeout_s), or the override
-    bit: int  # StaleBits of its channels
+    bit: int  # StatusBits of its channels
     channels: tuple[str, ...]
     required: bool  # never seen = stale (else: absent)
     limits: tuple[tuple[float, float], ...]  # SI [lo, hi] per channel (DBC range ∩ physical_limits)
@@ -289,14 +291,14 @@ class ValidityRule:
             for v in d.values():
                 out |= v
             return out
-        bits |= np.where(any_of(nan_d), int(StaleBits.NAN_INPUT), 0)
-        bits |= np.where(any_of(oor_d), int(StaleBits.OUT_OF_RANGE), 0)
-        bits |= np.where(any_of(stuck_d), int(StaleBits.STUCK), 0)
+        bits |= np.where(any_of(nan_d), int(StatusBits.NAN_INPUT), 0)
+        bits |= np.where(any_of(oor_d), int(StatusBits.OUT_OF_RANGE), 0)
+        bits |= np.where(any_of(stuck_d), int(StatusBits.STUCK), 0)
         te = np.zeros(0) if bus_errors is None else np.asarray(bus_errors, np.float64).reshape(-1)
         if te.shape[0]:
             k = np.searchsorted(te, t, side="right") - 1
             d = t - te[np.clip(k, 0, None)]
-            bits |= np.where((k >= 0) & (d >= 0) & (d <= self.config.bus_error_hold_s), int(StaleBits.BUS_ERROR), 0)
+            bits |= np.where((k >= 0) & (d >= 0) & (d <= self.config.bus_error_hold_s), int(StatusBits.BUS_ERROR), 0)
         return RowFlags(bits, invalid, stale_d, absent_d, nan_d, oor_d, stuck_d)
 
 
@@ -435,13 +437,13 @@ class ValidityTracker:
                 ):
                     stuck.add(ch)
         if self._nan:
-            bits |= StaleBits.NAN_INPUT
+            bits |= StatusBits.NAN_INPUT
         if self._range_bad:
-            bits |= StaleBits.OUT_OF_RANGE
+            bits |= StatusBits.OUT_OF_RANGE
         if stuck:
-            bits |= StaleBits.STUCK
+            bits |= StatusBits.STUCK
         if self._last_bus_error is not None and 0 <= now - self._last_bus_error <= self.config.bus_error_hold_s:
-            bits |= StaleBits.BUS_ERROR
+            bits |= StatusBits.BUS_ERROR
         invalid |= self._nan | self._range_bad | stuck
         return ValidityStatus(
             int(bits),
@@ -456,4 +458,4 @@ class ValidityTracker:
 
 def bits_to_names(mask: int) -> list[str]:
     """Human-readable names of the set bits (for logs and the CLI)."""
-    return [b.name for b in StaleBits if b.value and mask & b.value and b.name]
+    return [b.name for b in StatusBits if b.value and mask & b.value and b.name]
