@@ -548,7 +548,7 @@ def load_model_backend(path: str | Path | None, vehicle: Vehicle, lut: LookupTab
         reason = f"{p}: model file {why}" if explicit else f"no model ({p} {why}); physics only"
     else:
         try:
-            from . import model as model_mod
+            from . import onnx_model as model_mod
         except ImportError as e:
             reason = f"{p}: ONNX backend unavailable ({e})"
         else:
@@ -557,7 +557,7 @@ def load_model_backend(path: str | Path | None, vehicle: Vehicle, lut: LookupTab
             except Exception as e:  # noqa: BLE001 - ModelError or anything onnxruntime throws
                 reason = str(e) if isinstance(e, model_mod.ModelError) else f"{p}: {type(e).__name__}: {e}"
     if backend is None and strict and explicit:
-        from .model import ModelError
+        from .onnx_model import ModelError
 
         raise ModelError(f"--model {reason}")
     return backend, reason

@@ -84,7 +84,7 @@ class FusedGraph:
         import onnxruntime as ort
 
         from .features import FEATURE_NAMES, N_FEATURES
-        from .model import ModelError, _session, lut_hash
+        from .onnx_model import ModelError, _session, lut_hash
         from .sensor_set import MASK_GROUPS
         from .window import DPC_DIM
 

@@ -11,7 +11,7 @@ from conftest import REPO
 
 from fsae_wheelload.cli import main
 from fsae_wheelload.demo import run_demo
-from fsae_wheelload.model import read_metadata
+from fsae_wheelload.onnx_model import read_metadata
 
 
 def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):

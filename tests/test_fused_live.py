@@ -25,7 +25,7 @@ from fsae_wheelload.canio.validity import StatusBits
 from fsae_wheelload.estimator import Estimator
 from fsae_wheelload.fused import FusedGraph, fused_path
 from fsae_wheelload.mode import EstimatorMode
-from fsae_wheelload.model import ModelError, OnnxBackend
+from fsae_wheelload.onnx_model import ModelError, OnnxBackend
 from fsae_wheelload.service import EstimatorService
 
 REPO = Path(__file__).resolve().parent.parent

@@ -1,4 +1,4 @@
-"""Damper-B-PINN pieces (torch, tools/train) and the ONNX runtime backend (fsae_wheelload.model)."""
+"""Damper-B-PINN pieces (torch, tools/train) and the ONNX runtime backend (fsae_wheelload.onnx_model)."""
 
 from __future__ import annotations
 
@@ -12,13 +12,13 @@ torch = pytest.importorskip("torch")
 
 from fsae_wheelload import features as feat
 from fsae_wheelload.features import ModelInputs
-from fsae_wheelload.model import ModelError, OnnxBackend, lut_hash, read_metadata
+from fsae_wheelload.onnx_model import ModelError, OnnxBackend, lut_hash, read_metadata
 from fsae_wheelload.physics.lut import load_lut
 from fsae_wheelload.physics.vehicle import load_vehicle
 from fsae_wheelload.window import DPC_DIM
 from tools.train.export import export_onnx, torch_predict
 from tools.train.losses import PhysicsWeights, elbo_terms
-from tools.train.model import DPC, BayesLinear, DamperBPINN, ModelConfig, Normalisation, ns_multiplier
+from tools.train.network import DPC, BayesLinear, DamperBPINN, ModelConfig, Normalisation, ns_multiplier
 
 ROOT = Path(__file__).resolve().parents[1]
 VEH = ROOT / "models" / "fs_car" / "vehicle.toml"
@@ -173,7 +173,7 @@ def test_metadata_present(onnx_file, vehicle_lut):
 
 def test_envelope_blends_toward_physics_and_widens_sigma():
     """A row outside the training range: blend > 0, the mean moves to the physics, sigma grows."""
-    from tools.train.model import PredictiveHead
+    from tools.train.network import PredictiveHead
 
     net = _net()
     net.norm.env_lo, net.norm.env_hi = [-3.0] * F, [3.0] * F

@@ -40,7 +40,7 @@ def test_tiny_training_reduces_loss():
 
 @pytest.mark.slow
 def test_cli_on_a_small_simulated_dataset(tmp_path):
-    from fsae_wheelload.model import read_metadata
+    from fsae_wheelload.onnx_model import read_metadata
     from tools.sim.generate import small_dataset
     from tools.train.__main__ import main
 

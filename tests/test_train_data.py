@@ -160,7 +160,7 @@ def test_train_cli_user_errors_are_one_line(tmp_path, capsys):
 
 def test_train_on_plain_logs_cache_and_checkpoint_beside_the_model(plain_logs, tmp_path, monkeypatch):
     pytest.importorskip("torch")
-    from fsae_wheelload.model import read_metadata
+    from fsae_wheelload.onnx_model import read_metadata
     from tools.train.__main__ import cli
 
     cwd = tmp_path / "cwd"

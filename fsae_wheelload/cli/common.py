@@ -77,7 +77,7 @@ def positive_int(text: str) -> int:
 def user_errors() -> tuple[type[BaseException], ...]:
     """Exception types that mean "the user gave something unusable" (exit 3, one line)."""
     from ..canio.database import CanIoError
-    from ..model import ModelError
+    from ..onnx_model import ModelError
     from ..physics.kinematics import TravelError
     from ..physics.lut import LutError
     from ..physics.vehicle import VehicleConfigError

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from fsae_wheelload.features import ModelInputs
-from fsae_wheelload.model import OnnxBackend, lut_hash
+from fsae_wheelload.onnx_model import OnnxBackend, lut_hash
 from tools.train import data as D
 from tools.train.export import export_onnx
 from tools.train.train import PHYSICS_FEATURES, TrainConfig, data_only_mask, default_config, fit, predict

@@ -277,8 +277,8 @@ def run_path(env: Env, method: str, seed: int, fold: Fold) -> Path:
     return Path(env.runs) / fold.name / f"{method}-s{seed}.npz"
 
 
-CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/model.py", "tools/train/data.py",
-        "fsae_wheelload/features.py", "fsae_wheelload/window.py", "fsae_wheelload/model.py",
+CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/network.py", "tools/train/data.py",
+        "fsae_wheelload/features.py", "fsae_wheelload/window.py", "fsae_wheelload/onnx_model.py",
         "fsae_wheelload/timebase.py", "fsae_wheelload/backend.py", "fsae_wheelload/sensor_set.py",
         "fsae_wheelload/history.py",
         "tools/bench/accuracy_methods.py", "tools/bench/accuracy_runs.py")

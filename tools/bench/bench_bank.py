@@ -23,7 +23,7 @@ from fsae_wheelload.canio.decode import decode_bulk
 from fsae_wheelload.canio.logs import read_log
 from fsae_wheelload.features import model_inputs
 from fsae_wheelload.fused import FusedGraph, sensor_rows
-from fsae_wheelload.model import OnnxBackend
+from fsae_wheelload.onnx_model import OnnxBackend
 from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle

@@ -14,7 +14,7 @@ import time
 import numpy as np
 
 from fsae_wheelload.features import N_FEATURES, ModelInputs
-from fsae_wheelload.model import OnnxBackend
+from fsae_wheelload.onnx_model import OnnxBackend
 from fsae_wheelload.physics.lut import lut_for
 from fsae_wheelload.physics.vehicle import load_vehicle
 from fsae_wheelload.window import DPC_DIM

@@ -34,7 +34,7 @@ from fsae_wheelload.canio.validity import ValidityRule
 from fsae_wheelload.errors import ConfigError
 from fsae_wheelload.features import GROUP_FEATURES, group_presence, model_inputs
 from fsae_wheelload.history import DEFAULT_LAGS
-from fsae_wheelload.model import lut_hash
+from fsae_wheelload.onnx_model import lut_hash
 from fsae_wheelload.physics.basic import BasicModel
 from fsae_wheelload.physics.equilibrium import LinkageModel
 from fsae_wheelload.physics.lut import LookupTable

@@ -24,10 +24,10 @@ import onnx
 import torch
 
 from fsae_wheelload import features as feat
-from fsae_wheelload.model import MODEL_FORMAT_VERSION, NOISE_INPUT, WNOISE_INPUT
+from fsae_wheelload.onnx_model import MODEL_FORMAT_VERSION, NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.sensor_set import DEFAULT, MASK_GROUPS, SensorSet
 
-from .model import DamperBPINN, PredictiveHead
+from .network import DamperBPINN, PredictiveHead
 
 OPSET = 17
 

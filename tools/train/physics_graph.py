@@ -40,7 +40,7 @@ from fsae_wheelload.fused import (
     file_sha256,
     fused_path,
 )
-from fsae_wheelload.model import NOISE_INPUT, WNOISE_INPUT
+from fsae_wheelload.onnx_model import NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.physics import forces
 from fsae_wheelload.physics.equilibrium import INFLUENCE_FIELDS, LinkageModel
 from fsae_wheelload.physics.lut import FIELDS

@@ -17,7 +17,7 @@ from fsae_wheelload.history import DEFAULT_LAGS
 from fsae_wheelload.window import DPC_DIM
 
 from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
-from .model import DamperBPINN, ModelConfig, Normalisation, PredictiveHead
+from .network import DamperBPINN, ModelConfig, Normalisation, PredictiveHead
 
 PHYSICS_FEATURES = tuple(i for i, n in enumerate(feat.FEATURE_NAMES)
                          if n.startswith(("fz_phys", "f_axis", "g_axis", "wheel_travel")))
