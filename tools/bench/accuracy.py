@@ -78,9 +78,9 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
          sensors: tuple[str, ...] = SENSORS, env: Env | None = None, own_models: bool = False,
          passenger_ablation_seeds: int = 1) -> list[Task]:
     """Every (method, seed, fold) the tables need, dependencies (ensemble members) first, in the
-    order that makes a partial run most useful: the first seed of everything before the next seed;
-    within a seed (blocks) 0: physics, Damper-B-PINN, ridge, PINN baselines on the default sensor
-    set; 1: leave-one-vehicle-out; 2: LSTM, MLP; 3: ablations; 4: the other sensor sets."""
+    order that makes a partial run most useful: every seed of the main comparison (blocks 0: physics,
+    Damper-B-PINN, ridge, PINN baselines on the default sensor set; 1: leave-one-vehicle-out; 2: LSTM,
+    MLP), then, seed by seed, 3: the ablations and 4: the other sensor sets."""
     from .accuracy_methods import METHODS
     folds = []
     if "fs_car" in vehicles:
@@ -96,7 +96,7 @@ def plan(methods: tuple[str, ...], seeds: tuple[int, ...], vehicles: tuple[str, 
         if m in ABLATIONS and fold.startswith("passenger"):
             n = min(n, passenger_ablation_seeds)  # run budget: the targets use the FS car's ablations
         for rank, s in enumerate(seeds[:n]):
-            key = (rank, block, fold_rank, order.get(m, 99))
+            key = (int(block > 2), rank, block, fold_rank, order.get(m, 99))
             if meth.deps is not None:
                 for dm, ds in meth.deps(s, env or _ENV):
                     out.append((key, Task(dm, ds, fold)))
@@ -267,9 +267,15 @@ def fmt(stat: tuple[float, float, int], digits: int = 1) -> str:
     return f"{m:.{digits}f} ± {sd:.{digits}f}" if n > 1 else f"{m:.{digits}f}"
 
 
+_STYLES: dict[int, dict[str, np.ndarray]] = {}
+
+
 def styles(ft: FoldTest) -> dict[str, np.ndarray]:
-    st = np.array([ft.test_segs[i].style for i in ft.te["seg"]])
-    return {"all": np.ones(len(st), bool), "smooth": st == "smooth", "aggr.": st != "smooth"}
+    """Row masks per driving style (memoised per fold: the tables ask for them often)."""
+    if id(ft) not in _STYLES:
+        smooth = np.array([s.style == "smooth" for s in ft.test_segs], bool)[ft.te["seg"].astype(int)]
+        _STYLES[id(ft)] = {"all": np.ones(len(smooth), bool), "smooth": smooth, "aggr.": ~smooth}
+    return _STYLES[id(ft)]
 
 
 # ------------------------------------------------------------------ main
@@ -346,11 +352,11 @@ def collect(env: Env, tasks: list[Task]) -> dict[tuple[str, str], Agg]:
     fts: dict[str, FoldTest] = {}
     res: dict[tuple[str, str], Agg] = {}
     for t in tasks:
-        if t.fold not in fts:
-            fts[t.fold] = fold_test(env, Fold.parse(t.fold))
         r = load_cached(env, t.method, t.seed, Fold.parse(t.fold))
         if r is None:
             continue
+        if t.fold not in fts:  # test rows only of folds with a result (a partial bench decodes nothing new)
+            fts[t.fold] = fold_test(env, Fold.parse(t.fold))
         res.setdefault((t.method, t.fold), Agg([], fts[t.fold])).runs.append(r)
     return res
 
@@ -712,7 +718,7 @@ def targets_table(res, vehicles, cmd) -> list[str]:
         for st in ("all", "smooth", "aggr."):
             ph, mc = _rm(res, "physics", fold, st), _rm(res, "math", fold, st)
             if np.isfinite(ph[0]) and np.isfinite(mc[0]) and st == "all":
-                rows.append((f"physics-only better than the math channel, `{fold}`", f"{ph[0]:.1f} vs {mc[0]:.1f}",
+                rows.append((f"physics-only better than the math channel, `{fold}`", f"{ph[0]:.2f} vs {mc[0]:.2f}",
                              ph[0] < mc[0]))
         a = res.get(("physics", fold))
         if a is not None:
@@ -724,7 +730,7 @@ def targets_table(res, vehicles, cmd) -> list[str]:
                      f"(ratio {fr[0] / o[0]:.2f})"), fr[0] <= 1.2 * o[0]))
     for r in lovo_rows(res, vehicles):
         if np.isfinite(r["ratio"]):
-            rows.append((f"leave-one-vehicle-out ≤ 1.3 × car-specific, {r['vehicle']}",
+            rows.append((f"leave-one-vehicle-out ≤ 1.3 × the model that saw the car ({r['ref']}), {r['vehicle']}",
                          f"{r['lovo'][0]:.1f} vs {1.3 * r['own'][0]:.1f} (ratio {r['ratio']:.2f})", r["ratio"] <= 1.3))
     rows.append(("upright accelerometers lost mid-run: never MODEL worse than the no-upright column",
                  "runtime behaviour, not measured by this bench (see the estimator tests)", None))
