@@ -325,7 +325,9 @@ def main(argv=None) -> int:
     env = Env(args.data, args.models, args.cache, runs, budget, vehicles, args.threads)
     _ENV = env
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
-    cmd = " ".join(["python -m tools.bench.accuracy", *(sys.argv[1:] if argv is None else argv)])
+    # the command that regenerates the file (a --report only writes tables from what that command cached)
+    cmd = " ".join(["python -m tools.bench.accuracy",
+                    *[a for a in (sys.argv[1:] if argv is None else argv) if a != "--report"]])
     t_start = time.time()
 
     def log(msg):
