@@ -87,11 +87,18 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
                    "blend (B,) physics weight",
     }
     meta.update({k: str(v) for k, v in (extra or {}).items()})
+    return save_model(model, path, meta, "Damper-B-PINN wheel-load estimator (fsae-wheelload)")
+
+
+def save_model(model: onnx.ModelProto, path: str | Path, meta: dict[str, str], doc: str) -> Path:
+    """Replace the model's metadata with ``meta``, check it and write one self-contained file: the
+    single writer of the plain and the fused graph, so both carry their metadata the same way."""
+    path = Path(path)
     del model.metadata_props[:]
     for k, v in meta.items():
         p = model.metadata_props.add()
         p.key, p.value = k, v
-    model.doc_string = "Damper-B-PINN wheel-load estimator (fsae-wheelload)"
+    model.doc_string = doc
     onnx.checker.check_model(model)
     path.parent.mkdir(parents=True, exist_ok=True)
     onnx.save_model(model, str(path), save_as_external_data=False)

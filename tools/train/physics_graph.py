@@ -47,6 +47,8 @@ from fsae_wheelload.physics.lut import FIELDS
 from fsae_wheelload.sensor_set import MASK_GROUPS
 from fsae_wheelload.window import CORNERS, DPC_DIM
 
+from .export import save_model
+
 OPSET = 17
 # MC draws in the constant bank: `python -m tools.bench.bench_bank` on the shipped model's test split gives
 # the same 95 % coverage (0.9533) and mean sigma (24.8 vs 24.7 N) at 16 as at 32 and as fresh draws (0.9531);
@@ -373,15 +375,7 @@ def export_fused(network_path: str | Path, model: LinkageModel, out: str | Path 
                          "features (B,F) float32 this row (push it to the history); presence (B,G) the effective "
                          "mask; blend (B,) weight toward physics (> 0: ENVELOPE bit)",
     })
-    del fused.metadata_props[:]
-    for key, val in meta.items():
-        p = fused.metadata_props.add()
-        p.key, p.value = key, val
-    fused.doc_string = "Damper-B-PINN + linkage physics, fused per-trigger graph (fsae-wheelload)"
-    onnx.checker.check_model(fused)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save_model(fused, str(out), save_as_external_data=False)
-    return out
+    return save_model(fused, out, meta, "Damper-B-PINN + linkage physics, fused per-trigger graph (fsae-wheelload)")
 
 
 def main(argv: list[str] | None = None) -> int:
