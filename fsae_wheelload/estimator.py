@@ -356,7 +356,33 @@ class Estimator:
 
     def estimate(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None = None
                  ) -> EstimateResult:
-        """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values)."""
+        """Fz, sigma, mode and stale bits for every row of ``window`` (never raises on values).
+
+        A row with ``run_index`` 0 starts a contiguous run (a log's start, or a real gap the time
+        base declared, TIME_GAP): the model's history restarts there, so no lag reaches across
+        missing samples - one rule for a live row, a replay batch and training (`history.lag_rows`)."""
+        ri = window.run_index
+        if ri is None or self.history is None:
+            return self._estimate_run(window, validity_status)
+        starts = np.flatnonzero(ri == 0)
+        if starts.size == 0:
+            return self._estimate_run(window, validity_status)
+        if starts.size == 1 and starts[0] == 0:
+            self.history.reset()
+            return self._estimate_run(window, validity_status)
+        bounds = [0, *[int(i) for i in starts if i > 0], window.n]
+        parts = []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if ri[a] == 0:
+                self.history.reset()
+            rows = slice(a, b)
+            st = validity_status.rows(rows) if isinstance(validity_status, RowValidity) else validity_status
+            parts.append(self._estimate_run(window.rows(rows), st))
+        return EstimateResult.concat(parts)
+
+    def _estimate_run(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None
+                      ) -> EstimateResult:
+        """`estimate` of rows of one contiguous run (the history continues from the last call)."""
         n = window.n
         if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity):
             res = self._estimate_fused_row(window, validity_status)

@@ -5,7 +5,9 @@ The Damper-B-PINN sees, per trigger, the current feature row and the rows `lags`
 in the last 50-200 ms, which one time step cannot show. Before the run's first sample the
 first row stands in (edge padding), the same offline and live.
 
-* offline: `lagged(rows, lags)` -> (N, L, F) for one run (training, replay batches);
+* the rule: `lag_rows(i, lags, run_start)`, row max(i - k, run start) - a lag never reaches
+  across the start of a run (a log's start, or a real gap the time base declared: TIME_GAP);
+* offline: `lagged(rows, lags, run_index)` -> (N, L, F) (training, replay batches);
 * live / streaming: `History.push(rows)` keeps the last max(lags) rows in a preallocated
   ring and returns the same (N, L, F) for any N >= 1, so a log fed in slices of any size,
   or one row per trigger, gives exactly `lagged` of the whole run (tests/test_history.py).
@@ -17,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["DEFAULT_LAGS", "History", "lagged"]
+__all__ = ["DEFAULT_LAGS", "History", "lag_rows", "lagged"]
 
 DEFAULT_LAGS: tuple[int, ...] = (0, 5, 10, 25, 50)  # samples; 50 = 100 ms at 500 Hz
 
@@ -29,12 +31,24 @@ def _check(lags: Sequence[int]) -> np.ndarray:
     return a
 
 
-def lagged(rows: np.ndarray, lags: Sequence[int]) -> np.ndarray:
-    """(N, F) rows of one contiguous run -> (N, L, F) float32; row i, lag k = rows[max(i - k, 0)]."""
+def lag_rows(i: np.ndarray, lags: Sequence[int], run_start: np.ndarray | int = 0) -> np.ndarray:
+    """(N,) row numbers -> (N, L) the row at each lag: max(i - k, the row's run start) (edge padding)."""
     lg = _check(lags)
+    i = np.asarray(i, np.intp)
+    return np.maximum(i[:, None] - lg[None, :], np.asarray(run_start, np.intp).reshape(-1, 1))
+
+
+def run_starts(run_index: np.ndarray | None, n: int) -> np.ndarray:
+    """(N,) the first row of each row's contiguous run, from the time base's ``run_index`` (None: one run)."""
+    if run_index is None:
+        return np.zeros(n, np.intp)
+    return np.arange(n, dtype=np.intp) - np.minimum(np.asarray(run_index, np.intp), np.arange(n))
+
+
+def lagged(rows: np.ndarray, lags: Sequence[int], run_index: np.ndarray | None = None) -> np.ndarray:
+    """(N, F) rows -> (N, L, F) float32; row i, lag k = rows[max(i - k, run start of i)]."""
     n = rows.shape[0]
-    idx = np.maximum(np.arange(n)[:, None] - lg[None, :], 0)
-    return np.asarray(rows, np.float32)[idx]
+    return np.asarray(rows, np.float32)[lag_rows(np.arange(n), lags, run_starts(run_index, n))]
 
 
 class History:

@@ -33,7 +33,7 @@ from fsae_wheelload.canio.decode import decode_bulk, read_log
 from fsae_wheelload.canio.validity import ValidityRule
 from fsae_wheelload.errors import ConfigError
 from fsae_wheelload.features import GROUP_FEATURES, group_presence, model_inputs
-from fsae_wheelload.history import DEFAULT_LAGS
+from fsae_wheelload.history import DEFAULT_LAGS, lag_rows, run_starts
 from fsae_wheelload.onnx_model import lut_hash
 from fsae_wheelload.physics.basic import BasicModel
 from fsae_wheelload.physics.equilibrium import LinkageModel
@@ -41,11 +41,12 @@ from fsae_wheelload.physics.lut import LookupTable
 from fsae_wheelload.physics.vehicle import Vehicle
 from fsae_wheelload.window import windows_from_streams
 
-CACHE_VERSION = 5  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py); 4: 40 features
+CACHE_VERSION = 6  # 3: damper rate on the sensor time base (Savitzky-Golay, timebase.py); 4: 40 features
 #                   (wheel speed, upright accel), presence, upright variants; 5: valid/presence from the
-#                   runtime's validity rule (stale, SNA, out of range, stuck: canio.validity.ValidityRule)
+#                   runtime's validity rule (stale, SNA, out of range, stuck: canio.validity.ValidityRule);
+#                   6: run_index (the time base's contiguous runs: no history lag reaches across a gap)
 ARRAYS = ("t", "features", "dpc_now", "dpc_prev", "fz_phys", "fz_basic", "f_vert", "fz_true", "valid",
-          "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel", "presence")
+          "accel", "gyro", "speed", "x_d", "v_d", "x_a", "upright_accel", "presence", "run_index")
 UPRIGHT = S.MASK_GROUPS.index("upright_accel")
 
 
@@ -291,7 +292,7 @@ def compute_arrays(log: Path, linkage: LinkageModel, basic: BasicModel, drop: tu
     return {"t": w.t, "features": mi.features, "dpc_now": mi.dpc_now, "dpc_prev": mi.dpc_prev, "fz_phys": mi.fz_phys,
                 "fz_basic": fzb, "f_vert": fzb.sum(1), "fz_true": truth, "valid": mi.valid & ~untrusted_core(invalid, w.n), "accel": w.accel, "gyro": w.gyro,
                 "speed": w.speed, "x_d": w.x_d, "v_d": w.v_d, "x_a": w.x_a, "upright_accel": w.upright_accel,
-            "presence": pres}
+            "presence": pres, "run_index": w.run_index}
 
 
 class Loader:
@@ -402,7 +403,7 @@ def stack(segments: list[Segment], stride: int = 1, labelled_only: bool = False,
         alt = s.variants.get("noup")
         ok = a["valid"].astype(bool)
         rows = np.flatnonzero(ok)[::stride]
-        lidx = np.maximum(rows[:, None] - lg[None, :], 0)
+        lidx = lag_rows(rows, lg, run_starts(a["run_index"], len(ok))[rows])  # as live: within the run
         lab = np.full(rows.shape, s.labelled) & np.isfinite(a["fz_true"][rows]).all(1)
         if labelled_only:
             rows, lab, lidx = rows[lab], lab[lab], lidx[lab]

@@ -13,7 +13,7 @@ import numpy as np
 import torch
 
 from fsae_wheelload import features as feat
-from fsae_wheelload.history import DEFAULT_LAGS
+from fsae_wheelload.history import DEFAULT_LAGS, lag_rows
 from fsae_wheelload.window import DPC_DIM
 
 from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
@@ -130,8 +130,7 @@ def _history(d: dict, lags: tuple[int, ...]) -> np.ndarray:
     seg = np.asarray(d.get("seg", np.zeros(len(x), int)))
     start = np.r_[0, np.flatnonzero(np.diff(seg) != 0) + 1]
     first = np.repeat(start, np.diff(np.r_[start, len(x)]))
-    idx = np.maximum(np.arange(len(x))[:, None] - np.asarray(lags)[None, :], first[:, None])
-    return x[idx]
+    return x[lag_rows(np.arange(len(x)), lags, first)]
 
 
 def _usable(d: dict) -> dict:
