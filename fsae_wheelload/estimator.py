@@ -66,6 +66,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -372,7 +373,7 @@ class Estimator:
             return self._estimate_run(window, validity_status)
         bounds = [0, *[int(i) for i in starts if i > 0], window.n]
         parts = []
-        for a, b in zip(bounds[:-1], bounds[1:]):
+        for a, b in pairwise(bounds):
             if ri[a] == 0:
                 self.history.reset()
             rows = slice(a, b)
