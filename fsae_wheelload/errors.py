@@ -14,6 +14,8 @@ code  name        meaning
 3     CONFIG      a file or path the user named cannot be used: vehicle file, lookup
                   table, channel map, CAN database, model, log, training data, an
                   output path (one line naming the file, the key and what was expected)
+4     PARTIAL     a batch over many inputs (a season replay) finished, but some of the
+                  inputs failed: their rows say why, the others' results are written
 ====  ==========  ==================================================================
 """
 
@@ -31,6 +33,7 @@ class ExitCode(IntEnum):
     FAILURE = 1
     USAGE = 2
     CONFIG = 3
+    PARTIAL = 4
 
 
 class ConfigError(ValueError):

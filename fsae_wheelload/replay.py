@@ -30,9 +30,10 @@ from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, me
 from .mode import EstimatorMode
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
-__all__ = ["ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
+__all__ = ["INPUT_COLUMNS", "ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
 
 DEFAULT_BATCH = 20_000
+INPUT_COLUMNS = ("speed_mps", "ax_mps2", "ay_mps2")  # ReplayResult.inputs, write_csv(inputs=True)
 
 
 @dataclass
@@ -48,10 +49,34 @@ class ReplayResult:
     logs: list[str] = field(default_factory=list)
     calibration: CalRows | None = None  # self-calibration per row (None: switched off)
     cal_events: list[dict[str, Any]] = field(default_factory=list)  # every solve, with its segment
+    inputs: np.ndarray | None = None  # (N,3) speed [m/s], a_x, a_y [m/s^2] of the window (INPUT_COLUMNS)
 
     @property
     def n(self) -> int:
         return int(self.t.shape[0])
+
+    @staticmethod
+    def concat(parts: Sequence[ReplayResult]) -> ReplayResult:
+        """Several replays as one, segments renumbered in the order given: what `replay_logs`
+        returns for several logs and what a season pools (the one way logs are put together)."""
+        if not parts:
+            raise ValueError("ReplayResult.concat: nothing to concatenate")
+        cat = np.concatenate
+        segs, truths, events, offset = [], [], [], 0
+        for p in parts:  # a part's segments follow the previous parts' (one per log)
+            segs.append(np.asarray(p.segment, np.int64) + offset)
+            truths.append(p.truth if p.truth is not None else np.full((p.n, 4), np.nan))
+            events += [{"segment": int(ev["segment"]) + offset, **{k: v for k, v in ev.items() if k != "segment"}}
+                       for ev in p.cal_events]
+            offset += max(len(p.logs), 1)
+        truth = cat(truths)
+        cals = [p.calibration for p in parts]
+        inputs = [p.inputs for p in parts]
+        return ReplayResult(cat([p.t for p in parts]), cat(segs), EstimateResult.concat([p.estimate for p in parts]),
+                            truth if np.isfinite(truth).any() else None, sum(p.frames for p in parts),
+                            DecodeCounters.total([p.counters for p in parts]), [lg for p in parts for lg in p.logs],
+                            CalRows.concat(cals) if all(c is not None for c in cals) else None, events,
+                            cat(inputs) if all(x is not None for x in inputs) else None)
 
     def mode_counts(self) -> dict[str, int]:
         c = Counter(int(m) for m in self.estimate.mode)
@@ -104,34 +129,31 @@ def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *
     Each log is one run for the self-calibration (``selfcal``, default on; ``enabled=False``
     off): it starts uncalibrated, or from ``selfcal_state`` if given (read-only here)."""
     db = db if db is not None else load_database()
-    counters = DecodeCounters()
-    ts, segs, ests, truths = [], [], [], []
     cal_cfg = selfcal if selfcal is not None else SelfCalConfig()
     cal = SelfCalibration(estimator.linkage, cal_cfg, selfcal_state) if cal_cfg.enabled else None
     if cal is not None:
         cal.state_path = None  # replay reads a saved state, never writes one
-    cal_rows: list[CalRows] = []
-    cal_events: list[dict[str, Any]] = []
-    frames = 0
-    for i, p in enumerate(paths):
-        arr = read_log(p)
-        frames += int(arr.t.shape[0])
-        if cal is not None:
-            cal.reset()
-        win, est = replay_arrays(arr, estimator, db=db, source=str(p), batch=batch,
-                                 validity_config=validity_config, counters=counters, selfcal=cal)
-        if cal is not None and cal.last is not None:
-            cal_rows.append(cal.last)
-            cal_events += [{"segment": i, "t_log": round(ev.t - float(win.t[0]), 4) if win.n else None, **ev.as_dict()}
-                           for ev in cal.last.events]
-        ts.append(win.t)
-        segs.append(np.full(win.n, i, np.int64))
-        ests.append(est)
-        truths.append(win.fz_true if win.fz_true is not None else np.full((win.n, 4), np.nan))
-    truth = np.concatenate(truths)
-    return ReplayResult(np.concatenate(ts), np.concatenate(segs), EstimateResult.concat(ests),
-                        truth if np.isfinite(truth).any() else None, frames, counters,
-                        [str(p) for p in paths], CalRows.concat(cal_rows) if cal_rows else None, cal_events)
+    return ReplayResult.concat([_replay_one(p, estimator, db, batch, validity_config, cal) for p in paths])
+
+
+def _replay_one(path: str | os.PathLike[str], estimator: Estimator, db: Any, batch: int,
+                validity_config: ValidityConfig | None, cal: SelfCalibration | None) -> ReplayResult:
+    """One log as its own run (segment 0): the model's history and the self-calibration start afresh."""
+    arr = read_log(path)
+    counters = DecodeCounters()
+    if cal is not None:
+        cal.reset()
+    win, est = replay_arrays(arr, estimator, db=db, source=str(path), batch=batch,
+                             validity_config=validity_config, counters=counters, selfcal=cal)
+    cal_rows, cal_events = None, []
+    if cal is not None and cal.last is not None:
+        cal_rows = cal.last
+        cal_events = [{"segment": 0, "t_log": round(ev.t - float(win.t[0]), 4) if win.n else None, **ev.as_dict()}
+                      for ev in cal.last.events]
+    truth = win.fz_true if win.fz_true is not None and np.isfinite(win.fz_true).any() else None
+    inputs = np.stack([win.speed, win.accel[:, 0], win.accel[:, 1]], axis=1)
+    return ReplayResult(win.t, np.zeros(win.n, np.int64), est, truth, int(arr.t.shape[0]), counters, [str(path)],
+                        cal_rows, cal_events, inputs)
 
 
 def metrics(r: ReplayResult) -> dict[str, Any]:
@@ -187,9 +209,10 @@ def format_table(m: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def write_csv(r: ReplayResult, path: str | os.PathLike[str]) -> Path:
+def write_csv(r: ReplayResult, path: str | os.PathLike[str], *, inputs: bool = False) -> Path:
     """t, segment, fz_est_*, fz_sigma_*, mode, stale_bits, fz_true_* (if logged), cal_offset_*_mm and
-    cal_status (if the self-calibration ran)."""
+    cal_status (if the self-calibration ran); ``inputs``: then `INPUT_COLUMNS` (speed, a_x, a_y of
+    the window: the season's per-log files, for error vs speed / lateral acceleration)."""
     p = Path(path)
     if p.parent and not p.parent.exists():
         p.parent.mkdir(parents=True, exist_ok=True)
@@ -206,6 +229,12 @@ def write_csv(r: ReplayResult, path: str | os.PathLike[str]) -> Path:
         cols += [f"cal_offset_{c}_mm" for c in CORNERS] + ["cal_status"]
         data += [r.calibration.offsets * 1e3, r.calibration.status[:, None]]
         fmt += ["%.4f"] * 4 + ["%d"]
+    if inputs:
+        if r.inputs is None:
+            raise ValueError("write_csv: inputs=True but the replay kept no inputs")
+        cols += list(INPUT_COLUMNS)
+        data.append(r.inputs)
+        fmt += ["%.4f"] * 3
     arr = np.concatenate([np.asarray(d, float) for d in data], axis=1)
     buf = io.StringIO()
     np.savetxt(buf, arr, fmt=fmt, delimiter=",", header=",".join(cols), comments="")

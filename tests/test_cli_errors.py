@@ -100,12 +100,16 @@ def test_a_correct_channel_map_still_replays(rt_log, tmp_path):
 
 
 # ------------------------------------------------------------------ output paths
-def test_out_that_is_a_directory_or_under_a_file(rt_log, tmp_path, capsys):
-    rc = main(["replay", str(rt_log), *VEH, "--out", str(tmp_path)])
-    assert rc == ExitCode.CONFIG
-    _one_line_error(capsys, "--out", "is a directory")
+def test_out_that_is_a_file_or_under_a_file(rt_log, tmp_path, capsys):
+    # a folder as --out is a season's results folder (tests/test_season_replay.py); a file is not
     f = tmp_path / "file.txt"
     f.write_text("x")
+    rc = main(["replay", str(rt_log), *VEH, "--out", str(f)])
+    assert rc == ExitCode.CONFIG
+    _one_line_error(capsys, "--out", "is a file")
+    rc = main(["replay", str(rt_log), *VEH, "--out", str(f / "results")])
+    assert rc == ExitCode.CONFIG
+    _one_line_error(capsys, "--out", "file.txt is a file")
     rc = main(["replay", str(rt_log), *VEH, "--out", str(f / "sub" / "e.csv")])
     assert rc == ExitCode.CONFIG
     _one_line_error(capsys, "--out", "file.txt is a file")

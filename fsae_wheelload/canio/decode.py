@@ -21,7 +21,7 @@ outputs) appear under their DBC signal name (``FzEstFL``) in DBC units.
 """
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, NamedTuple
 
@@ -218,6 +218,11 @@ class DecodeCounters:
 
     def as_dict(self) -> dict[str, int]:
         return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    @staticmethod
+    def total(parts: Sequence[DecodeCounters]) -> DecodeCounters:
+        """The counts of several logs decoded one after another (field by field sums)."""
+        return DecodeCounters(**{f.name: sum(getattr(c, f.name) for c in parts) for f in fields(DecodeCounters)})
 
 
 @dataclass(slots=True)
