@@ -21,7 +21,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any, TextIO
 
-__all__ = ["EngineConfig", "Outcome", "add_engine_args", "engine_config_from_args", "map_tasks"]
+__all__ = ["EngineConfig", "Outcome", "add_engine_args", "add_jobs_alias", "engine_config_from_args", "map_tasks"]
 
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 
@@ -161,7 +161,23 @@ def add_engine_args(p: Any) -> None:
     g.add_argument("--worker-memory", default="auto", help="memory limit per LocalCluster worker, e.g. 4GiB")
 
 
+def add_jobs_alias(p: Any) -> None:
+    """The deprecated ``--jobs N`` of the process pools the engine replaced (tools.sim dataset,
+    tools.bench.accuracy): ``--jobs 1`` ran in this process (``--workers 0``), N > 1 is ``--workers N``."""
+    p.add_argument("--jobs", type=int, default=None, help="deprecated alias: --jobs 1 is --workers 0, "
+                   "--jobs N is --workers N")
+
+
 def engine_config_from_args(a: Any) -> EngineConfig:
-    if a.workers is not None and a.workers < 0:
-        raise ValueError(f"--workers: expected 0 or more, got {a.workers}")
-    return EngineConfig(scheduler=a.scheduler, workers=a.workers, memory_limit=a.worker_memory)
+    workers = a.workers
+    jobs = getattr(a, "jobs", None)  # the deprecated alias, where the parser has it (add_jobs_alias)
+    if jobs is not None:
+        if jobs < 1:
+            raise ValueError(f"--jobs: expected 1 or more, got {jobs}")
+        if workers is not None:
+            raise ValueError("--jobs is the deprecated alias of --workers: give one of them")
+        workers = 0 if jobs == 1 else jobs
+        print(f"--jobs is deprecated: use --workers {workers}", file=sys.stderr)
+    if workers is not None and workers < 0:
+        raise ValueError(f"--workers: expected 0 or more, got {workers}")
+    return EngineConfig(scheduler=a.scheduler, workers=workers, memory_limit=a.worker_memory)

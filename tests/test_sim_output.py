@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from fsae_wheelload.canio.decode import decode_bulk, read_log
+from fsae_wheelload.engine import EngineConfig
 from tools.sim import generate as gen
 from tools.sim.scenarios import SCENARIOS, STYLES
 from tools.sim.sensors import MESSAGES, SensorConfig, sensor_signals
@@ -158,7 +159,8 @@ def test_static_asymmetry_is_seeded_bounded_and_in_the_manifest(tmp_path):
 def test_dataset_report_flags_a_broken_segment(tmp_path):
     from tools.sim.report import dataset_report, format_report
 
-    idx = gen.build_dataset("small", tmp_path / "ds", jobs=1, vehicles=["fs_car"], progress=False)
+    idx = gen.build_dataset("small", tmp_path / "ds", EngineConfig(workers=0), vehicles=["fs_car"],
+                            progress=False)
     rep = dataset_report(tmp_path / "ds")
     assert rep["segments"] == len(idx["segments"]) and not rep["problems"]
     for o in rep["outside_train_envelope"]:  # flagged only if really outside the train split's envelope

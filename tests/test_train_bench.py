@@ -167,7 +167,7 @@ def test_run_one_is_cached_and_deterministic(sim_two_cars, tmp_path):
 
 
 def test_quick_bench_end_to_end_and_resume(sim_two_cars, tmp_path, capsys):
-    args = ["--quick", "--data", str(sim_two_cars), "--vehicles", "fs_car,compact", "--jobs", "1",
+    args = ["--quick", "--data", str(sim_two_cars), "--vehicles", "fs_car,compact", "--workers", "0",
             "--cache", str(tmp_path / "cache"), "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "r.md"),
             "--img", str(tmp_path / "img"), "--steps", "40", "--seeds", "0,1"]
     (tmp_path / "r.md").write_text("# old\n\n## Accuracy, FS car\n\nold table\n\n## Self-calibration (other tool)\n\n"

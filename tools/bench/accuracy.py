@@ -11,7 +11,8 @@ Fairness and honesty rules:
 * 3 seeds per learned method (mean ± sd over seeds); deterministic fits run once;
 * nothing is tuned on the test split (ridge's window and lambda, all early stopping: val only);
 * every independent training is one `accuracy_runs.run_one(method, seed, fold)` call, cached
-  under --runs, so an interrupted bench resumes where it stopped (`--jobs` processes).
+  under --runs, so an interrupted bench resumes where it stopped; the calls run on the offline
+  engine (fsae_wheelload.engine: a dask LocalCluster by default, `--workers`, `--scheduler`).
 
 Columns: the FS car (trained on its own splits) and the five passenger cars (one model on
 their pooled train splits; each car's rows computed with its own vehicle file and table),
@@ -23,18 +24,24 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
 from fsae_wheelload import metrics
-from tools.bench.machine import machine_line
+from fsae_wheelload.engine import (
+    EngineConfig,
+    add_engine_args,
+    add_jobs_alias,
+    engine_config_from_args,
+    map_tasks,
+)
+from tools.bench.machine import load_line, machine_line
 
 from .accuracy_runs import (
     PASSENGER,
@@ -46,7 +53,7 @@ from .accuracy_runs import (
     RunResult,
     fold_test,
     load_cached,
-    run_one,
+    run_info,
 )
 
 SEEDS = (0, 1, 2)
@@ -133,8 +140,15 @@ def plan_deps(t: Task, env: Env) -> list[Task]:
 
 
 def _work(task: Task, env: Env) -> tuple[Task, dict]:
-    r = run_one(task.method, task.seed, task.fold, env)
-    return task, r.info
+    return task, run_info(task.method, task.seed, task.fold, env)
+
+
+def parallelism(engine: EngineConfig) -> int:
+    """Trainings at once, for the estimate: the LocalCluster's workers (1 in process); a remote
+    scheduler's size is not known here: one per core of this machine."""
+    if engine.resolved_scheduler() or engine.workers is None:
+        return os.cpu_count() or 1
+    return max(1, engine.workers)
 
 
 def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]:
@@ -162,61 +176,39 @@ def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]
     return total / max(jobs, 1), pending
 
 
-def execute(tasks: list[Task], env: Env, jobs: int, log) -> list[tuple[Task, str]]:
-    """Run what is not cached; a failing run is logged and listed, the others go on (resume later)."""
-    _, pending = estimate(tasks, env, jobs)
-    deps = [t for t in pending if t.method == "ensemble"]
+def execute(tasks: list[Task], env: Env, engine: EngineConfig, log,
+            progress: TextIO | None = sys.stderr) -> list[tuple[Task, str]]:
+    """Run what is not cached on the offline engine (fsae_wheelload.engine: a LocalCluster, a team's
+    scheduler, or in process with workers=0), one task per (method, seed, fold); each run is cached
+    by the worker that made it. A failing run is logged and listed, the others go on (resume later).
+
+    Ensembles only combine cached members: they run here afterwards, in this process (seconds).
+    A run's result depends only on its (method, seed, fold, env), never on the worker or the order."""
+    _, pending = estimate(tasks, env, parallelism(engine))
+    ens = [t for t in pending if t.method == "ensemble"]
     todo = [t for t in pending if t.method != "ensemble"]
     failed: list[tuple[Task, str]] = []
-    done: list[Task] = []
-    walls: list[tuple[float, float]] = []
-
-    members = {t: set(plan_deps(t, env)) for t in deps}
-
-    def combine(ready: set) -> None:
-        """Ensembles whose members are all done: combined at once (a partial bench keeps them)."""
-        for t in [t for t in deps if t in members and members[t] <= ready]:
-            del members[t]
-            try:
-                _, info = _work(t, env)
-                log(_line(t, info, 0, 0))
-            except Exception as e:  # noqa: BLE001
-                failed.append((t, f"{type(e).__name__}: {e}"))
-                log(f"  {t.fold} {t.method} s{t.seed}: FAILED {e}")
-
-    cached = set(tasks) - set(pending)
-
-    def finished(t: Task, info: dict | None, err: str | None) -> None:
-        done.append(t)
-        if err is not None:
+    outcomes = map_tasks(run_info, [(f"{t.fold} {t.method} s{t.seed}", (t.method, t.seed, t.fold, env), {})
+                                    for t in todo], engine, label="accuracy", progress=progress) if todo else []
+    for i, (t, o) in enumerate(zip(todo, outcomes), 1):
+        if o.ok:
+            log(_line(t, o.value, i, len(todo)))
+        else:
+            err = o.error.strip().splitlines()[0]
             failed.append((t, err))
-            log(f"  [{len(done)}/{len(todo)}] {t.fold} {t.method} s{t.seed}: FAILED {err}")
-            return
-        left = [x for x in todo if x not in done]
-        eta = estimate(left, env, jobs)[0] if left else 0.0
-        walls.append((info.get("seconds", 0.0), info.get("cpu_seconds", 0.0)))
-        load = sum(w for w, _ in walls) / max(sum(c for _, c in walls), 1e-9)
-        log(_line(t, info, len(done), len(todo)) + f", ETA {eta / 60:.1f} min on idle cores, "
-            f"~{eta * load / 60:.0f} min at this load (wall/CPU {load:.1f})")
-        combine(cached | set(done))
-
-    if jobs <= 1 or len(todo) <= 1:
-        for t in todo:
-            try:
-                finished(*_work(t, env), None)
-            except Exception as e:  # noqa: BLE001 - one broken run must not lose the others
-                finished(t, None, f"{type(e).__name__}: {e}")
-    else:
-        ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(jobs, mp_context=ctx) as ex:
-            futs = {ex.submit(_work, t, env): t for t in todo}
-            for f in as_completed(futs):
-                try:
-                    finished(*f.result(), None)
-                except Exception as e:  # noqa: BLE001
-                    finished(futs[f], None, f"{type(e).__name__}: {e}")
-    combine(cached | set(done))
-    failed += [(t, "members missing") for t in members]
+            log(f"  [{i}/{len(todo)}] {t.fold} {t.method} s{t.seed}: FAILED {o.error.strip()}")
+    for t in ens:
+        missing = [d for d in plan_deps(t, env) if load_cached(env, d.method, d.seed, Fold.parse(d.fold)) is None]
+        if missing:  # run_one would train them here: they failed (or were not planned); report instead
+            failed.append((t, "members missing: " + ", ".join(f"{d.method} s{d.seed}" for d in missing)))
+            log(f"  {t.fold} {t.method} s{t.seed}: not combined, members missing")
+            continue
+        try:
+            _, info = _work(t, env)
+            log(_line(t, info, 0, 0))
+        except Exception as e:  # noqa: BLE001 - one broken run must not lose the others
+            failed.append((t, f"{type(e).__name__}: {e}"))
+            log(f"  {t.fold} {t.method} s{t.seed}: FAILED {e}")
     return failed
 
 
@@ -294,7 +286,6 @@ def main(argv=None) -> int:
     p.add_argument("--vehicles", default=None, help=f"comma list of {','.join(VEHICLES)}")
     p.add_argument("--sensors", default=",".join(SENSORS), help="sensor sets (columns)")
     p.add_argument("--steps", type=int, default=None, help="step cap of every learned method")
-    p.add_argument("--jobs", type=int, default=2, help="trainings in parallel (processes)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per job")
     p.add_argument("--estimate", action="store_true", help="print the plan and its estimated duration, run nothing")
     p.add_argument("--own-models", action="store_true",
@@ -304,7 +295,14 @@ def main(argv=None) -> int:
                    help="seeds of the ablations on the pooled passenger cars (default 1: run budget)")
     p.add_argument("--report", action="store_true",
                    help="write the tables from the runs cached so far, train nothing (e.g. while a bench runs)")
+    add_engine_args(p)  # --scheduler / --workers / --worker-memory: one training per worker process at a time
+    add_jobs_alias(p)
     args = p.parse_args(argv)
+    try:
+        engine = engine_config_from_args(args)
+    except ValueError as e:
+        p.error(str(e))
+    args.engine = engine
     from .accuracy_methods import METHODS
     budget = QUICK if args.quick else Budget()
     if args.steps:
@@ -334,17 +332,17 @@ def main(argv=None) -> int:
         print(f"{msg} [{time.time() - t_start:.0f} s]", flush=True)
 
     tasks = plan(methods, seeds, vehicles, sensors, env, args.own_models, args.passenger_ablation_seeds)
-    est, pending = estimate(tasks, env, args.jobs)
-    log(f"{machine_line()}; plan: {len(tasks)} runs, {len(pending)} not cached under {runs}; estimated "
-        f"{est / 60:.1f} min on {args.jobs} jobs x {args.threads} thread(s)")
+    est, pending = estimate(tasks, env, parallelism(engine))
+    log(f"{machine_line()}; {load_line()}; plan: {len(tasks)} runs, {len(pending)} not cached under {runs}; "
+        f"estimated {est / 60:.1f} min on {engine.describe()}, {args.threads} torch thread(s) per run")
     if args.estimate:
         return 0
-    failed = [] if args.report else execute(tasks, env, args.jobs, log)
+    failed = [] if args.report else execute(tasks, env, engine, log)
     wall = time.time() - t_start
     log("all runs done; writing tables")
     write_results(env, args, cmd, tasks, out, img, wall, methods, seeds, sensors, est, failed)
     total = time.time() - t_start
-    log(f"wrote {out} (whole bench {total / 60:.1f} min, {args.jobs} jobs)"
+    log(f"wrote {out} (whole bench {total / 60:.1f} min, {engine.describe()})"
         + (f"; {len(failed)} runs FAILED" if failed else ""))
     return 1 if failed else 0
 
@@ -370,7 +368,7 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
     lines = [
         "# Wheel-load accuracy on held-out simulated segments", "",
         f"Command: `{cmd}`", "",
-        (f"{machine_line()}; {args.jobs} jobs x {args.threads} torch thread(s); "
+        (f"{machine_line()}; {args.engine.describe()}, {args.threads} torch thread(s) per run; "
          + ("tables written from the runs cached so far (`--report`); " if args.report else
             f"this invocation {wall / 60:.1f} min (estimated beforehand: {est / 60:.1f} min for the runs not yet "
             "cached, on idle cores); ")
@@ -404,7 +402,7 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
     cpu = sum(float(r.info.get("cpu_seconds", r.info.get("seconds", 0.0))) for a in res.values() for r in a.runs)
     n_runs = sum(len(a.runs) for a in res.values())
     lines += [(f"Run budget: {n_runs} runs, {cpu / 60:.0f} CPU-minutes in all (one torch thread per run, data "
-               f"loading included), i.e. about {cpu / 120:.0f} min on 2 idle cores with `--jobs 2`. To keep the full "
+               f"loading included), i.e. about {cpu / 120:.0f} min on 2 idle cores with `--workers 2`. To keep the full "
                "run near 40 min on 2 cores: train rows at stride "
                f"{b.train_stride} and val rows at stride {b.val_stride}, ablations on the default sensor set only "
                f"(on the pooled passenger cars with {args.passenger_ablation_seeds} seed(s); the targets use the FS "

@@ -5,7 +5,7 @@ given its arguments (data folder, vehicle files, budget): it loads what the fold
 trains or fits the method with the seed, predicts the fold's test rows and writes the
 result to ``<runs>/<fold>/<method>-s<seed>.npz`` (+ ``.json``). A second call with the
 same arguments reads that file instead of training, so a crashed or partial bench
-resumes; a later issue can hand the same calls to a dask cluster unchanged.
+resumes; `tools.bench.accuracy` hands the calls to the offline engine (dask) as `run_info`.
 
 Folds (the training set, the test set and the sensor set):
 
@@ -345,6 +345,12 @@ def run_one(method: str, seed: int, fold: Fold | str, env: Env = Env()) -> RunRe
     r = RunResult(method, seed, fold.name, np.asarray(mean, float), np.asarray(sigma, float), info)
     save(env, r, fold)
     return r
+
+
+def run_info(method: str, seed: int, fold: str, env: Env) -> dict:
+    """`run_one` as an engine task (fsae_wheelload.engine): the run is cached on disk by the worker,
+    only its info dict travels back (the arrays are read from the cache when the tables are made)."""
+    return run_one(method, seed, fold, env).info
 
 
 def physics_band(fd: FoldTest) -> tuple[np.ndarray, np.ndarray]:

@@ -1,7 +1,7 @@
 """Simulator speed: simulated seconds per wall second (FS car, per core) and dataset build time.
 
     python -m tools.bench.bench_sim [--duration 2] [--dataset]   (--dataset builds the default preset
-    into a temporary folder with 2 jobs and reports the wall time)
+    into a temporary folder on a 2-worker LocalCluster and reports the wall time)
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ import sys
 import tempfile
 import time
 
+from fsae_wheelload.engine import EngineConfig
 from tools.sim import generate as gen
 from tools.sim.scenarios import SCENARIOS, STYLES
 
@@ -49,8 +50,8 @@ def main() -> None:
     if a.dataset:
         with tempfile.TemporaryDirectory() as d:
             t0 = time.perf_counter()
-            idx = gen.build_dataset("default", d, jobs=2, progress=False)
-            print(f"default dataset: {len(idx['segments'])} segments in {time.perf_counter() - t0:.0f} s (2 jobs)")
+            idx = gen.build_dataset("default", d, EngineConfig(workers=2), progress=False)
+            print(f"default dataset: {len(idx['segments'])} segments in {time.perf_counter() - t0:.0f} s (LocalCluster, 2 workers)")
 
 
 if __name__ == "__main__":

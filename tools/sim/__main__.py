@@ -13,8 +13,8 @@ from fsae_wheelload.cli.common import (
     guard,
     non_negative_float,
     positive_float,
-    positive_int,
 )
+from fsae_wheelload.engine import add_engine_args, add_jobs_alias, engine_config_from_args
 from fsae_wheelload.errors import ConfigError
 
 from .scenarios import EXTRA_SCENARIOS, SCENARIOS, STYLES
@@ -73,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     d = sub.add_parser("dataset", help="build a dataset: all vehicles x scenarios x styles, splits by segment")
     d.add_argument("--preset", default="default", choices=("default", "small"))
     d.add_argument("--out", default="data/sim")
-    d.add_argument("--jobs", type=positive_int, default=2)
+    add_engine_args(d)  # --scheduler / --workers / --worker-memory: fsae_wheelload.engine (dask)
+    add_jobs_alias(d)
     d.add_argument("--vehicles", default=None, help="comma-separated model names, e.g. fs_car")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--format", default="blf", choices=("blf", "asc", "log"))
@@ -118,8 +119,14 @@ def _run(a: argparse.Namespace) -> int:
                              f"{', '.join(known)}")
         if not gen.vehicle_files(veh):
             raise ConfigError(f"--vehicles {a.vehicles or '(all)'}: no vehicle file loads (see the lines above)")
-        idx = gen.build_dataset(a.preset, Path(a.out), a.jobs, veh, a.seed, a.format, a.rate)
-        print(f"{a.out}: {len(idx['segments'])} segments {idx['splits']} in {idx['build_seconds']} s")
+        try:
+            engine = engine_config_from_args(a)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+        t0 = time.time()
+        idx = gen.build_dataset(a.preset, Path(a.out), engine, veh, a.seed, a.format, a.rate)
+        print(f"{a.out}: {len(idx['segments'])} segments {idx['splits']} in {time.time() - t0:.1f} s "
+              f"({engine.describe()}; {gen.BUILD_INFO})")
     elif a.cmd == "demo-log":
         man = gen.demo_log(Path(a.out) if a.out else gen.DEMO_DIR)
         print(f"demo log: {man['frames']} frames, {man['duration_s']} s")

@@ -7,12 +7,14 @@ import itertools
 import json
 import os
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from fsae_wheelload.engine import EngineConfig, map_tasks
 from fsae_wheelload.physics.vehicle import load_vehicle
 
 from .scenarios import SCENARIOS, STYLES, driver_inputs, pad_spec, programme, static_asymmetry
@@ -228,14 +230,11 @@ def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
     return segs
 
 
-def _job(args):
-    segs, out_root, fmt, rate, version, pad = args
-    t0 = time.time()
+def _job(segs: list[Segment], out_root: str, fmt: str, rate: float, version: str,
+         pad: tuple[int, int, float]) -> list[dict]:
+    """One engine task: simulate a sub-batch with its group's pad spec, write its segments."""
     sim, truths = simulate(segs, rate, pad)
-    mans = []
-    for s, tr in zip(segs, truths):
-        mans.append(write_segment(Path(out_root) / s.name, s, sim, tr, fmt, version=version))
-    return mans, time.time() - t0
+    return [write_segment(Path(out_root) / s.name, s, sim, tr, fmt, version=version) for s, tr in zip(segs, truths)]
 
 
 TASK_FIXED_SEGMENTS = 14.0  # per-task fixed cost (per-step numpy overhead) in segment-equivalents
@@ -250,7 +249,7 @@ def _lpt_makespan(costs: list[float], jobs: int) -> float:
 
 def balanced_tasks(segs: list[Segment], vfiles: list[str], batch: int, jobs: int,
                    rate: float = 1000.0) -> list[tuple[str, list[Segment], tuple[int, int, float]]]:
-    """Work units for the pool, longest first: (vehicle, segments, pad spec).
+    """Engine tasks, longest first: (vehicle, segments, pad spec).
 
     Segments are padded in groups of `batch` per vehicle (this fixes every segment's road, so the
     data do not depend on `jobs`); a group is then split into sub-batches, simulated separately
@@ -289,45 +288,58 @@ def balanced_tasks(segs: list[Segment], vfiles: list[str], batch: int, jobs: int
     return tasks
 
 
-def build_dataset(preset: str, out: Path, jobs: int = 2, vehicles: list[str] | None = None, seed: int = 0,
-                  fmt: str = "blf", rate: float = 1000.0, batch: int = 40, progress: bool = True) -> dict:
-    from multiprocessing import get_context
+def task_parallelism(engine: EngineConfig) -> int:
+    """How many workers `balanced_tasks` plans for: the LocalCluster's size, 1 in process, one per
+    core of this machine for a remote scheduler (its size is not known here). Only the split into
+    tasks (the speed) depends on it, never the data."""
+    if engine.resolved_scheduler():
+        return os.cpu_count() or 1
+    if engine.workers == 0:
+        return 1
+    return engine.workers if engine.workers is not None else (os.cpu_count() or 1)
 
-    from tqdm import tqdm
 
+BUILD_INFO = "build_info.json"  # how this build ran (seconds, engine): kept out of index.json, whose bytes
+# (like every segment file's) depend only on the preset, seed, vehicles, format, rate and code version
+
+
+def build_dataset(preset: str, out: Path, engine: EngineConfig | None = None, vehicles: list[str] | None = None,
+                  seed: int = 0, fmt: str = "blf", rate: float = 1000.0, batch: int = 40,
+                  progress: bool = True) -> dict:
+    """Simulate and write a preset's segments on the offline engine (`fsae_wheelload.engine`: a
+    LocalCluster by default, ``EngineConfig(workers=0)`` in this process); returns the index.
+
+    Same arguments -> the same bytes in every file (segment logs, truth, manifests, index.json)
+    whatever the engine or its number of workers: the padding groups are fixed by `batch`, the
+    split of a group into tasks does not change its data, and the index is sorted. The workers
+    write the segment files themselves, so on a remote cluster `out` must be a path they share.
+    A failing task is reported and the others go on; the build then raises, without an index."""
+    engine = engine or EngineConfig()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     vfiles = vehicle_files(vehicles)
     segs = plan(preset, vfiles, seed)
     version = code_version()
-    chunks = []
-    for vp, part, pad in balanced_tasks(segs, vfiles, batch, jobs, rate):
-        chunks.append((part, str(out), fmt, rate, version, pad))
+    tasks = [(f"{part[0].name}+{len(part) - 1}", (part, str(out), fmt, rate, version, pad), {})
+             for _, part, pad in balanced_tasks(segs, vfiles, batch, task_parallelism(engine), rate)]
     t0 = time.time()
-    mans = []
-    bar = tqdm(total=len(segs), desc=f"dataset {preset}", unit="seg", disable=not progress)
-    if jobs <= 1:
-        it = map(_job, chunks)
-    else:
-        pool = get_context("fork" if os.name == "posix" else "spawn").Pool(jobs)
-        it = pool.imap_unordered(_job, chunks)
-    for m, _ in it:
-        mans += m
-        bar.update(len(m))
-    bar.close()
-    if jobs > 1:
-        pool.close()
-        pool.join()
-    mans.sort(key=lambda m: m["segment"])
+    outcomes = map_tasks(_job, tasks, engine, label=f"dataset {preset}", progress=sys.stderr if progress else None)
+    failed = [o for o in outcomes if not o.ok]
+    if failed:
+        raise RuntimeError(f"{out}: {len(failed)} of {len(outcomes)} dataset tasks failed (index.json not written); "
+                           f"first: {failed[0].key}: {failed[0].error}")
+    mans = sorted((m for o in outcomes for m in o.value), key=lambda m: m["segment"])
     index = {
         "preset": preset, "seed": seed, "code_version": version, "internal_rate_hz": rate,
-        "build_seconds": round(time.time() - t0, 1), "jobs": jobs,
         "splits": {sp: sum(m["split"] == sp for m in mans) for sp in ("train", "val", "test")},
         "segments": [{"path": m["segment"], "vehicle": m["vehicle"], "scenario": m["scenario"], "style": m["style"],
                       "seed": m["seed"], "split": m["split"], "log": f"{m['segment']}/{m['log']}",
                       "truth": f"{m['segment']}/truth.npz", "duration_s": m["duration_s"]} for m in mans],
     }
     (out / "index.json").write_text(json.dumps(index, indent=2) + "\n")
+    info = {"build_seconds": round(time.time() - t0, 1), "engine": engine.describe(), "tasks": len(tasks),
+            "task_seconds": [round(o.seconds, 2) for o in outcomes], "finished_unix": round(time.time(), 1)}
+    (out / BUILD_INFO).write_text(json.dumps(info, indent=2) + "\n")
     return index
 
 
