@@ -9,7 +9,7 @@ TORCH_PIN := torch==2.13.0
 LOGGER_VENV := .venv-logger
 LOGGER_STAMP := $(LOGGER_VENV)/.installed
 
-.PHONY: demo test test-all venv logger-venv train-extra dataset lint clean
+.PHONY: demo test test-all test-report venv logger-venv train-extra dataset lint clean
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -35,6 +35,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# The season report in headless Chromium (slow-marked, so `make test` skips it; CI runs it here).
+test-report: $(STAMP)
+	$(BIN)/python -m pytest -q -m slow tests/test_report.py
 
 test-all: $(STAMP)
 	$(BIN)/python -m pytest -q -m ''

@@ -13,7 +13,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["Z95", "coverage_95", "gaussian_nll", "max_error_mean_over_segments", "mean_sigma", "rmse"]
+__all__ = ["Z95", "binned_rmse", "coverage_95", "gaussian_nll", "max_error_mean_over_segments", "mean_sigma", "rmse"]
 
 Z95 = 1.959963984540054  # central 95 % interval of a Gaussian: mean +- Z95 sigma
 
@@ -82,3 +82,26 @@ def gaussian_nll(est: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> np.nda
     s = np.where(ok, sigma, 1.0)
     nll = 0.5 * np.log(2 * np.pi * s**2) + 0.5 * ((true - est) / s) ** 2
     return _mean(nll, ok)
+
+
+def binned_rmse(x: np.ndarray, est: np.ndarray, true: np.ndarray, edges: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """RMSE per corner in bins of a condition ``x`` (N,) (speed, lateral acceleration): the same
+    `rmse` per bin. Returns rmse (B,4) [N] (NaN in an empty bin) and the usable rows per bin (B,4).
+    Rows with ``x`` outside ``edges`` or not finite are left out."""
+    x = np.asarray(x, float).reshape(-1)
+    est, true = np.asarray(est, float), np.asarray(true, float)
+    edges = np.asarray(edges, float)
+    nb = edges.shape[0] - 1
+    idx = np.digitize(x, edges) - 1
+    idx[x == edges[-1]] = nb - 1  # the last bin is closed on the right
+    ok_x = np.isfinite(x) & (idx >= 0) & (idx < nb)
+    out = np.full((nb, est.shape[1]), np.nan)
+    count = np.zeros((nb, est.shape[1]), np.int64)
+    ok = _mask(est, true)
+    for b in range(nb):
+        rows = ok_x & (idx == b)
+        if rows.any():
+            out[b] = rmse(est[rows], true[rows])
+            count[b] = ok[rows].sum(0)
+    return out, count

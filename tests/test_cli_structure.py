@@ -18,7 +18,7 @@ from fsae_wheelload.cli import VERBS, build_parser, main
 
 def test_one_module_per_verb_each_adds_its_subparser():
     names = {v.__name__.rsplit(".", 1)[1] for v in VERBS}
-    assert names == {"run", "replay", "demo", "vehicle", "lut"}
+    assert names == {"run", "replay", "demo", "vehicle", "lut", "report"}
     sub = build_parser()._subparsers._group_actions[0]
     assert set(sub.choices) == names
     for v in VERBS:
@@ -28,7 +28,7 @@ def test_one_module_per_verb_each_adds_its_subparser():
     assert not (REPO / "fsae_wheelload" / "commands.py").exists()
 
 
-@pytest.mark.parametrize("verb", ["run", "replay", "demo", "vehicle", "lut"])
+@pytest.mark.parametrize("verb", ["run", "replay", "demo", "vehicle", "lut", "report"])
 def test_each_verb_module_imports_on_its_own(verb):
     """No import cycle: a verb module imports in a fresh interpreter without the others first."""
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))

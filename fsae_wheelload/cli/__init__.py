@@ -1,8 +1,8 @@
 """`fsae-wheelload` command line, one module per verb (cantools' ``subparsers/`` style).
 
-Each verb module (`run`, `replay`, `demo`, `vehicle`, `lut`) has ``add_subparser(subparsers)``
+Each verb module (`run`, `replay`, `demo`, `vehicle`, `lut`, `report`) has ``add_subparser(subparsers)``
 that adds its parser and sets ``func`` to the function doing the verb; the work itself lives
-in the library (service, replay, demo, physics.report), the verb only parses, calls and
+in the library (service, replay, demo, physics.report, report), the verb only parses, calls and
 prints. Every verb that prints figures has ``--json``. Exit codes: `fsae_wheelload.errors`
 (0 ok, 1 run-time failure, 2 usage, 3 config / file error).
 """
@@ -12,12 +12,12 @@ from __future__ import annotations
 import argparse
 
 from .. import __version__
-from . import demo, lut, replay, run, vehicle
+from . import demo, lut, replay, report, run, vehicle
 from .common import guard
 
 __all__ = ["VERBS", "build_parser", "main"]
 
-VERBS = (run, replay, demo, vehicle, lut)
+VERBS = (run, replay, demo, vehicle, lut, report)
 
 
 def build_parser() -> argparse.ArgumentParser:
