@@ -398,10 +398,12 @@ def _summary_table(season: Season) -> str:
         vals = [_pooled_value(pooled, c, "rmse_n") for c in CORNERS]
         if any(v is not None for v in vals):
             cov = _mean([_pooled_value(pooled, c, "coverage_95") for c in CORNERS])
+            allv = _pooled_value(pooled, None, "rmse_n")
+            allv = _mean(vals) if allv is None else allv  # as summary.csv's rmse_n: the corners' mean
             phys = _mean([_pooled_value(pooled, c, "physics_rmse_n") for c in CORNERS])
             rows.append('<tr class="pooled"><td class=l colspan="4">pooled, all outings with transducers</td>'
                         + "".join(f"<td>{_fmt(v)}</td>" for v in vals)
-                        + f"<td>{_fmt(_pooled_value(pooled, None, 'rmse_n'))}</td><td>{_fmt(phys)}</td>"
+                        + f"<td>{_fmt(allv)}</td><td>{_fmt(phys)}</td>"
                         + f"<td>{_fmt(None if cov is None else 100 * cov)}</td><td colspan={_NCOLS - 11}></td></tr>")
     key = "".join(f'<span class="m{int(m)}"></span>{m.name}' for m in EstimatorMode)
     return (f'<div class="scroll"><table class="summary"><thead>{_SUMMARY_HEAD}</thead><tbody>{"".join(rows)}'

@@ -20,86 +20,44 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import FS_CAR
 
 from fsae_wheelload.cli import main
 
 DEMO = Path("models/fs_car/demo/autocross_demo.blf")
-CORNERS = ("fl", "fr", "rl", "rr")
-SUMMARY_COLS = ["log", "log_id", "date", "car", "vehicle_sha256", "model_sha256", "backend", "minutes", "frames",
-                "triggers", "rmse_fl_n", "rmse_fr_n", "rmse_rl_n", "rmse_rr_n", "rmse_n", "physics_rmse_n",
-                "coverage_95", "frac_model", "frac_physics_fallback", "frac_degraded", "frac_no_output", "dropouts",
-                "time_gaps", "decode_errors", "status", "error"]
+VEH = ["--vehicle", str(FS_CAR), "--physics-only", "--workers", "0"]
 
 
 # ------------------------------------------------------------------------------------------ fixture
 
 
-def _replay_one(path: Path, estimator, out_dir: Path) -> dict:
-    """One log as season replay writes it: estimates.csv (with speed and accelerations), metrics.json,
-    and its summary row; the work is the library's (replay_arrays, write_csv, metrics)."""
-    from fsae_wheelload.canio.decode import DecodeCounters, read_log
-    from fsae_wheelload.replay import ReplayResult, metrics, replay_arrays, write_csv
-
-    arr = read_log(path)
-    counters = DecodeCounters()
-    win, est = replay_arrays(arr, estimator, source=str(path), counters=counters)
-    r = ReplayResult(win.t, np.zeros(win.n, np.int64), est, win.fz_true, int(arr.t.shape[0]), counters, [str(path)])
-    if r.truth is not None and not np.isfinite(r.truth).any():
-        r.truth = None
-    csv_path = write_csv(r, out_dir / "estimates.csv")
-    extra = np.stack([win.speed, win.accel[:, 0], win.accel[:, 1]], -1)
-    lines = csv_path.read_text().splitlines()
-    rows = [lines[0] + ",speed_mps,ax_mps2,ay_mps2"] + [f"{a},{b:.3f},{c:.3f},{d:.3f}" for a, (b, c, d)
-                                                          in zip(lines[1:], extra, strict=True)]
-    csv_path.write_text("\n".join(rows).replace("nan", "NaN") + "\n")
-    m = metrics(r)
-    (out_dir / "metrics.json").write_text(json.dumps(m))
-    n = max(1, r.n)
-    mc = m["mode_counts"]
-    row = {"log": str(path), "log_id": out_dir.name, "date": "2024-06-01T10:00:00+00:00", "car": "fs_car",
-           "vehicle_sha256": "3b49dae39da9d8f4dbe3e2af61cda7b6daf143fe698d72e131edd84ef5441d74",
-           "model_sha256": "", "backend": m["backend"], "minutes": round(float(win.t[-1] - win.t[0]) / 60, 3),
-           "frames": r.frames, "triggers": r.n, "dropouts": 0, "time_gaps": 0,
-           "decode_errors": sum(v for k, v in m["decode"].items() if "error" in k and isinstance(v, int)),
-           "status": "ok", "error": "",
-           **{f"frac_{k.lower()}": round(v / n, 5) for k, v in mc.items()}}
-    if r.truth is not None:
-        for c in CORNERS:
-            row[f"rmse_{c}_n"] = m[c]["rmse_n"]
-        row["rmse_n"] = round(float(np.sqrt(np.nanmean((est.fz - r.truth) ** 2))), 3)
-        row["physics_rmse_n"] = round(float(np.sqrt(np.nanmean((est.physics_fz - r.truth) ** 2))), 3)
-        row["coverage_95"] = round(float(np.mean([m[c]["coverage_95"] for c in CORNERS])), 4)
-    return row
-
-
-def make_results(root: Path, estimator, notruth_log: Path) -> Path:
-    """A results folder in the season-replay layout: the demo log (transducers), a log without
-    transducers, and one failed log."""
-    rows = [_replay_one(DEMO, estimator, root / "logs" / "autocross_demo"),
-            _replay_one(notruth_log, estimator, root / "logs" / "notruth")]
-    rows[1]["date"] = "2024-06-02T14:30:00+00:00"
-    rows.append({"log": "logs/broken.blf", "log_id": "broken", "date": "2024-06-03T09:00:00+00:00", "car": "fs_car",
-                 "status": "failed", "error": "LogReadError: logs/broken.blf: not a BLF file (bad magic)"})
-    with (root / "summary.csv").open("w", newline="") as f:
-        w = csv.DictWriter(f, SUMMARY_COLS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: r.get(k, "") for k in SUMMARY_COLS})
-    (root / "summary.json").write_text(json.dumps({"engine": "test fixture", "wall_s": 1.0, "logs": rows,
-                                                   "pooled": {}, "failed": ["broken"]}))
-    return root
-
-
 @pytest.fixture(scope="module")
-def results(tmp_path_factory, rt_estimator, rt_messages) -> Path:
+def results(tmp_path_factory, rt_messages) -> Path:
+    """The real `fsae-wheelload replay LOGS --out RESULTS/` over three outings: the 30 s demo log
+    (transducers fitted), 4 s without transducers, and a log that fails (exit 4, PARTIAL)."""
     from fsae_wheelload.demo import write_log
 
-    tmp = tmp_path_factory.mktemp("season_results")
-    log = write_log([m for m in rt_messages if m.arbitration_id != 512], tmp / "notruth.blf")
-    return make_results(tmp / "results", rt_estimator, log)
+    tmp = tmp_path_factory.mktemp("season")
+    logs = tmp / "logs"
+    (logs / "day1").mkdir(parents=True)
+    (logs / "day2").mkdir()
+    shutil.copy(DEMO, logs / "day1" / "autocross_demo.blf")
+    write_log([m for m in rt_messages if m.arbitration_id != 512], logs / "day2" / "notruth.blf")
+    (logs / "day2" / "broken.blf").write_bytes(b"\x00not a log" * 50)
+    rc = main(["replay", str(logs / "**" / "*.blf"), *VEH, "--out", str(tmp / "results")])
+    assert rc == 4  # PARTIAL: broken.blf failed, the others went on
+    return tmp / "results"
 
 
-EXPECTED = {"autocross_demo": ["fz", "timeline", "error"], "notruth": ["fz", "timeline"], "broken": []}
+EXPECTED = {"day1__autocross_demo.blf": ["fz", "timeline", "error"], "day2__broken.blf": [],
+            "day2__notruth.blf": ["fz", "timeline"]}
+
+
+def _expected(results: Path) -> dict[str, list[str]]:
+    with (results / "summary.csv").open() as f:
+        ids = [r["log_id"] for r in csv.DictReader(f)]
+    assert sorted(ids) == sorted(EXPECTED)
+    return {i: EXPECTED[i] for i in ids}
 
 
 # ------------------------------------------------------------------------------------------ HTML as data
@@ -150,14 +108,15 @@ def test_report_html_is_self_contained_with_every_figure(results, tmp_path, caps
     out = tmp_path / "report.html"
     assert main(["report", str(results), "-o", str(out), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
-    assert rep["figures"] == EXPECTED and rep["logs"] == 3 and rep["failed"] == 1
+    expected = _expected(results)
+    assert rep["figures"] == expected and rep["logs"] == 3 and rep["failed"] == 1
     page = _Page()
     text = out.read_text(encoding="utf-8")
     page.feed(text)
     page.close()
     assert text.startswith("<!DOCTYPE html>") and text.rstrip().endswith("</html>")
-    assert len(page.imgs) == sum(len(v) for v in EXPECTED.values())
-    assert [i["data-figure"] for i in page.imgs] == [f for v in EXPECTED.values() for f in v]
+    assert len(page.imgs) == sum(len(v) for v in expected.values())
+    assert [i["data-figure"] for i in page.imgs] == [f for v in expected.values() for f in v]
     for img in page.imgs:
         src = img["src"]
         assert src.startswith("data:image/png;base64,")
@@ -169,8 +128,12 @@ def test_report_html_is_self_contained_with_every_figure(results, tmp_path, caps
     assert page.scripts == 0
     words = " ".join(page.text)
     assert "No transducers on this outing" in words
-    assert len(page.failed_rows) == 1 and "not a BLF file" in page.failed_rows[0]
-    for c in ("RMSE", "coverage", "fs_car", "2024-06-01T10:00:00+00:00", "3b49dae39d"):
+    assert len(page.failed_rows) == 1 and "broken.blf" in page.failed_rows[0]
+    with (results / "summary.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    failed = next(r for r in rows if r["status"] == "failed")
+    assert failed["error"] and failed["error"] in page.failed_rows[0]
+    for c in ("RMSE", "coverage", "fs_car", rows[0]["vehicle_sha256"], "autocross_demo.blf"):
         assert c in words
 
 
@@ -189,9 +152,30 @@ def test_report_decimates_long_logs_and_says_so(results, tmp_path):
 
     season = load_season(results)
     page, figs = render_html(season, max_points=1000)
-    assert "1 in 15 " in page and figs["autocross_demo"] == ["fz", "timeline", "error"]
+    assert "1 in 15 " in page and figs["day1__autocross_demo.blf"] == ["fz", "timeline", "error"]
     page, _ = render_html(season, max_points=100_000)
     assert "15000 estimates, all plotted" in page
+
+
+def test_report_without_optional_columns_or_summary_json(results, tmp_path):
+    """An older or trimmed results folder: no summary.json, no speed / a_y columns, one log's
+    estimates unreadable: the page still comes, and says what it cannot show."""
+    from fsae_wheelload.report import write_report
+
+    trimmed = tmp_path / "trimmed"
+    shutil.copytree(results, trimmed)
+    (trimmed / "summary.json").unlink()
+    est = trimmed / "logs" / "day1__autocross_demo.blf" / "estimates.csv"
+    lines = est.read_text().splitlines()
+    head = lines[0].split(",")
+    keep = [i for i, h in enumerate(head) if h not in ("speed_mps", "ax_mps2", "ay_mps2")]
+    est.write_text("\n".join(",".join(ln.split(",")[i] for i in keep) for ln in lines) + "\n")
+    (trimmed / "logs" / "day2__notruth.blf" / "estimates.csv").write_text("t,segment\n1,2,3\n")
+    r = write_report(trimmed)
+    assert r.figures["day1__autocross_demo.blf"] == ["fz", "timeline"]
+    assert r.figures["day2__notruth.blf"] == []
+    text = r.path.read_text()
+    assert "no speed / lateral acceleration column" in text and "cannot read the estimates" in text
 
 
 def test_binned_rmse_by_hand():
