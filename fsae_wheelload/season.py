@@ -188,9 +188,18 @@ def summary_row(r: ReplayResult, m: dict[str, Any], base: dict[str, Any]) -> dic
     return row
 
 
+def _peak_rss_mib() -> float | None:
+    try:
+        import resource
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    return round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, 1)  # Linux: KiB
+
+
 def replay_one_log(log: str, given: str, log_id: str, out_dir: str, config: ReplayConfig,
-                   base: dict[str, Any]) -> tuple[ReplayResult, dict[str, Any]]:
-    """The engine task: replay one log, write ``logs/<log_id>/`` (estimates.csv, metrics.json)."""
+                   base: dict[str, Any]) -> tuple[ReplayResult, dict[str, Any], float | None]:
+    """The engine task: replay one log, write ``logs/<log_id>/`` (estimates.csv, metrics.json);
+    returns the result, its summary row and the process's peak RSS (MiB) after it."""
     r = config.replay(log)
     r.logs = [given]
     m = metrics(r)
@@ -199,7 +208,7 @@ def replay_one_log(log: str, given: str, log_id: str, out_dir: str, config: Repl
     d.mkdir(parents=True, exist_ok=True)
     write_csv(r, d / "estimates.csv", inputs=True)
     (d / "metrics.json").write_text(json.dumps({**m, "summary": row}, indent=1) + "\n")
-    return r, row
+    return r, row, _peak_rss_mib()
 
 
 # --------------------------------------------------------------------------- the season
@@ -210,6 +219,8 @@ class SeasonResult:
     failed: list[str]  # log_ids
     errors: dict[str, str]  # log -> the first line of its error
     wall_s: float
+    peak_rss_mib: float | None = None  # largest peak RSS of a process that ran a task (a worker, or this one)
+    task_s: list[float] | None = None  # seconds of each task on its worker, in log order
 
     @property
     def ok(self) -> bool:
@@ -251,9 +262,11 @@ def replay_season(logs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
     parts: list[ReplayResult] = []
     failed: list[str] = []
     errors: dict[str, str] = {}
+    peaks: list[float | None] = []
     for g, lid, o in zip(given, ids, outcomes):
         if o.ok:
-            r, row = o.value
+            r, row, rss = o.value
+            peaks.append(rss)
             parts.append(r)
             rows.append(row)
             continue
@@ -270,7 +283,9 @@ def replay_season(logs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
     wall = round(time.perf_counter() - t0, 3)
     _write_summary_csv(rows, out / "summary.csv")
     (out / "pooled_metrics.json").write_text(json.dumps(pooled, indent=1) + "\n")
+    peak = max((p for p in peaks if p is not None), default=None)
     summary = {"engine": engine.describe(), "wall_s": wall, "logs": rows, "pooled": pooled, "failed": failed,
-               "config": asdict(config)}
+               "config": asdict(config), "peak_rss_mib": peak,
+               "task_s": {lid: round(o.seconds, 3) for lid, o in zip(ids, outcomes)}}
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
-    return SeasonResult(rows, pooled, failed, errors, wall)
+    return SeasonResult(rows, pooled, failed, errors, wall, peak, [o.seconds for o in outcomes])
