@@ -287,21 +287,22 @@ h1{font-size:24px;margin:8px 0 4px}h2{font-size:19px;margin:0 0 6px}h3{font-size
 section{background:#fff;border:1px solid #d8dbe0;border-radius:6px;padding:14px 18px;margin:16px 0}
 .scroll{overflow-x:auto}
 table{border-collapse:collapse;font-size:12.5px;font-variant-numeric:tabular-nums}
-th,td{padding:3px 7px;border-bottom:1px solid #e4e6ea;text-align:right;white-space:nowrap}
+th,td{padding:3px 6px;border-bottom:1px solid #e4e6ea;text-align:right;white-space:nowrap}
 th{background:#eef0f3;font-weight:600;vertical-align:bottom;line-height:1.2}
 th.grp{text-align:center;border-bottom:1px solid #c8ccd2}
 td.l,th.l{text-align:left}
 tr.failed td{background:#fde2e2;color:#8b0000}
 tr.pooled td{font-weight:600;border-top:2px solid #999}
-td.err{text-align:left;white-space:normal;max-width:520px}
+td.err{text-align:left;white-space:normal;overflow-wrap:anywhere}
+td.name{white-space:normal;overflow-wrap:anywhere;max-width:230px}
 .hash{font-family:"DejaVu Sans Mono",monospace;font-size:11.5px}
-.modebar{display:inline-flex;width:80px;height:11px;border:1px solid #999;vertical-align:middle}
+.modebar{display:inline-flex;width:64px;height:11px;border:1px solid #999;vertical-align:middle}
 .modebar span{display:block;height:100%}
 .m0{background:#2e7d32}.m1{background:#1e88e5}.m2{background:#fb8c00}.m3{background:#c62828}
 .key span{display:inline-block;width:10px;height:10px;margin:0 3px 0 10px;vertical-align:middle}
-dl.meta{display:grid;grid-template-columns:max-content 1fr max-content 1fr max-content 1fr;gap:2px 12px;
+dl.meta{display:grid;grid-template-columns:max-content minmax(0,1fr) max-content minmax(0,1fr) max-content minmax(0,1fr);gap:2px 12px;
  margin:6px 0 8px;font-size:13px}
-dl.meta dt{color:#555}dl.meta dd{margin:0}
+dl.meta dt{color:#555}dl.meta dd{margin:0;overflow-wrap:anywhere}
 img{max-width:100%;height:auto;display:block;margin:4px 0}
 .cap{color:#444;font-size:12.5px;margin:2px 0 8px}
 .covbar{position:relative;display:inline-block;width:160px;height:12px;background:#e8eaed;vertical-align:middle}
@@ -324,7 +325,7 @@ def _modebar(fr: dict[str, float | None]) -> str:
     parts = "".join(f'<span class="m{int(m)}" style="width:{100 * (fr[m.name] or 0):.2f}%"></span>'
                     for m in EstimatorMode)
     tip = ", ".join(f"{m.name} {100 * (fr[m.name] or 0):.1f} %" for m in EstimatorMode)
-    return f'<span class="modebar" title="{_e(tip)}">{parts}</span> model {100 * (fr["MODEL"] or 0):.0f} %'
+    return f'<span class="modebar" title="{_e(tip)}">{parts}</span> model {100 * (fr["MODEL"] or 0):.1f} %'
 
 
 def _pooled_value(pooled: dict[str, Any], corner: str | None, key: str) -> float | None:
@@ -352,10 +353,9 @@ _SUMMARY_HEAD = ('<tr><th class=l rowspan=2>outing</th><th class=l rowspan=2>dat
                  '<th rowspan=2>min</th><th colspan=5 class=grp>RMSE [N]</th><th rowspan=2>physics<br>RMSE [N]</th>'
                  '<th rowspan=2>cov<br>95 %</th><th class=l rowspan=2>time in mode</th>'
                  '<th rowspan=2>drop-<br>outs</th><th rowspan=2>time<br>gaps</th><th rowspan=2>decode<br>errors</th>'
-                 '<th class=l rowspan=2>backend</th><th class=l rowspan=2>vehicle<br>sha256</th>'
-                 '<th class=l rowspan=2>model<br>sha256</th></tr>'
+                 '<th class=l rowspan=2>backend</th><th class=l rowspan=2>sha256 of<br>vehicle / model</th></tr>'
                  '<tr><th>FL</th><th>FR</th><th>RL</th><th>RR</th><th>all</th></tr>')
-_NCOLS = 19
+_NCOLS = 17
 
 
 def _date(text: str) -> str:
@@ -373,8 +373,8 @@ def _summary_table(season: Season) -> str:
     for d in season.logs:
         r = d.row
         name = r.get("log") or d.log_id
-        link = f'<a href="#{_anchor(d.log_id)}">{_e(d.name)}</a>'
-        head = (f'<td class=l title="{_e(name)}">{link}</td>'
+        link = f'<a href="#{_anchor(d.log_id)}">{_e(d.name).replace("_", "_<wbr>")}</a>'
+        head = (f'<td class="l name" title="{_e(name)}">{link}</td>'
                 f'<td class=l title="{_e(r.get("date", ""))}">{_e(_date(r.get("date", "")))}</td>'
                 f'<td class=l>{_e(r.get("car", ""))}</td><td>{_fmt(_f(r, "minutes"), ".1f")}</td>')
         if not d.ok:
@@ -388,10 +388,9 @@ def _summary_table(season: Season) -> str:
                   f"<td class=l>{_modebar(_mode_fractions(d))}</td>"]
         cells += [f"<td>{_e(r.get(k, '') or '–')}</td>" for k in ("dropouts", "time_gaps", "decode_errors")]
         cells += [f'<td class=l>{_e(r.get("backend", "") or "–")}</td>',
-                  (f'<td class="l hash" title="{_e(r.get("vehicle_sha256", ""))}">'
-                  f'{_e(_short(r.get("vehicle_sha256", "")))}</td>'),
-                  (f'<td class="l hash" title="{_e(r.get("model_sha256", ""))}">'
-                  f'{_e(_short(r.get("model_sha256", "")))}</td>')]
+                  (f'<td class="l hash" title="vehicle {_e(r.get("vehicle_sha256", "") or "-")}, model '
+                   f'{_e(r.get("model_sha256", "") or "- (physics only)")}">{_e(_short(r.get("vehicle_sha256", "")))}'
+                   f' / {_e(_short(r.get("model_sha256", "")))}</td>')]
         rows.append(f"<tr>{head}{''.join(cells)}</tr>")
     pooled = season.summary.get("pooled")
     if isinstance(pooled, dict) and pooled:
