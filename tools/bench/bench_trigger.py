@@ -1,6 +1,6 @@
 """The service's own cost per frame and per trigger, without a bus or other threads.
 
-    python -m tools.bench.bench_trigger [--frames N]
+    python -m tools.bench.bench_trigger [--frames N] [--fused-alt OTHER_FUSED.onnx]
 
 Feeds the shipped demo log's frames straight into `EstimatorService.handle` (what the
 Notifier thread calls on a logger) and times each call: the latency floor of the live loop
@@ -13,6 +13,8 @@ caches warm, as the one service on a logger does): physics-only; the model by th
 (`features.model_inputs` + `OnnxBackend`, fused=False); the model by the fused per-trigger
 graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says how many
 triggers the fast path answered (the rest went down the reference path by the rule).
+--fused-alt adds a fourth service with another fused file for the same network (e.g. the
+previous export, kept aside) in the same rotation, to compare two graphs under one load.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30000)
     ap.add_argument("--block", type=int, default=1000, help="frames per service turn (the services alternate)")
+    ap.add_argument("--fused-alt", default=None, help="another fused .onnx for the same network, timed alongside")
     a = ap.parse_args(argv)
     fused = build_estimator(VEHICLE)
     if fused.model is None:
@@ -50,6 +53,13 @@ def main(argv: list[str] | None = None) -> int:
     if fused.fused is None:
         print(f"fused graph unavailable: {fused.fused_reason}")
         del runs["model, fused graph"]
+    alt = None
+    if a.fused_alt:
+        from fsae_wheelload.fused import FusedGraph
+
+        graph = FusedGraph(a.fused_alt, fused.vehicle, fused.lut, network_path=fused.model.path)
+        alt = Estimator(fused.vehicle, fused.lut, fused.model, fused.channel_map, fused=graph)
+        runs["model, fused-alt"] = alt
     # Log timestamps are not wall-clock: no deadline applies, every trigger is estimated.
     svcs = {k: EstimatorService(e, config=ServiceConfig(stats_interval_s=0)) for k, e in runs.items()}
     msgs = list(can.LogReader(DEMO))[: a.frames]
@@ -62,6 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     trig = {k: [] for k in svcs}
     other = {k: [] for k in svcs}
     rows0 = fused.fused_rows
+    alt0 = alt.fused_rows if alt is not None else 0
     pc = time.perf_counter
     timed = msgs[warm:]
     for b in range(0, len(timed), a.block):
@@ -87,6 +98,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fused graph {fused.fused.path} ({fused.fused.n_samples} MC samples, constant bank): "
               f"{fused.fused_rows - rows0} of {n} triggers by the fast path; modes "
               f"{dict(svcs['model, fused graph'].stats.mode_counts)}")
+    if alt is not None:
+        n = len(trig["model, fused-alt"])
+        print(f"fused-alt {alt.fused.path} ({alt.fused.n_samples} MC samples): {alt.fused_rows - alt0} of {n} "
+              f"triggers by the fast path")
     return 0
 
 

@@ -73,40 +73,138 @@ def _f32(a) -> torch.Tensor:
 class PhysicsGraph(nn.Module):
     """sensors (B, N_SENSORS), dpc_prev (B, DPC_DIM), float64 -> the model's inputs and the physics Fz.
 
-    float64 in (what the runtime holds), float32 from the table lookup on (what the network runs in)."""
+    float64 in (what the runtime holds), float32 from the table lookup on (what the network runs in).
 
-    def __init__(self, model: LinkageModel):
+    Written for few onnxruntime nodes (each costs ~0.5 us at B=1, whatever its size): every
+    per-corner quantity is a (B, 4) tensor for all four corners at once; everything linear in the
+    sensors comes out of one Gemm (selections, axle splits, mass and drag factors, the hinge
+    pre-activations of the damper tables), split once; constant combinations are folded here
+    at export (m_u into the l_F fields, the brake/drive choice of l_x into two table fields,
+    b_gain into the lateral force, the affine maps of the Fz passes into one Gemm)."""
+
+    def __init__(self, model: LinkageModel, lags: tuple[int, ...] = (0,)):
         super().__init__()
         m, lut, k, v = model, model.table, model.k, model.vehicle
-        na = lut.shape[1]
-        cols = [FIELDS[f].start for f in _GEO] + [m.n_geo + INFLUENCE_FIELDS.index(f) for f in _COEF]
+        nd, na = lut.shape
         reg = self.register_buffer
-        reg("table", _f32(lut._flat[:, cols].T))  # (10, 4*nd*na): fields first, one Gather each
+        iS = SENSOR_NAMES.index
+        fixed = {"x_d_fl": 0, "v_d_fl": 4, "x_a": 8, "accel_x": 9, "accel_y": 10, "accel_z": 11, "speed": 15}
+        assert all(iS(n) == i for n, i in fixed.items()), "PhysicsGraph reads SENSOR_NAMES by position"
+        # -- the table: 10 fields, constant combinations folded in (float64 here, float32 in the graph)
+        flat = lut._flat
+        col = {f: FIELDS[f].start for f in _GEO}
+        col.update({f: m.n_geo + INFLUENCE_FIELDS.index(f) for f in _COEF})
+        corner_of_row = np.repeat(np.arange(4), nd * na)
+        mu_row = np.asarray(m.m_u, np.float64)[corner_of_row]
+        brake_c = k.brakes_outboard.astype(bool)[corner_of_row]
+        drive_c = (~k.drive_inboard.astype(bool))[corner_of_row]
+        lxc, lxw = flat[:, col["l_x_contact"]], flat[:, col["l_x_centre"]]
+        fields = [flat[:, col["carrier_angle"]], flat[:, col["wheel_travel"]],
+                  mu_row * flat[:, col["l_fx"]], mu_row * flat[:, col["l_fy"]], mu_row * flat[:, col["l_fz"]],
+                  flat[:, col["g_axis"]], flat[:, col["g_torque"]],
+                  np.where(brake_c, lxc, lxw), np.where(drive_c, lxc, lxw), flat[:, col["l_y"]]]
+        self.n_fields = len(fields)
+        reg("table", _f32(np.stack(fields)))  # (10, 4*nd*na): one Gather for all fields and neighbours
+        # -- node coordinates (float64, as the reference: the in-range flags agree to the bit)
         sel = np.zeros((N_SENSORS, 8))
         for c in range(4):
-            sel[c, 2 * c] = sel[SENSOR_NAMES.index("x_a"), 2 * c + 1] = 1.0
+            sel[c, 2 * c] = sel[iS("x_a"), 2 * c + 1] = 1.0
         reg("sel", _f64(sel))
-        reg("nbr_ij", _f32([[0, 0], [1, 0], [0, 1], [1, 1]]))
-        # Node coordinates in float64, as the reference computes them: the in-range flags agree
-        # to the bit at the table edges (float32 would move an edge by ~1e-6 of a cell).
-        reg("lo", _f64(lut._lo))  # (4, 2)
-        reg("scale", _f64(lut._scale))
-        reg("hi", _f64(lut._hi_idx))  # (2,)
-        reg("hi_tol", _f64(lut._hi_idx + 1e-9))
-        reg("hi1", _f64(lut._hi_idx - 1.0))
+        reg("lo8", _f64(lut._lo.reshape(-1)))
+        reg("scale8", _f64(lut._scale.reshape(-1)))
+        hi8 = np.tile(lut._hi_idx, 4)
+        reg("hi8", _f64(hi8))
+        reg("hi8m1", _f64(hi8 - 1.0))
+        reg("tol_lo", torch.tensor(-1e-9, dtype=torch.float64))
+        reg("tol_hi8", _f64(np.tile(lut._hi_idx + 1e-9, 4)))
         reg("zero64", torch.zeros((), dtype=torch.float64))
-        reg("rear", torch.as_tensor(np.stack([np.zeros(4, bool), ~lut._steered], -1)))  # rack irrelevant there
-        self.na = na
-        reg("offset", torch.as_tensor(lut._corner_offset, dtype=torch.int64))
-        reg("nbr", torch.as_tensor(lut._nbr, dtype=torch.int64))
+        # in-range: per corner sum of |outside| over x_d and (steered corners only) x_a; column 4: all corners.
+        rng = np.zeros((8, 5))
+        for c in range(4):
+            rng[2 * c, c] = 1.0
+            rng[2 * c + 1, c] = 1.0 if lut._steered[c] else 0.0
+        rng[:, 4] = rng[:, :4].sum(1)
+        reg("rng", _f64(rng))
+        # flat row of each corner's 4 neighbours (0,0) (1,0) (0,1) (1,1): i @ idx_m + idx_b, exact in float64
+        idx_m, idx_b = np.zeros((8, 16)), np.zeros(16)
+        wa_m, wa_b, wb_m, wb_b = np.zeros((8, 16)), np.zeros(16), np.zeros((8, 16)), np.zeros(16)
+        ssum = np.zeros((16, 4))
+        for c in range(4):
+            for n, (ni, nj) in enumerate(((0, 0), (1, 0), (0, 1), (1, 1))):
+                j = 4 * c + n
+                idx_m[2 * c, j], idx_m[2 * c + 1, j] = na, 1.0
+                idx_b[j] = lut._corner_offset[c] + lut._nbr[n]
+                # bilinear weight = (ni ? wi : 1 - wi) * (nj ? wj : 1 - wj), each factor affine in w
+                wa_m[2 * c, j], wa_b[j] = 2 * ni - 1, 1 - ni
+                wb_m[2 * c + 1, j], wb_b[j] = 2 * nj - 1, 1 - nj
+                ssum[j, c] = 1.0
+        assert np.array_equal(lut._nbr, [0, na, 1, na + 1]), "LookupTable neighbour order changed"
+        reg("idx_m", _f64(idx_m))
+        reg("idx_b", _f64(idx_b))
+        reg("wa_m", _f32(wa_m))
+        reg("wa_b", _f32(wa_b))
+        reg("wb_m", _f32(wb_m))
+        reg("wb_b", _f32(wb_b))
+        reg("ssum", _f32(ssum))
         # Non-finite inputs -> what features.sensor_state substitutes (0; the IMU at rest).
         fill = np.zeros(N_SENSORS)
-        fill[SENSOR_NAMES.index("accel_z")] = feat._REST_ACCEL[2]
+        fill[iS("accel_z")] = feat._REST_ACCEL[2]
         reg("fill", torch.as_tensor(fill, dtype=torch.float64))
-        # AxisForceModel: hinge sums (damper), spring, bump stop.
+        # Optional groups: count of each group's finite channels (a NaN would spread through a product).
+        self.i_up, self.i_ws = iS("upright_accel_fl"), iS("wheel_speed_fl")
+        self.m_ws, self.m_up = MASK_GROUPS.index("wheel_speed"), MASK_GROUPS.index("upright_accel")
+        grp = np.zeros((N_SENSORS, len(MASK_GROUPS)))
+        grp[self.i_up:self.i_up + 4, self.m_up] = 1.0
+        grp[self.i_ws:self.i_ws + 4, self.m_ws] = 1.0
+        reg("grp", _f32(grp))
+        reg("grp_b", _f32(np.full(len(MASK_GROUPS), -3.0)))
+        # -- everything linear in the (filled, float32) sensors: one Gemm, split once
+        #    ax ay az (1 each), upright z (4), Fy per axle at each wheel (4), b_gain * that (4),
+        #    m a_x (1), speed (1), drag * speed (1), then the hinges of the axis force (AxisForceModel):
+        #    bump +v - knot, rebound -v - knot, spring rate x + preload, bump stop x - gap.
         af = m.axis_force
-        for name in ("bump_knot", "bump_dk", "reb_knot", "reb_dk", "preload", "rate", "gap", "bs_rate", "bs_rate3"):
-            reg(name, _f32(getattr(af, name)))
+        for name in ("bump_knot", "reb_knot"):
+            if np.any(getattr(af, name) < 0):
+                raise ValueError(f"{v.path}: a damper velocity table starts below 0 ({name}): "
+                                 "tools/train/physics_graph.py assumes velocity magnitudes >= 0")
+        t = v.tyre
+        mass = float(v.total_mass)
+        b_gain = 2.0 * t.pky1 / (t.pky2 * t.pcy1)
+        fy_split = np.repeat(m._axle_split, 2)  # b/L b/L a/L a/L
+        kb, kr = af.bump_knot.shape[1], af.reb_knot.shape[1]
+        nh = 4 * (kb + kr + 2)
+        self.split_sizes = [1, 1, 1, 4, 4, 4, 1, 1, 1, nh]
+        q = np.zeros((N_SENSORS, sum(self.split_sizes)))
+        qb = np.zeros(q.shape[1])
+        q[iS("accel_x"), 0] = q[iS("accel_y"), 1] = q[iS("accel_z"), 2] = 1.0
+        for c in range(4):
+            q[self.i_up + c, 3 + c] = 1.0
+        q[iS("accel_y"), 7:11] = mass * fy_split
+        q[iS("accel_y"), 11:15] = b_gain * mass * fy_split
+        q[iS("accel_x"), 15] = mass
+        q[iS("speed"), 16] = 1.0
+        q[iS("speed"), 17] = float(m._drag)
+        h0 = 18
+        w1, w3 = np.zeros((nh, 4)), np.zeros((nh, 4))
+        for c in range(4):
+            xc, vc = c, 4 + c
+            for j in range(kb):
+                r = h0 + c * kb + j
+                q[vc, r], qb[r] = 1.0, -af.bump_knot[c, j]
+                w1[r - h0, c] = af.bump_dk[c, j]
+            for j in range(kr):
+                r = h0 + 4 * kb + c * kr + j
+                q[vc, r], qb[r] = -1.0, -af.reb_knot[c, j]
+                w1[r - h0, c] = -af.reb_dk[c, j]
+            r = h0 + 4 * (kb + kr) + c
+            q[xc, r], qb[r] = af.rate[c], af.preload[c]
+            w1[r - h0, c] = 1.0
+            r = h0 + 4 * (kb + kr + 1) + c
+            q[xc, r], qb[r] = 1.0, -af.gap[c]
+            w1[r - h0, c], w3[r - h0, c] = af.bs_rate[c], af.bs_rate3[c]
+        reg("lin_w", _f32(q))
+        reg("lin_b", _f32(qb))
+        reg("hinge_w", _f32(np.concatenate([w1, w3])))  # [R, R^3] @ hinge_w = spring + damper + bump stop
         # ARB: arb_i = -k_i s_i (s_i phi_i - s_p(i) phi_p(i)) = sum_j phi_j M[j, i], p = L<->R partner.
         s, kk = k.carrier_sign, m.arb
         M = np.zeros((4, 4))
@@ -114,95 +212,50 @@ class PhysicsGraph(nn.Module):
             M[i, i] += -kk[i] * s[i] * s[i]
             M[p, i] += kk[i] * s[i] * s[p]
         reg("arb_m", _f32(M))
-        reg("m_u", _f32(m.m_u))
-        # Axle forces (yaw_accel is never available live: the static axle split).
-        mass = v.total_mass
-        self.mass, self.drag = float(mass), float(m._drag)
-        reg("fy_split", _f32(np.repeat(m._axle_split, 2)))  # (4,) b/L, b/L, a/L, a/L
-        reg("brake_contact", torch.as_tensor(k.brakes_outboard.astype(bool)))
-        reg("drive_contact", torch.as_tensor(~k.drive_inboard.astype(bool)))
-        reg("pair", _f32(np.kron(np.eye(2), np.ones((2, 2)))))  # (4,4): per-wheel sum over its axle
+        # -- tyre shares (LinkageModel.tyre_force_shares, forces.axle_lateral_weights)
+        pair = np.kron(np.eye(2), np.ones((2, 2)))  # (4,4): per-wheel sum over its axle
+        reg("pair", _f32(pair))
         self.both_driven = bool(v.front.driven and v.rear.driven)
         bias = float(v.brake_bias_front)
         reg("brake_share", _f32([bias, bias, 1 - bias, 1 - bias]))
         df = 1.0 if v.front.driven else 0.0
         reg("drive_share", _f32([df, df, 1 - df, 1 - df]))
         reg("front", _f32([1.0, 1.0, 0.0, 0.0]))
-        t = v.tyre
-        self.inv_ky_load = 1.0 / (t.pky2 * t.fz0)
-        self.ky_gain = 2.0 * t.pky1 * t.fz0
-        self.alpha_peak = float(m.alpha_peak)
-        self.mu0, self.mu1 = float(t.pdy1 - t.pdy2), float(t.pdy2 / t.fz0)
+        k1 = 1.0 / (t.pky2 * t.fz0)  # u = Fz / (pky2 fz0)
+        mu0, mu1 = float(t.pdy1 - t.pdy2), float(t.pdy2 / t.fz0)  # mu = pdy1 + pdy2 (Fz/fz0 - 1)
+        # [u, mu (unclamped), Fz per axle] = Fz @ aff_w + aff_b: one Gemm per pass
+        reg("aff_w", _f32(np.concatenate([k1 * np.eye(4), mu1 * np.eye(4), pair], 1)))
+        reg("aff_b", _f32(np.concatenate([np.zeros(4), np.full(4, mu0), np.zeros(4)])))
+        reg("pair_ky", _f32(2.0 * t.pky1 * t.fz0 * pair))  # ky = 2 pky1 fz0 u / (1 + u^2), summed per axle
+        ap = float(m.alpha_peak) * b_gain
+        self.ap_lo, self.ap_hi = min(-ap, ap), max(-ap, ap)
         self.c, self.e = float(t.pcy1), float(min(t.pey1, 1.0))
-        self.b_gain = 2.0 * t.pky1 / (t.pky2 * t.pcy1)
         self.eps = forces._EPS
         self.passes = int(m.passes)
-        # Feature / DPC vectors picked by name out of one pool (one Gather each).
-        pool = list(SENSOR_NAMES) + [f"{q}_{c}" for q in ("fz_phys", "f_axis", "g_axis", "wheel_travel")
+        # den = 1 + c_x l_x + c_y l_y = 1 + [c_x, c_y] * [l_x, l_y] @ lsum
+        reg("lsum", _f32(np.concatenate([np.eye(4), np.eye(4)])))
+        reg("one4", torch.ones(4))
+        # -- the model's inputs: feature and DPC vectors picked by name out of one pool (one Gather)
+        pool = list(SENSOR_NAMES) + [f"{qn}_{c}" for qn in ("fz_phys", "f_axis", "g_axis", "wheel_travel")
                                      for c in CORNERS]
         missing = [n for n in feat.FEATURE_NAMES + feat.DPC_NAMES if n not in pool]
         if missing:
             raise ValueError(f"physics graph cannot compute model input(s) {missing}: extend tools/train/physics_graph.py")
-        reg("feat_idx", torch.as_tensor([pool.index(n) for n in feat.FEATURE_NAMES], dtype=torch.int64))
-        reg("dpc_idx", torch.as_tensor([pool.index(n) for n in feat.DPC_NAMES], dtype=torch.int64))
-        self.i_up = SENSOR_NAMES.index("upright_accel_fl")
-        self.i_ws = SENSOR_NAMES.index("wheel_speed_fl")
-        self.m_ws, self.m_up = MASK_GROUPS.index("wheel_speed"), MASK_GROUPS.index("upright_accel")
-        fixed = {"x_d_fl": 0, "v_d_fl": 4, "x_a": 8, "accel_x": 9, "accel_y": 10, "accel_z": 11, "speed": 15}
-        assert all(SENSOR_NAMES.index(n) == i for n, i in fixed.items()), "forward() slices SENSOR_NAMES by position"
+        names = list(feat.FEATURE_NAMES) + list(feat.DPC_NAMES)
+        reg("pick", torch.as_tensor([pool.index(n) for n in names], dtype=torch.int64))
+        self.n_feat = len(feat.FEATURE_NAMES)
+        # an absent optional group's channels read 0: keep = presence @ keep_w + keep_b > 0.5
+        keep_w, keep_b = np.zeros((len(MASK_GROUPS), len(names))), np.ones(len(names))
+        for j, n in enumerate(names):
+            for g, first in ((self.m_up, self.i_up), (self.m_ws, self.i_ws)):
+                if n in SENSOR_NAMES[first:first + 4]:
+                    keep_w[g, j], keep_b[j] = 1.0, 0.0
+        reg("keep_w", _f32(keep_w))
+        reg("keep_b", _f32(keep_b))
+        self.lag0 = 0 in lags  # the history holds this row: its finiteness covers the features'
         reg("zero", torch.zeros(()))
-        reg("one", torch.ones(()))
+        reg("one_half", torch.tensor(0.5))
         reg("den_min", torch.tensor(1e-3))
-
-    def interpolate(self, s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`LookupTable.interpolate` of the (finite, float64) sensor rows: (fields (10,B,4) float32, in_range (B,4))."""
-        x = torch.reshape(s @ self.sel, (-1, 4, 2))  # [x_d, x_a] per corner (a 0/1 matrix: exact)
-        f = (x - self.lo) * self.scale  # (B,4,2) fractional node coordinates, float64 like the reference
-        inside = ((f >= -1e-9) & (f <= self.hi_tol)) | self.rear
-        in_range = inside[..., 0] & inside[..., 1]
-        f = torch.minimum(torch.maximum(f, self.zero64), self.hi)
-        i = torch.minimum(torch.floor(f), self.hi1)
-        w = (f - i).float()
-        ii = i.to(torch.int64)
-        idx = (self.offset + ii[..., 0] * self.na + ii[..., 1]).unsqueeze(-1) + self.nbr  # (B,4,4)
-        # Bilinear weights of the neighbours (0,0) (1,0) (0,1) (1,1): prod over i, j of 1 - |w - corner|.
-        wts = torch.prod(1.0 - torch.abs(w.unsqueeze(-2) - self.nbr_ij), -1)  # (B,4,4)
-        v = (self.table[:, idx] * wts).sum(-1)  # (10, B, 4)
-        return v, in_range
-
-    def axis_force(self, x: torch.Tensor, vel: torch.Tensor) -> torch.Tensor:
-        """`AxisForceModel.__call__`: spring + damper + bump stop (B,4)."""
-        s = torch.abs(vel).unsqueeze(-1)
-        fb = (torch.relu(s - self.bump_knot) * self.bump_dk).sum(-1)
-        fr = (torch.relu(s - self.reb_knot) * self.reb_dk).sum(-1)
-        damper = torch.where(vel >= 0.0, fb, -fr)
-        d = torch.relu(x - self.gap)
-        return torch.relu(self.preload + self.rate * x) + damper + d * (self.bs_rate + self.bs_rate3 * d * d)
-
-    def shares(self, fz: torch.Tensor, fy_axle: torch.Tensor, fx_share: torch.Tensor
-               ) -> tuple[torch.Tensor, torch.Tensor]:
-        """`LinkageModel.tyre_force_shares` with `forces.axle_lateral_weights`, per wheel (B,4).
-
-        Axle sums as a product with the 4x4 same-axle matrix (each wheel sees its axle's sum);
-        fx_share = Fx_tot * (this wheel's axle share), which does not depend on Fz unless
-        both axles drive."""
-        fz_ax = torch.clamp(fz, min=1.0)
-        fz_axle = fz_ax @ self.pair
-        u = fz_ax * self.inv_ky_load
-        inv = 1.0 / (1.0 + u * u)
-        ky = self.ky_gain * (u * inv)
-        alpha = torch.clamp(fy_axle / torch.clamp(ky @ self.pair, min=1.0), -self.alpha_peak, self.alpha_peak)
-        mu = torch.clamp(self.mu0 + self.mu1 * fz_ax, min=self.eps)  # pdy1 + pdy2 (Fz/fz0 - 1)
-        bx = (self.b_gain * inv / mu) * alpha
-        q = mu * torch.sin(self.c * torch.atan(bx - self.e * (bx - torch.atan(bx))))  # = w / Fz
-        wsum = (q * fz_ax) @ self.pair
-        c_y = (fy_axle / torch.where(wsum == 0.0, self.one, wsum)) * q
-        if self.both_driven:  # drive split by axle load: front share = Fz_front / Fz_total
-            fr = (fz_axle * self.front).sum(-1, keepdim=True) / fz_axle.sum(-1, keepdim=True)
-            fx_share = torch.where(fx_share[1], fx_share[0] * self.brake_share,
-                                   fx_share[0] * (self.front * fr + (1 - self.front) * (1 - fr)))
-        c_x = torch.clamp(fx_share / fz_axle, -3.0, 3.0)
-        return c_x, torch.clamp(c_y, -3.0, 3.0)
 
     def forward(self, sensors: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor, ring: torch.Tensor,
                 lag_idx: torch.Tensor):
@@ -211,69 +264,91 @@ class PhysicsGraph(nn.Module):
         ring (P, F) float32: earlier feature rows of the run (live: the `History` ring itself);
         lag_idx (B, L) int64: row of [ring; this batch's features] at each of the model's lags
         (`History.lag_index`), so a batch's rows see the batch's own earlier rows."""
-        fin = (sensors - sensors) == 0.0  # isfinite in two nodes
+        zs = sensors - sensors  # 0 where finite, NaN where not
+        fin = zs == 0.0
         s64 = torch.where(fin, sensors, self.fill)
-        geo, in_range = self.interpolate(s64)
+        # Optional groups (features.model_inputs): present with all four channels finite and allowed.
+        n_fin = torch.addmm(self.grp_b, fin.float(), self.grp)  # finite channels of each group - 3
+        pres_b = torch.minimum(n_fin, mask) > 0.0  # all 4 finite and the mask > 0
+        presence = pres_b.float()
+        up_on = pres_b[:, self.m_up:self.m_up + 1]
+        # -- LookupTable.interpolate: node coordinates (float64), in-range, clamp, neighbours, weights
+        f = (s64 @ self.sel - self.lo8) * self.scale8  # (B, 8): [x_d, x_a] per corner
+        tol = torch.minimum(torch.maximum(f, self.tol_lo), self.tol_hi8)
+        ok = (torch.abs(f - tol) @ self.rng) == 0.0  # (B, 5): corners inside, all inside
+        in_range = ok[:, :4]
+        zd = dpc_prev - dpc_prev
+        fc = torch.minimum(torch.maximum(f, self.zero64), self.hi8)
+        i = torch.minimum(torch.floor(fc), self.hi8m1)
+        w = (fc - i).float()
+        idx = torch.addmm(self.idx_b, i, self.idx_m).long()  # (B, 16)
+        wts = torch.addmm(self.wa_b, w, self.wa_m) * torch.addmm(self.wb_b, w, self.wb_m)  # (B, 16)
+        geo = (self.table[:, idx] * wts) @ self.ssum  # (10, B, 4)
+        geo = torch.reshape(torch.transpose(geo, 0, 1), (-1, self.n_fields * 4))
+        ca, wt, lfx, lfy, lfz, g_axis, g_torque, lx_b, lx_d, ly = torch.split(geo, 4, 1)
+        # -- everything linear in the sensors, then the axis force (AxisForceModel: hinges)
         s = s64.float()
-        sensors = sensors.float()
-        dpc_prev = dpc_prev.float()
-        x_d, v_d = s[:, 0:4], s[:, 4:8]
-        ax, ay, az = s[:, 9:10], s[:, 10:11], s[:, 11:12]
-        speed = s[:, 15:16]
-        up = self.i_up
-        # An optional group (features.model_inputs) is present only with all four channels finite: then the
-        # physics uses the upright z, else the chassis IMU's; an absent group's features read 0.
-        allow = mask > 0.0
-        up_on = fin[:, up:up + 4].all(1, keepdim=True) & allow[:, self.m_up:self.m_up + 1]
-        ws = self.i_ws
-        ws_on = fin[:, ws:ws + 4].all(1, keepdim=True) & allow[:, self.m_ws:self.m_ws + 1]
-        presence = torch.cat([ws_on, up_on], 1).float() if (self.m_ws, self.m_up) == (0, 1) else None
-        assert presence is not None, "MASK_GROUPS order changed: extend tools/train/physics_graph.py"
-        az_u = torch.where(up_on, s[:, up:up + 4], az)  # upright z where fitted
-        ca, wt, lfx, lfy, lfz, g_axis, g_torque, lxc, lxw, ly = (geo[i] for i in range(10))
-        f_axis = self.axis_force(x_d, v_d)
-        arb = ca @ self.arb_m
-        num = self.m_u * (lfx * ax + lfy * ay + lfz * az_u) + g_axis * f_axis + g_torque * arb
+        ax, ay, az, up4, fy_axle, fy_b, fx_m, speed, speed_drag, hin = torch.split(
+            torch.addmm(self.lin_b, s, self.lin_w), self.split_sizes, 1)
+        r = torch.relu(hin)
+        f_axis = torch.cat([r, torch.pow(r, 3.0)], 1) @ self.hinge_w
+        # -- statics (influence coefficients), m_u folded into l_F
+        az_u = torch.where(up_on, up4, az)  # upright z where fitted
+        num = lfx * ax + lfy * ay + lfz * az_u + g_axis * f_axis + g_torque * (ca @ self.arb_m)
         fz = torch.relu(num)
-        fy_axle = (self.mass * ay) * self.fy_split
-        fx_tot = self.mass * ax + self.drag * speed * speed
+        fx_tot = fx_m + speed * speed_drag
         braking = fx_tot < 0
-        at_contact = (braking & self.brake_contact) | (~braking & self.drive_contact)  # (ORT: no bool Where)
-        lx = torch.where(at_contact, lxc, lxw)
-        fx_share = (fx_tot, braking) if self.both_driven else fx_tot * torch.where(
-            braking, self.brake_share, self.drive_share)
+        lxy = torch.cat([torch.where(braking, lx_b, lx_d), ly], 1)
+        fx_share = fx_tot * torch.where(braking, self.brake_share, self.drive_share)
         for _ in range(self.passes):
-            c_x, c_y = self.shares(fz, fy_axle, fx_share)
-            den = 1.0 + c_x * lx + c_y * ly
-            fz = torch.relu(num / torch.where(torch.abs(den) < 1e-3, self.den_min, den))
-        grp = torch.cat([torch.where(up_on, sensors[:, up:up + 4], self.zero),
-                         torch.where(ws_on, sensors[:, ws:ws + 4], self.zero)], 1)
-        sens = torch.cat([sensors[:, :up], grp, sensors[:, up + 8:]], 1) if up + 4 == ws else None
-        assert sens is not None, "upright_accel and wheel_speed must be adjacent in SENSOR_NAMES"
-        pool = torch.cat([sens, fz, f_axis, g_axis, wt], 1)  # raw sensors: NaN stays NaN in the features
-        feats = torch.index_select(pool, 1, self.feat_idx)
-        dpc_now = torch.index_select(pool, 1, self.dpc_idx)
-        # ModelInputs.valid: every feature and x_{t-1} finite (0 * x is 0 exactly unless x is inf/NaN)
-        # and every corner inside the table.
-        finite = ((feats * 0.0).sum(1) + (dpc_prev * 0.0).sum(1)) == 0.0
-        valid = finite & in_range.all(1)
-        # The model's history (fsae_wheelload.history): the rows at the lags; a row whose history
-        # holds a non-finite value is not a model row (Estimator.estimate, OnnxBackend.predict).
-        comb = torch.cat([ring, feats], 0)
-        hist = torch.index_select(comb, 0, torch.reshape(lag_idx, (-1,)))
-        hist = torch.reshape(hist, (lag_idx.shape[0], lag_idx.shape[1], feats.shape[1]))
-        valid = valid & ((hist * 0.0).sum((1, 2)) == 0.0)
-        # What OnnxBackend.predict feeds the network: invalid rows zeroed, NaN -> 0.
-        hist_in = torch.where(valid.unsqueeze(1).unsqueeze(2), hist, self.zero)
+            fz = self.pass_(fz, num, fy_axle, fy_b, fx_tot, fx_share, braking, lxy)
+        sensors32 = sensors.float()
+        pool = torch.cat([sensors32, fz, f_axis, g_axis, wt], 1)  # raw sensors: NaN stays NaN in the features
+        keep = torch.addmm(self.keep_b, presence, self.keep_w) > self.one_half
+        picked = torch.where(keep, torch.index_select(pool, 1, self.pick), self.zero)
+        feats, dpc_now = torch.split(picked, [self.n_feat, picked.shape[1] - self.n_feat], 1)
+        # The model's history (fsae_wheelload.history): the rows at the lags.
+        hist = torch.cat([ring, feats], 0)[lag_idx]  # (B, L, F)
+        # ModelInputs.valid: every feature and x_{t-1} finite, every corner inside the table; a row whose
+        # history holds a non-finite value is not a model row (Estimator.estimate, OnnxBackend.predict).
+        bad = (hist * 0.0).sum((1, 2), keepdim=True)
+        if not self.lag0:
+            bad = bad + (feats * 0.0).sum(1, keepdim=True).unsqueeze(2)
+        row_ok = ok[:, 4:5] & (zd.sum(1, keepdim=True) == 0.0)  # in the table, x_{t-1} finite
+        valid3 = (bad == 0.0) & row_ok.unsqueeze(2)  # (B, 1, 1)
+        valid = torch.reshape(valid3, (-1,))
+        hist_in = torch.where(valid3, hist, self.zero)
         dpc_now_in = torch.where((dpc_now - dpc_now) == 0.0, dpc_now, self.zero)
-        dpc_prev_in = torch.where((dpc_prev - dpc_prev) == 0.0, dpc_prev, self.zero)
+        dpc_prev_in = torch.where(zd == 0.0, dpc_prev, self.zero64).float()
         return hist_in, dpc_now_in, dpc_prev_in, fz, in_range, valid, feats, f_axis, presence
+
+    def pass_(self, fz, num, fy_axle, fy_b, fx_tot, fx_share, braking, lxy):
+        """One pass of the tyre shares and the statics' denominator: `LinkageModel.tyre_force_shares`
+        with `forces.axle_lateral_weights` (every axle sum a product with the 4x4 same-axle matrix),
+        then Fz = max(num / den, 0)."""
+        z = torch.clamp(fz, min=1.0)
+        u, mu_raw, z_axle = torch.split(torch.addmm(self.aff_b, z, self.aff_w), 4, 1)
+        inv = torch.reciprocal(1.0 + u * u)
+        ky_axle = torch.clamp((u * inv) @ self.pair_ky, min=1.0)
+        alpha_b = torch.clamp(fy_b / ky_axle, self.ap_lo, self.ap_hi)  # b_gain * slip angle
+        mu = torch.clamp(mu_raw, min=self.eps)
+        bx = (inv / mu) * alpha_b
+        qz = mu * torch.sin(self.c * torch.atan(bx - self.e * (bx - torch.atan(bx))))  # = w / Fz
+        wsum = (qz * z) @ self.pair
+        c_y = (fy_axle / torch.where(wsum == 0.0, self.one4, wsum)) * qz
+        if self.both_driven:  # drive split by axle load: front share = Fz_front / Fz_total
+            fr = (z_axle * self.front).sum(-1, keepdim=True) / z_axle.sum(-1, keepdim=True)
+            fx_share = torch.where(braking, fx_tot * self.brake_share,
+                                   fx_tot * (self.front * fr + (1 - self.front) * (1 - fr)))
+        c = torch.clamp(torch.cat([fx_share / z_axle, c_y], 1), -3.0, 3.0)
+        den = torch.addmm(self.one4, c * lxy, self.lsum)
+        return torch.relu(num / torch.where(torch.abs(den) < 1e-3, self.den_min, den))
 
 
 def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 50)) -> onnx.ModelProto:
     """The physics graph alone as an ONNX model (PHYSICS_GRAPH_INPUTS -> PHYSICS_GRAPH_OUTPUTS), for a
     network with history ``lags`` (``lag_idx`` holds len(lags) columns)."""
-    g = PhysicsGraph(model).eval()
+    g = PhysicsGraph(model, lags).eval()
     b = 3
     args = (torch.zeros(b, N_SENSORS, dtype=torch.float64), torch.zeros(b, DPC_DIM, dtype=torch.float64),
             torch.ones(b, len(MASK_GROUPS)), torch.zeros(7, feat.N_FEATURES),
