@@ -159,7 +159,7 @@ class PhysicsGraph(nn.Module):
         reg("grp", _f32(grp))
         reg("grp_b", _f32(np.full(len(MASK_GROUPS), -3.0)))
         # -- everything linear in the (filled, float32) sensors: one Gemm, split once
-        #    ax ay az (1 each), upright z (4), Fy per axle at each wheel (4), b_gain * that (4),
+        #    ax, ay at each wheel (4 each), az (1), upright z (4), Fy per axle at each wheel (4), b_gain * that (4),
         #    m a_x (1), speed (1), drag * speed (1), then the hinges of the axis force (AxisForceModel):
         #    bump +v - knot, rebound -v - knot, spring rate x + preload, bump stop x - gap.
         af = m.axis_force
@@ -173,18 +173,18 @@ class PhysicsGraph(nn.Module):
         fy_split = np.repeat(m._axle_split, 2)  # b/L b/L a/L a/L
         kb, kr = af.bump_knot.shape[1], af.reb_knot.shape[1]
         nh = 4 * (kb + kr + 2)
-        self.split_sizes = [1, 1, 1, 4, 4, 4, 1, 1, 1, nh]
+        self.split_sizes = [4, 4, 1, 4, 4, 4, 1, 1, 1, nh]
         q = np.zeros((N_SENSORS, sum(self.split_sizes)))
         qb = np.zeros(q.shape[1])
-        q[iS("accel_x"), 0] = q[iS("accel_y"), 1] = q[iS("accel_z"), 2] = 1.0
+        q[iS("accel_x"), 0:4] = q[iS("accel_y"), 4:8] = q[iS("accel_z"), 8] = 1.0
         for c in range(4):
-            q[self.i_up + c, 3 + c] = 1.0
-        q[iS("accel_y"), 7:11] = mass * fy_split
-        q[iS("accel_y"), 11:15] = b_gain * mass * fy_split
-        q[iS("accel_x"), 15] = mass
-        q[iS("speed"), 16] = 1.0
-        q[iS("speed"), 17] = float(m._drag)
-        h0 = 18
+            q[self.i_up + c, 9 + c] = 1.0
+        q[iS("accel_y"), 13:17] = mass * fy_split
+        q[iS("accel_y"), 17:21] = b_gain * mass * fy_split
+        q[iS("accel_x"), 21] = mass
+        q[iS("speed"), 22] = 1.0
+        q[iS("speed"), 23] = float(m._drag)
+        h0 = 24
         w1, w3 = np.zeros((nh, 4)), np.zeros((nh, 4))
         for c in range(4):
             xc, vc = c, 4 + c
@@ -212,6 +212,8 @@ class PhysicsGraph(nn.Module):
             M[i, i] += -kk[i] * s[i] * s[i]
             M[p, i] += kk[i] * s[i] * s[p]
         reg("arb_m", _f32(M))
+        # num = sum over [l_Fx m_u, l_Fy m_u, l_Fz m_u, g_axis, g_torque] * [a_x, a_y, a_z, F_axis, M_arb]
+        reg("sum5", _f32(np.tile(np.eye(4), (5, 1))))
         # -- tyre shares (LinkageModel.tyre_force_shares, forces.axle_lateral_weights)
         pair = np.kron(np.eye(2), np.ones((2, 2)))  # (4,4): per-wheel sum over its axle
         reg("pair", _f32(pair))
@@ -229,15 +231,18 @@ class PhysicsGraph(nn.Module):
         reg("pair_ky", _f32(2.0 * t.pky1 * t.fz0 * pair))  # ky = 2 pky1 fz0 u / (1 + u^2), summed per axle
         ap = float(m.alpha_peak) * b_gain
         self.ap_lo, self.ap_hi = min(-ap, ap), max(-ap, ap)
-        self.c, self.e = float(t.pcy1), float(min(t.pey1, 1.0))
+        self.c, e = float(t.pcy1), float(min(t.pey1, 1.0))
+        # bx - e (bx - atan bx) = [bx, atan bx] @ [(1 - e) I; e I]
+        reg("mf_e", _f32(np.concatenate([(1.0 - e) * np.eye(4), e * np.eye(4)])))
         self.eps = forces._EPS
         self.passes = int(m.passes)
         # den = 1 + c_x l_x + c_y l_y = 1 + [c_x, c_y] * [l_x, l_y] @ lsum
         reg("lsum", _f32(np.concatenate([np.eye(4), np.eye(4)])))
         reg("one4", torch.ones(4))
         # -- the model's inputs: feature and DPC vectors picked by name out of one pool (one Gather)
-        pool = list(SENSOR_NAMES) + [f"{qn}_{c}" for qn in ("fz_phys", "f_axis", "g_axis", "wheel_travel")
-                                     for c in CORNERS]
+        geo_names = ("carrier_angle", "wheel_travel", "l_fx_mu", "l_fy_mu", "l_fz_mu", "g_axis", "g_torque",
+                     "l_x_braking", "l_x_driving", "l_y")  # the table fields above, in order
+        pool = list(SENSOR_NAMES) + [f"{qn}_{c}" for qn in ("fz_phys", "f_axis") + geo_names for c in CORNERS]
         missing = [n for n in feat.FEATURE_NAMES + feat.DPC_NAMES if n not in pool]
         if missing:
             raise ValueError(f"physics graph cannot compute model input(s) {missing}: extend tools/train/physics_graph.py")
@@ -285,28 +290,29 @@ class PhysicsGraph(nn.Module):
         wts = torch.addmm(self.wa_b, w, self.wa_m) * torch.addmm(self.wb_b, w, self.wb_m)  # (B, 16)
         geo = (self.table[:, idx] * wts) @ self.ssum  # (10, B, 4)
         geo = torch.reshape(torch.transpose(geo, 0, 1), (-1, self.n_fields * 4))
-        ca, wt, lfx, lfy, lfz, g_axis, g_torque, lx_b, lx_d, ly = torch.split(geo, 4, 1)
+        ca, _, coef, lx_b, lx_d, ly = torch.split(geo, [4, 4, 20, 4, 4, 4], 1)  # coef: l_F m_u, g_axis, g_torque
         # -- everything linear in the sensors, then the axis force (AxisForceModel: hinges)
         s = s64.float()
-        ax, ay, az, up4, fy_axle, fy_b, fx_m, speed, speed_drag, hin = torch.split(
+        ax4, ay4, az, up4, fy_axle, fy_b, fx_m, speed, speed_drag, hin = torch.split(
             torch.addmm(self.lin_b, s, self.lin_w), self.split_sizes, 1)
         r = torch.relu(hin)
         f_axis = torch.cat([r, torch.pow(r, 3.0)], 1) @ self.hinge_w
         # -- statics (influence coefficients), m_u folded into l_F
         az_u = torch.where(up_on, up4, az)  # upright z where fitted
-        num = lfx * ax + lfy * ay + lfz * az_u + g_axis * f_axis + g_torque * (ca @ self.arb_m)
-        fz = torch.relu(num)
+        num = (coef * torch.cat([ax4, ay4, az_u, f_axis, ca @ self.arb_m], 1)) @ self.sum5
         fx_tot = fx_m + speed * speed_drag
         braking = fx_tot < 0
         lxy = torch.cat([torch.where(braking, lx_b, lx_d), ly], 1)
         fx_share = fx_tot * torch.where(braking, self.brake_share, self.drive_share)
+        fz = num  # each pass clamps its Fz at 1 N, which covers the reference's max(Fz, 0) before it
         for _ in range(self.passes):
             fz = self.pass_(fz, num, fy_axle, fy_b, fx_tot, fx_share, braking, lxy)
+        fz = torch.relu(fz)
         sensors32 = sensors.float()
-        pool = torch.cat([sensors32, fz, f_axis, g_axis, wt], 1)  # raw sensors: NaN stays NaN in the features
+        pool = torch.cat([sensors32, fz, f_axis, geo], 1)  # raw sensors: NaN stays NaN in the features
         keep = torch.addmm(self.keep_b, presence, self.keep_w) > self.one_half
         picked = torch.where(keep, torch.index_select(pool, 1, self.pick), self.zero)
-        feats, dpc_now = torch.split(picked, [self.n_feat, picked.shape[1] - self.n_feat], 1)
+        feats, dpc_now = torch.split(picked, [self.n_feat, len(feat.DPC_NAMES)], 1)
         # The model's history (fsae_wheelload.history): the rows at the lags.
         hist = torch.cat([ring, feats], 0)[lag_idx]  # (B, L, F)
         # ModelInputs.valid: every feature and x_{t-1} finite, every corner inside the table; a row whose
@@ -325,7 +331,7 @@ class PhysicsGraph(nn.Module):
     def pass_(self, fz, num, fy_axle, fy_b, fx_tot, fx_share, braking, lxy):
         """One pass of the tyre shares and the statics' denominator: `LinkageModel.tyre_force_shares`
         with `forces.axle_lateral_weights` (every axle sum a product with the 4x4 same-axle matrix),
-        then Fz = max(num / den, 0)."""
+        then num / den (the caller clamps: max(max(x, 0), 1) = max(x, 1))."""
         z = torch.clamp(fz, min=1.0)
         u, mu_raw, z_axle = torch.split(torch.addmm(self.aff_b, z, self.aff_w), 4, 1)
         inv = torch.reciprocal(1.0 + u * u)
@@ -333,7 +339,7 @@ class PhysicsGraph(nn.Module):
         alpha_b = torch.clamp(fy_b / ky_axle, self.ap_lo, self.ap_hi)  # b_gain * slip angle
         mu = torch.clamp(mu_raw, min=self.eps)
         bx = (inv / mu) * alpha_b
-        qz = mu * torch.sin(self.c * torch.atan(bx - self.e * (bx - torch.atan(bx))))  # = w / Fz
+        qz = mu * torch.sin(self.c * torch.atan(torch.cat([bx, torch.atan(bx)], 1) @ self.mf_e))  # = w / Fz
         wsum = (qz * z) @ self.pair
         c_y = (fy_axle / torch.where(wsum == 0.0, self.one4, wsum)) * qz
         if self.both_driven:  # drive split by axle load: front share = Fz_front / Fz_total
@@ -342,7 +348,7 @@ class PhysicsGraph(nn.Module):
                                    fx_tot * (self.front * fr + (1 - self.front) * (1 - fr)))
         c = torch.clamp(torch.cat([fx_share / z_axle, c_y], 1), -3.0, 3.0)
         den = torch.addmm(self.one4, c * lxy, self.lsum)
-        return torch.relu(num / torch.where(torch.abs(den) < 1e-3, self.den_min, den))
+        return num / torch.where(torch.abs(den) < 1e-3, self.den_min, den)
 
 
 def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 50)) -> onnx.ModelProto:
