@@ -35,6 +35,8 @@ Drift alarm (StatusBits.CAL_DRIFT): r = sum Fz_physics - m f_z - downforce, low-
 
 from __future__ import annotations
 
+import functools
+import itertools
 import json
 import logging
 import math
@@ -300,6 +302,8 @@ class SelfCalibration:
     accepted solve (opt-in persistence across restarts).
     """
 
+    ROW_LOOP_MAX = 16  # windows up to this many rows (live: 1) take the plain-float per-row paths
+
     def __init__(self, linkage: LinkageModel, config: SelfCalConfig | None = None,
                  state_path: str | os.PathLike[str] | None = None) -> None:
         self.lm = linkage
@@ -419,8 +423,95 @@ class SelfCalibration:
         xa = a[14] / a[15] if a[15] > 0 else 0.0
         return solve_offsets(self.lm, np.array(xm), f, xa, a[16] / n, self.cfg, t=t, samples=int(n))
 
+    def _still_rows(self, win: SensorWindow) -> np.ndarray:
+        """`_still` at every row, bool (N,): per row in plain floats for a live window (N <=
+        `ROW_LOOP_MAX`), else the same comparisons elementwise (IEEE-identical: same operations in
+        the same order, sqrt correctly rounded; tests/test_calibration.py checks both on every row)."""
+        c = self.cfg
+        n = win.n
+        if n <= self.ROW_LOOP_MAX:
+            return np.array([self._still(sp, ws, f, w, vd, xd) for sp, ws, f, w, vd, xd in zip(
+                win.speed.tolist(), win.wheel_speed.tolist(), win.accel.tolist(), win.gyro.tolist(),
+                win.v_d.tolist(), win.x_d.tolist())], bool).reshape(n)
+        sp, f, ws = win.speed, win.accel, win.wheel_speed
+        fn = np.sqrt(f[:, 0] * f[:, 0] + f[:, 1] * f[:, 1] + f[:, 2] * f[:, 2])
+        ok = np.isfinite(sp) & (np.abs(sp) < c.speed_max_mps)
+        ok &= ~(np.isfinite(ws) & (np.abs(ws) >= c.speed_max_mps / self._radius)).any(1)
+        ok &= (np.abs(fn - G) < c.accel_tol_mps2) & (np.abs(f[:, 0]) < c.slope_max_mps2) \
+            & (np.abs(f[:, 1]) < c.slope_max_mps2)
+        ok &= (np.abs(win.gyro) < c.gyro_max_radps).all(1)
+        ok &= (np.abs(win.v_d) < c.damper_rate_max_mps).all(1)
+        ok &= np.isfinite(win.x_d).all(1)
+        return ok
+
+    def _fill(self, out: tuple[np.ndarray, ...], t: np.ndarray, monotonic: bool, a: int, b: int) -> None:
+        """Rows [a, b) under the present state (no solve among them): offsets, status, reports."""
+        if a >= b:
+            return
+        off, sd, status, count, report, active = out
+        ap = self.applied
+        if ap.applied:
+            off[a:b] = ap.offsets_m
+            sd[a:b] = ap.sigma_m
+            active[a:b] = True
+        status[a:b] = int(self.current.status)
+        count[a:b] = self.count
+        if self.current.status == CalStatus.NONE:
+            return
+        period, nxt = self.cfg.report_period_s, self._next_report
+        if monotonic:  # the first row at or after the due time, by bisection (one per report period)
+            q = a + int(np.searchsorted(t[a:b], nxt, "left"))
+            while q < b:
+                report[q] = True
+                nxt = float(t[q]) + period
+                q += 1 + int(np.searchsorted(t[q + 1:b], nxt, "left"))
+        else:
+            for q in range(a, b):
+                tq = float(t[q])
+                if tq >= nxt:
+                    report[q] = True
+                    nxt = tq + period
+        self._next_report = nxt
+
+    def _still_row(self, win: SensorWindow, i: int, events: list[Calibration]) -> None:
+        """One standstill row while no solve is done yet: average it, and solve at the window's end."""
+        c = self.cfg
+        t = float(win.t[i])
+        if not t - self._still_since >= c.settle_s:  # type: ignore[operator]
+            return
+        if self._acc_t0 is None:
+            self._acc_t0 = t
+            self._acc = [0.0] * 20
+        self._accumulate(t, win.x_d[i].tolist(), win.accel[i].tolist(), float(win.x_a[i]), float(win.speed[i]))
+        if not t - self._acc_t0 >= c.hold_s - c.settle_s:
+            return
+        cal = self._window_done(t)
+        if cal is None:
+            self._acc_t0 = None  # settling: a fresh window from the next row
+            return
+        self._done = True
+        self.solves += 1
+        self.count = (self.count + 1) & 0xF
+        events.append(cal)
+        self._next_report = -math.inf
+        if cal.status == CalStatus.ACTIVE:
+            self.applied = cal
+            self.current = cal
+            self._save(cal)
+            log.info("self-calibration at t=%.2f: damper zero offsets %s mm (sigma %s mm)", t,
+                     " ".join(f"{x * 1e3:+.3f}" for x in cal.offsets_m),
+                     " ".join(f"{x * 1e3:.3f}" for x in cal.sigma_m))
+        else:
+            self.current = replace(cal, offsets_m=self.applied.offsets_m, sigma_m=self.applied.sigma_m) \
+                if self.applied.applied else cal
+            log.info("self-calibration rejected at t=%.2f: %s", t, cal.reason)
+
     def process(self, win: SensorWindow) -> CalRows:
-        """Offsets to apply at each row (detect standstill, solve once per standstill)."""
+        """Offsets to apply at each row (detect standstill, solve once per standstill).
+
+        The rule is per row; it runs over runs of rows: a run of moving rows, or of standstill
+        rows before the settle time or after the solve, changes no state, so it is filled at once;
+        only the averaging rows of a standstill go one by one (`_still_row`)."""
         c = self.cfg
         n = win.n
         off = np.zeros((n, 4))
@@ -430,67 +521,51 @@ class SelfCalibration:
         report = np.zeros(n, bool)
         active = np.zeros(n, bool)
         events, self._pending_events = self._pending_events, []
-        if not c.enabled:
+        if not c.enabled or n == 0:
             return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, np.zeros(n, bool),
                            events)
-        t_l, xd_l, vd_l = win.t.tolist(), win.x_d.tolist(), win.v_d.tolist()
-        f_l, w_l, sp_l = win.accel.tolist(), win.gyro.tolist(), win.speed.tolist()
-        ws_l, xa_l = win.wheel_speed.tolist(), win.x_a.tolist()
-        for i in range(n):
-            t = t_l[i]
-            if self._still(sp_l[i], ws_l[i], f_l[i], w_l[i], vd_l[i], xd_l[i]):
-                if self._still_since is None:
-                    self._still_since = t
-                    self._acc_t0 = None
-                if not self._done and t - self._still_since >= c.settle_s:
-                    if self._acc_t0 is None:
-                        self._acc_t0 = t
-                        self._acc = [0.0] * 20
-                    self._accumulate(t, xd_l[i], f_l[i], xa_l[i], sp_l[i])
-                    if t - self._acc_t0 >= c.hold_s - c.settle_s:
-                        cal = self._window_done(t)
-                        if cal is None:
-                            self._acc_t0 = None  # settling: a fresh window from the next row
-                        else:
-                            self._done = True
-                            self.solves += 1
-                            self.count = (self.count + 1) & 0xF
-                            events.append(cal)
-                            self._next_report = -math.inf
-                            if cal.status == CalStatus.ACTIVE:
-                                self.applied = cal
-                                self.current = cal
-                                self._save(cal)
-                                log.info("self-calibration at t=%.2f: damper zero offsets %s mm (sigma %s mm)", t,
-                                         " ".join(f"{x * 1e3:+.3f}" for x in cal.offsets_m),
-                                         " ".join(f"{x * 1e3:.3f}" for x in cal.sigma_m))
-                            else:
-                                self.current = replace(cal, offsets_m=self.applied.offsets_m,
-                                                       sigma_m=self.applied.sigma_m) \
-                                    if self.applied.applied else cal
-                                log.info("self-calibration rejected at t=%.2f: %s", t, cal.reason)
-            else:
+        out = (off, sd, status, count, report, active)
+        t = win.t
+        monotonic = n == 1 or bool((t[1:] >= t[:-1]).all())
+        still = self._still_rows(win)
+        cuts = [0, *(np.flatnonzero(still[1:] != still[:-1]) + 1).tolist(), n]
+        for a, b in itertools.pairwise(cuts):
+            if not still[a]:
                 self._still_since = None
                 self._done = False
                 self._acc_t0 = None
-            ap = self.applied
-            if ap.applied:
-                off[i] = ap.offsets_m
-                sd[i] = ap.sigma_m
-                active[i] = True
-            status[i] = int(self.current.status)
-            count[i] = self.count
-            if self.current.status != CalStatus.NONE and t >= self._next_report:
-                report[i] = True
-                self._next_report = t + c.report_period_s
+                self._fill(out, t, monotonic, a, b)
+                continue
+            if self._still_since is None:
+                self._still_since = float(t[a])
+                self._acc_t0 = None
+            k = a
+            if not self._done:  # rows before the settle time change nothing
+                settled = np.flatnonzero(t[a:b] - self._still_since >= c.settle_s)
+                k = a + int(settled[0]) if settled.size else b
+                self._fill(out, t, monotonic, a, k)
+                while k < b and not self._done:
+                    self._still_row(win, k, events)
+                    self._fill(out, t, monotonic, k, k + 1)
+                    k += 1
+            self._fill(out, t, monotonic, k, b)
         return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, active, events)
 
     # -- after the estimator ---------------------------------------------------------
     def drift(self, win: SensorWindow, fz: np.ndarray, rows: CalRows) -> None:
-        """Fill ``rows.drift`` / ``rows.drift_residual`` from the (corrected) physics Fz (N,4)."""
-        c = self.cfg
-        if not c.enabled:
+        """Fill ``rows.drift`` / ``rows.drift_residual`` from the (corrected) physics Fz (N,4).
+
+        Per row in plain floats for a live window (N <= `ROW_LOOP_MAX`), else `_drift_bulk`
+        (the same rule over arrays; tests/test_calibration.py checks them equal row for row)."""
+        if not self.cfg.enabled or win.n == 0:
             return
+        if win.n <= self.ROW_LOOP_MAX:
+            self._drift_rows(win, fz, rows)
+        else:
+            self._drift_bulk(win, fz, rows)
+
+    def _drift_rows(self, win: SensorWindow, fz: np.ndarray, rows: CalRows) -> None:
+        c = self.cfg
         m, dfc = self._m, self._df_coef
         t_l, fz_s = win.t.tolist(), fz.sum(1).tolist()
         az_l, sp_l = win.accel[:, 2].tolist(), win.speed.tolist()
@@ -522,6 +597,78 @@ class SelfCalibration:
                     self._exceed_since = None
                 out_r[i] = self._ema
             out_d[i] = self._exceed_since is not None and t - self._exceed_since >= c.drift_sustain_s
+
+    def _drift_bulk(self, win: SensorWindow, fz: np.ndarray, rows: CalRows) -> None:
+        """`_drift_rows` over arrays: the same float operations in the same order; math.hypot and
+        math.exp (not numpy's, whose last bit may differ) per value; only the low-pass recursion
+        itself is a Python loop over plain floats."""
+        c = self.cfg
+        n = win.n
+        tau = c.drift_tau_s
+        t, s, az, sp = win.t, fz.sum(1), win.accel[:, 2], win.speed
+        offs = rows.offsets
+        idx = np.arange(n)
+        # offsets changed at this row (vs the row before, the first vs the last row of the previous call)
+        chg = np.empty(n, bool)
+        chg[0] = bool((offs[0] != np.asarray(self._drift_offsets, float)).any())
+        chg[1:] = (offs[1:] != offs[:-1]).any(1)
+        valid = np.isfinite(s) & np.isfinite(az) & np.isfinite(sp)
+        vi = np.flatnonzero(valid)
+        tv, sv, azv, spv = t[vi], s[vi], az[vi], sp[vi]
+        df = self._df_coef * spv * spv
+        sig = np.fromiter(map(functools.partial(math.hypot, c.drift_sigma_n), (c.drift_cla_rel * df).tolist()),
+                          float, vi.size)
+        lim = 10.0 * sig
+        r = np.minimum(np.maximum(sv - self._m * azv - df, -lim), lim)
+        dt = np.minimum(np.maximum(tv - np.concatenate([[self._ema_t], tv[:-1]]), 0.0), tau)
+        alpha = 1.0 - np.fromiter(map(math.exp, (-dt / tau).tolist()), float, vi.size)
+        # the filter restarts at the first valid row at or after an offsets change
+        nchg = np.cumsum(chg)
+        restart = np.diff(np.concatenate([[0], nchg[vi]])) > 0
+        if self._ema is None and vi.size:
+            restart[0] = True
+        ema = np.empty(vi.size)
+        t0 = np.empty(vi.size)
+        starts = [*np.flatnonzero(restart).tolist(), vi.size]
+        if starts[0] > 0:  # the filter of the previous call goes on
+            starts.insert(0, 0)
+        for a, b in itertools.pairwise(starts):
+            if restart[a]:
+                e, e_t0 = float(r[a]), float(tv[a])
+            else:
+                e, e_t0 = self._ema, self._ema_t0
+                e += float(alpha[a]) * (float(r[a]) - e)  # type: ignore[operator]
+            seg = [e]
+            for al, rr in zip(alpha[a + 1:b].tolist(), r[a + 1:b].tolist()):
+                e += al * (rr - e)
+                seg.append(e)
+            ema[a:b] = seg
+            t0[a:b] = e_t0
+        ex = (tv - t0 >= 2.0 * tau) & (np.abs(ema) > c.drift_k * sig)
+        # exceed_since after each row: cleared at an offsets change and at a valid row not exceeding;
+        # else the time of the first exceeding row since the last clear (or the carried one)
+        clear = chg.copy()
+        clear[vi[~ex]] = True
+        setrow = np.zeros(n, bool)
+        setrow[vi[ex]] = True
+        last_clear = np.maximum.accumulate(np.where(clear, idx, -1))
+        next_set = np.minimum.accumulate(np.where(setrow, idx, n)[::-1])[::-1]
+        first = np.append(next_set, n)[np.maximum(last_clear, 0)]
+        since = np.where(first <= idx, t[np.minimum(first, n - 1)], np.nan)
+        carried = self._exceed_since
+        if carried is not None:
+            since = np.where((last_clear < 0), carried, since)
+        rows.drift[:] = t - since >= c.drift_sustain_s
+        rows.drift_residual[vi] = ema
+        # the state the next call goes on from
+        if vi.size:
+            self._ema, self._ema_t, self._ema_t0 = float(ema[-1]), float(tv[-1]), float(t0[-1])
+        if chg.any():
+            self._drift_offsets = offs[int(np.flatnonzero(chg)[-1])].tolist()
+            if not vi.size or nchg[-1] > nchg[vi[-1]]:  # a change after the last evaluated row
+                self._ema = None
+        ls = float(since[-1])
+        self._exceed_since = None if math.isnan(ls) else ls
 
 
 def estimate_calibrated(estimator: Any, cal: SelfCalibration | None, win: SensorWindow, validity: Any = None,

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from fsae_wheelload.calibration import (
+    CalRows,
     CalStatus,
     SelfCalConfig,
     SelfCalibration,
@@ -327,3 +328,83 @@ def test_drift_alarm_before_calibration_clears_at_the_solve(rt_estimator, static
     assert (bits[0][-100:] & DRIFT).all()
     k = int(np.argmax(bits[1] & ACTIVE))
     assert k > 0 and not (bits[1][k:] & DRIFT).any()
+
+
+# ---------------------------------------------------------------------------- offline (arrays) == live (rows)
+def _mixed_session(xs: np.ndarray, fz_static: np.ndarray) -> tuple[SensorWindow, np.ndarray]:
+    """Parked with offsets, a drive with a sum-Fz mismatch (drift alarm), parked again still
+    settling, on stands (rejected), a stretch without speed, glitches in every standstill input;
+    and the physics Fz (N,4) the drift alarm sees."""
+    parts = [make_window(xs, (2, -1, 0.5, 0), seconds=4.0, t0=0.0, seed=11),
+             make_window(xs, (2, -1, 0.5, 0), seconds=7.0, speed=5.0, t0=4.0, seed=12),
+             make_window(xs, (1, 0, 0, -1), seconds=5.0, t0=11.0, seed=13),
+             make_window(np.full(4, -0.02), seconds=3.0, t0=16.0, seed=14),
+             make_window(xs, (1, 0, 0, -1), seconds=3.0, t0=19.0, seed=15)]
+    tt = parts[2].t - parts[2].t[0]
+    parts[2].x_d[:] += (0.4e-3 * np.exp(-tt / 0.7))[:, None]
+    parts[4].speed[200:900] = np.nan
+    win = SensorWindow(**{k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
+                          for k in parts[0].__dataclass_fields__})
+    cfg = SelfCalConfig()
+    bad = np.array([300, 3000, 4500, 5600, 8050, 9600])  # early in each standstill, and while driving
+    for j, (arr, col, val) in enumerate(((win.accel, 0, np.nan), (win.gyro, 2, np.inf), (win.wheel_speed, 1, np.nan),
+                                         (win.v_d, 3, cfg.damper_rate_max_mps), (win.x_d, 0, np.nan))):
+        arr[bad + 5 * j, col] = val
+    win.speed[bad + 30] = cfg.speed_max_mps  # on the threshold: not still
+    n = win.n
+    fz = np.broadcast_to(fz_static, (n, 4)) * (win.accel[:, 2:3] / G)
+    fz = fz + np.where(((win.t > 6.0) & (win.t < 11.0))[:, None], 80.0, 0.0)  # +320 N on the car while driving
+    fz[np.arange(700, n, 2503)] = np.nan
+    return win, fz
+
+
+def _run_chunks(lm, win: SensorWindow, fz: np.ndarray, sizes) -> tuple:
+    cal = SelfCalibration(lm)
+    parts, i = [], 0
+    for k in sizes:
+        w = win.rows(slice(i, i + k))
+        rows = cal.process(w)
+        cal.drift(w, fz[i:i + k], rows)
+        parts.append(rows)
+        i += k
+    assert i == win.n
+    return CalRows.concat(parts), cal
+
+
+@pytest.mark.parametrize("split", ["rows", "random chunks", "one row loop"])
+def test_offline_arrays_equal_live_rows(rt_estimator, static, split, monkeypatch):
+    """`process` / `drift` over a whole log (the vectorised paths) give every row's offsets, status,
+    reports, drift residual and bits exactly as one row at a time (the live, plain-float paths)."""
+    xs, fz_static = static
+    lm = rt_estimator.linkage
+    win, fz = _mixed_session(xs, fz_static)
+    whole, cal_whole = _run_chunks(lm, win, fz, [win.n])
+    if split == "rows":
+        sizes = [1] * win.n
+    elif split == "random chunks":
+        rng = np.random.default_rng(3)
+        sizes = []
+        while sum(sizes) < win.n:
+            sizes.append(int(min(rng.choice([1, 2, 17, 300, 2500]), win.n - sum(sizes))))
+    else:  # the whole log through the per-row paths
+        monkeypatch.setattr(SelfCalibration, "ROW_LOOP_MAX", win.n)
+        sizes = [win.n]
+    other, cal_other = _run_chunks(lm, win, fz, sizes)
+    assert [e.status for e in whole.events] == [CalStatus.ACTIVE, CalStatus.ACTIVE, CalStatus.REJECTED]
+    assert whole.drift.any() and whole.report.any() and np.isfinite(whole.drift_residual).any()
+    for k in ("offsets", "sigma", "status", "count", "drift", "drift_residual", "report", "active"):
+        a, b = getattr(whole, k), getattr(other, k)
+        assert a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f"), k
+    assert [e.as_dict() for e in whole.events] == [e.as_dict() for e in other.events]
+    assert cal_whole.count == cal_other.count and cal_whole._exceed_since == cal_other._exceed_since
+
+
+def test_still_rows_twin(rt_estimator, static, monkeypatch):
+    """The vectorised standstill test is the per-row one on every row (thresholds, NaN, inf)."""
+    xs, fz_static = static
+    win, _ = _mixed_session(xs, fz_static)
+    cal = SelfCalibration(rt_estimator.linkage)
+    vec = cal._still_rows(win)
+    monkeypatch.setattr(SelfCalibration, "ROW_LOOP_MAX", win.n)
+    rows = cal._still_rows(win)
+    assert vec.any() and not vec.all() and np.array_equal(vec, rows)
