@@ -300,28 +300,43 @@ def damper_rate_offline(x: np.ndarray, run_index: np.ndarray, samples: int = RAT
     """`DamperRateFilter` over a whole log: x (N,4) [m], run_index (N,) -> rates (N,4) [m/s].
 
     Same weights, same summation order (padded positions add exactly 0.0), so bit-identical.
+    Rows whose fit has all ``samples`` points (nearly all) take one scalar weight per lag over
+    the whole array; the few others (a run start, after an SNA) are summed with their own row
+    of the table, as before.
     """
     k = int(samples)
     table = sg_rate_weights(k, int(order), float(period_s))
-    wfull = np.zeros((k + 1, k))
-    for n in range(1, k + 1):
-        wfull[n, k - n:] = table[n]
-    nrow = x.shape[0]
+    x = np.asarray(x, np.float64)
+    nrow, ncol = x.shape
+    out = np.zeros((nrow, ncol), np.float64)
+    if nrow == 0:
+        return out
     idx = np.arange(nrow, dtype=np.int64)
     run_start = idx - np.asarray(run_index, np.int64)
-    out = np.zeros(x.shape, np.float64)
-    for c in range(x.shape[1]):
-        xc = x[:, c]
-        fin = np.isfinite(xc)
-        last_bad = np.maximum.accumulate(np.where(~fin, idx, -1))
-        first_ok = np.maximum(run_start, last_bad + 1)
-        n = np.clip(idx - first_ok + 1, 0, k)  # samples of this corner's fit (0 when x is NaN)
-        g = wfull[n]
-        acc = np.zeros(nrow)
+    fin = np.isfinite(x)
+    last_bad = np.maximum.accumulate(np.where(~fin, idx[:, None], -1), axis=0)
+    first_ok = np.maximum(run_start[:, None], last_bad + 1)
+    n = np.clip(idx[:, None] - first_ok + 1, 0, k)  # samples of each corner's fit (0 when x is NaN)
+    # full fits: acc = 0.0 + w_0 x_{i-k+1} + ... + w_{k-1} x_i, lag by lag over all rows
+    # (rows with a shorter fit get wrong sums here and are overwritten below)
+    xp = np.concatenate([np.zeros((k - 1, ncol)), np.where(fin, x, 0.0)])
+    tmp = np.empty_like(out)
+    for j, wj in enumerate(table[k]):
+        np.multiply(xp[j:j + nrow], wj, out=tmp)
+        np.add(out, tmp, out=out)
+    short = n < k
+    if short.any():
+        wfull = np.zeros((k + 1, k))
+        for m in range(1, k + 1):
+            wfull[m, k - m:] = table[m]
+        rr, cc = np.nonzero(short)
+        ns = n[rr, cc]
+        g = wfull[ns]
+        acc = np.zeros(rr.size)
         for j in range(k):
-            src = idx - (k - 1) + j
-            use = j >= k - n
-            xj = np.where(use, xc[np.clip(src, 0, None)], 0.0)
+            src = rr - (k - 1) + j
+            use = j >= k - ns
+            xj = np.where(use, x[np.clip(src, 0, None), cc], 0.0)
             acc = acc + g[:, j] * xj
-        out[:, c] = acc
+        out[rr, cc] = acc
     return out

@@ -83,16 +83,6 @@ def dpc_state(x_d: np.ndarray, v_d: np.ndarray, x_a: np.ndarray, accel: np.ndarr
 DPC_DIM = 1 + 4 + 4 + 3
 
 
-def _held(msg: DecodedMessage | None, channel: str, t: np.ndarray) -> np.ndarray:
-    """Latest value of `channel` at or before each t (NaN before its first frame)."""
-    if msg is None or channel not in msg.channels:
-        return np.full(t.shape, np.nan)
-    idx = np.searchsorted(msg.t, t, side="right") - 1
-    vals = msg.channels[channel]
-    out = vals[np.clip(idx, 0, None)]
-    return np.where(idx >= 0, out, np.nan)
-
-
 def trigger_timebase(db: Any = None, trigger: str = "Dampers", **overrides: Any) -> TimeBaseConfig:
     """The trigger message's time base: its DBC GenMsgCycleTime (default: the project DBC)."""
     period = _default_period(trigger) if db is None else message_period_s(db, trigger)
@@ -124,8 +114,19 @@ def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dam
         for ch in msg.channels:
             by_channel.setdefault(ch, msg)
 
+    last: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # per message: one search for all its channels
+
     def held(ch: str) -> np.ndarray:
-        return _held(by_channel.get(ch), ch, t)
+        msg = by_channel.get(ch)
+        if msg is None:
+            return np.full(t.shape, np.nan)
+        if id(msg) not in last:
+            i = np.searchsorted(msg.t, t, side="right") - 1
+            last[id(msg)] = (np.clip(i, 0, None), i < 0)
+        i, before = last[id(msg)]
+        out = np.asarray(msg.channels[ch], np.float64)[i] if len(msg.t) else np.full(t.shape, np.nan)
+        out[before] = np.nan  # NaN before the message's first frame
+        return out
 
     x_a = held("rack")
     accel = np.stack([held(c) for c in ACCEL_CHANNELS], -1)
