@@ -114,7 +114,7 @@ def client(config: EngineConfig) -> Iterator[Any]:
         return
     n = config.workers if config.workers is not None else (os.cpu_count() or 1)
     with LocalCluster(n_workers=n, threads_per_worker=config.threads_per_worker, processes=True,
-                      memory_limit=config.memory_limit, host="127.0.0.1", dashboard_address=None) as cluster, \
+                      memory_limit=config.memory_limit, host="127.0.0.1", dashboard_address=":0") as cluster, \
             Client(cluster) as c:
         yield c
 
