@@ -38,6 +38,30 @@ def _stats(us: np.ndarray) -> str:
     return f"p50 {np.median(us):7.1f} us  p99 {np.percentile(us, 99):7.1f} us  max {us.max():8.1f} us"
 
 
+def executed_nodes(path) -> str:
+    """Node count (and the commonest op types) of the graph onnxruntime executes for ``path``
+    (after its own optimisation, as the estimator's session runs it): at B=1 each node costs
+    ~0.5 us whatever its size, so this is the figure the fused graph is built to keep low."""
+    import collections
+    import os
+    import tempfile
+
+    import onnx
+    import onnxruntime as ort
+
+    fd, tmp = tempfile.mkstemp(suffix=".onnx")
+    os.close(fd)
+    try:
+        o = ort.SessionOptions()
+        o.intra_op_num_threads, o.log_severity_level, o.optimized_model_filepath = 1, 3, tmp
+        ort.InferenceSession(str(path), o, providers=["CPUExecutionProvider"])
+        ops = collections.Counter(n.op_type for n in onnx.load(tmp).graph.node)
+    finally:
+        os.remove(tmp)
+    top = ", ".join(f"{k} {v}" for k, v in ops.most_common(6))
+    return f"{sum(ops.values())} nodes executed ({top}, ...)"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30000)
@@ -97,11 +121,22 @@ def main(argv: list[str] | None = None) -> int:
         n = len(trig["model, fused graph"])
         print(f"fused graph {fused.fused.path} ({fused.fused.n_samples} MC samples, constant bank): "
               f"{fused.fused_rows - rows0} of {n} triggers by the fast path; modes "
-              f"{dict(svcs['model, fused graph'].stats.mode_counts)}")
+              f"{dict(svcs['model, fused graph'].stats.mode_counts)}; {executed_nodes(fused.fused.path)}")
+    graphs = {k: e.fused for k, e in (("fused graph", fused), ("fused-alt", alt)) if e is not None and e.fused}
+    if graphs:  # the graph alone on its last trigger's bound buffers, back to back (hot caches), alternating
+        t = {k: [] for k in graphs}
+        for _ in range(10):
+            for k, g in graphs.items():
+                for _ in range(200):
+                    t0 = pc()
+                    g.run_row()
+                    t[k].append(pc() - t0)
+        for k in graphs:
+            print(f"{k:>22}  onnxruntime alone (run_row back to back) {_stats(np.array(t[k][200:]) * 1e6)}")
     if alt is not None:
         n = len(trig["model, fused-alt"])
         print(f"fused-alt {alt.fused.path} ({alt.fused.n_samples} MC samples): {alt.fused_rows - alt0} of {n} "
-              f"triggers by the fast path")
+              f"triggers by the fast path; {executed_nodes(alt.fused.path)}")
     return 0
 
 
