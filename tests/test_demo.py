@@ -54,6 +54,8 @@ def test_demo_cli_serves_the_shipped_model(tmp_path, capsys):
     modes = d["service"]["mode_counts"]
     assert d["estimates_received"] > 0 and modes["MODEL"] > 0
     assert sum(modes.values()) - modes["MODEL"] <= warmup, modes
+    # the live answers come from the fused per-trigger graph (issue 10 item 1), the warm-up aside
+    assert d["fused"] is not None and d["fused_rows"] >= d["service"]["estimates"] - warmup, d
     assert d["plot"] == str(tmp_path / "d.png") and (tmp_path / "d.png").is_file()
 
 

@@ -45,12 +45,18 @@ def do_demo(a: argparse.Namespace) -> int:
     res, svc = run_demo(est, msgs, speed=a.speed, duration=a.duration, plot=plot, quiet=a.json)
     summary = res.summary(svc)
     summary["backend"] = est.backend_name
+    # how many answers the fused per-trigger graph gave (the rest: the reference path, by the rule)
+    summary["fused_rows"] = est.fused_rows
+    summary["fused"] = str(est.fused.path) if est.fused is not None else None
     summary["plot"] = str(plot) if plot is not None and res.t else None
     if a.json:
         print(json.dumps(summary))
     else:
         print(f"done: {len(res.t)} estimates received, {res.status_frames} status frames "
               f"(CRC errors {res.crc_errors}, alive-counter gaps {res.counter_errors}); service: {svc.summary()}")
+        if est.model is not None:
+            print(f"fused per-trigger graph: {est.fused_rows} of {svc.stats.estimates} estimates"
+                  if est.fused is not None else f"fused per-trigger graph not used: {est.fused_reason}")
         if summary["rmse_n"] is not None:
             print("RMSE vs transducer [N]: " + "  ".join(
                 f"{c.upper()} {'n/a' if v is None else format(v, '.0f')}" for c, v in summary["rmse_n"].items()))
