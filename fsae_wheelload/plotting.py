@@ -122,11 +122,19 @@ def _spans(t: np.ndarray, mask: np.ndarray, dt: float, min_width: float = 0.0) -
     return [(float(t[a]), max(min_width, float(t[b - 1] - t[a] + dt))) for a, b in zip(s, e, strict=True)]
 
 
-def min_run_width(t: np.ndarray, fraction: float = 1 / 300) -> float:
-    """Width [s] the timeline gives a run at least (``fraction`` of the log, about 4 px): a single
+def min_run_width(t: np.ndarray, fraction: float = 1 / 600) -> float:
+    """Width [s] the timeline gives a run at least (``fraction`` of the log, about 1.5 px; wider,
+    a hundred one-sample events in an hour paint the whole row): a single
     stale sample in an hour of driving must still show."""
     t = np.asarray(t, float)
     return float(t[-1] - t[0]) * fraction if t.size > 1 else 0.0
+
+
+def _share(k: int, n: int) -> str:
+    """``k`` of ``n`` samples as a percentage, or as a count when under 0.1 % (0.0 % would hide it)."""
+    if k == 0 or k >= 0.001 * n:
+        return f"{100 * k / max(n, 1):.1f} %"
+    return f"{k} sample{'s' * (k > 1)}"
 
 
 MODE_COLOURS = {"MODEL": "#2e7d32", "PHYSICS_FALLBACK": "#1e88e5", "DEGRADED": "#fb8c00", "NO_OUTPUT": "#c62828"}
@@ -157,19 +165,17 @@ def timeline_figure(t: np.ndarray, mode: np.ndarray, stale_bits: np.ndarray, *, 
     handles = []
     for m in EstimatorMode:
         sel = mode == int(m)
-        frac = float(sel.mean()) if sel.size else 0.0
         ax.broken_barh(_spans(x, sel, dt, w_min), (y_of["mode"] - 0.4, 0.8), color=MODE_COLOURS[m.name], lw=0)
-        handles.append(Patch(color=MODE_COLOURS[m.name], label=f"{m.name} {100 * frac:.1f} %"))
+        handles.append(Patch(color=MODE_COLOURS[m.name], label=f"{m.name} {_share(int(sel.sum()), sel.size)}"))
     for b, r in zip(shown, rows[1:], strict=True):
         sel = (bits & int(b)) != 0
         ax.broken_barh(_spans(x, sel, dt, w_min), (y_of[r] - 0.3, 0.6), color="#555555", lw=0)
-        k = int(sel.sum())
-        share = f"{100 * k / sel.size:.1f} % of samples" if k >= 0.001 * sel.size else f"{k} sample{'s' * (k > 1)}"
-        ax.text(1.005, y_of[r], f"set: {share}", va="center", fontsize=7,
+        ax.text(1.005, y_of[r], f"set: {_share(int(sel.sum()), sel.size)}", va="center", fontsize=7,
                 color="#333333", transform=ax.get_yaxis_transform())
     ax.set_yticks([y_of[r] for r in rows], rows, fontsize=8)
     ax.set_ylim(-0.6, len(rows) - 0.4)
-    ax.set_xlim(0.0, float(x[-1] + dt) if x.size else 1.0)
+    end = float(x[-1] + dt) if x.size else 1.0
+    ax.set_xlim(-0.01 * end, 1.01 * end)  # a margin: a run at the first or last sample is not under the spine
     ax.set_xlabel("time since log start [s]")
     ax.grid(axis="x", alpha=0.3)
     ax.legend(handles=handles, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=4, fontsize=8, frameon=False,

@@ -237,3 +237,16 @@ def test_report_renders_in_headless_chromium(results, tmp_path):
     assert len(colours) >= 12, f"only {len(colours)} colours in the screenshot"
     for y0 in (0, 1000, 2000):  # summary table, first figures, further down: not one empty band
         assert img[y0:y0 + 1000].std() > 10
+
+
+def test_report_modules_import_without_matplotlib():
+    """matplotlib is the plot/season extra: importing the verb and the library must not pull it in
+    (the logger's lean runtime has no matplotlib)."""
+    import sys
+
+    code = ("import sys, fsae_wheelload.cli, fsae_wheelload.cli.report, fsae_wheelload.report; "
+            "assert 'matplotlib' not in sys.modules and 'torch' not in sys.modules")
+    env = dict(os.environ, PYTHONPATH=os.getcwd() + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env,
+                       check=False)
+    assert r.returncode == 0, r.stderr
