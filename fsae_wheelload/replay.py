@@ -9,7 +9,6 @@ Offline validity is the live one: `canio.validity.ValidityRule.rows` evaluates t
 
 from __future__ import annotations
 
-import io
 import json
 import math
 import os
@@ -236,10 +235,20 @@ def write_csv(r: ReplayResult, path: str | os.PathLike[str], *, inputs: bool = F
         data.append(r.inputs)
         fmt += ["%.4f"] * 3
     arr = np.concatenate([np.asarray(d, float) for d in data], axis=1)
-    buf = io.StringIO()
-    np.savetxt(buf, arr, fmt=fmt, delimiter=",", header=",".join(cols), comments="")
-    p.write_text(buf.getvalue().replace("nan", "NaN"))
+    p.write_text(_csv_text(arr, fmt, ",".join(cols)).replace("nan", "NaN"))
     return p
+
+
+def _csv_text(arr: np.ndarray, fmt: list[str], header: str, rows_per_call: int = 4096) -> str:
+    """``np.savetxt(buf, arr, fmt=fmt, delimiter=",", header=header, comments="")``, byte for byte:
+    the same %-conversion of every value as Python floats (savetxt formats numpy float64 scalars,
+    a float subclass: identical text), but one ``%`` over thousands of rows instead of one per row."""
+    line = ",".join(fmt) + "\n"
+    out = [header + "\n"]
+    for i in range(0, arr.shape[0], rows_per_call):
+        block = arr[i:i + rows_per_call]
+        out.append((line * block.shape[0]) % tuple(block.ravel().tolist()))
+    return "".join(out)
 
 
 def metrics_json(m: dict[str, Any]) -> str:

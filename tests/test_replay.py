@@ -88,3 +88,25 @@ def test_replay_without_truth_has_no_metrics(rt_messages, tmp_path, capsys):
     m = json.loads(capsys.readouterr().out)
     assert "fl" not in m and sum(m["mode_counts"].values()) == m["triggers"] > 0
     assert "fz_true_fl" not in out.read_text().splitlines()[0]
+
+
+def test_csv_text_is_savetxt_byte_for_byte():
+    """write_csv's writer gives np.savetxt's bytes (NaN, -0, large, integer columns, block edges)."""
+    import io
+
+    from fsae_wheelload.replay import _csv_text
+
+    rng = np.random.default_rng(0)
+    arr = rng.normal(0, 2000, (9000, 6))
+    arr[:, 1] = rng.integers(0, 1 << 16, 9000)
+    arr[rng.random(arr.shape) < 0.05] = np.nan
+    arr[:, 1] = np.nan_to_num(arr[:, 1])
+    arr[::7, 2] = -0.0
+    arr[::11, 3] = -0.004  # rounds to -0.00
+    arr[::13, 4] = 1e300
+    fmt = ["%.6f", "%d", "%.2f", "%.2f", "%.4f", "%.2f"]
+    buf = io.StringIO()
+    np.savetxt(buf, arr, fmt=fmt, delimiter=",", header="a,b,c,d,e,f", comments="")
+    for block in (4096, 1, 8999, 10_000):
+        assert _csv_text(arr, fmt, "a,b,c,d,e,f", rows_per_call=block) == buf.getvalue()
+    assert _csv_text(arr[:0], fmt, "a,b,c,d,e,f") == "a,b,c,d,e,f\n"
