@@ -76,7 +76,7 @@ from . import sensor_set as S
 from .backend import Backend, BackendOutput, PhysicsBackend
 from .canio.signals import ChannelMap
 from .canio.validity import StatusBits, ValidityStatus
-from .features import N_FEATURES, ModelInputs, model_inputs
+from .features import N_FEATURES, ModelInputs, model_inputs, physics_details
 from .history import History
 from .mode import EstimatorMode
 from .physics.basic import BasicModel
@@ -433,6 +433,10 @@ class Estimator:
             if fused_out is not None:  # the same graph in large batches: physics and model in one pass
                 inputs = ModelInputs(np.empty((n, 0)), np.empty((n, 0)), window.dpc_prev,
                                      fused_out["fz_phys"].astype(np.float64), fused_out["model_valid"], mask)
+            elif self.model is None and self.history is None:  # physics only: no feature rows needed
+                fz_p = physics_details(self.linkage, window, mask)[0]["fz"]
+                inputs = ModelInputs(np.empty((n, 0)), np.empty((n, 0)), window.dpc_prev, fz_p,
+                                     np.ones(n, bool), mask)
             else:
                 inputs = model_inputs(self.linkage, window, mask)
                 if self.history is not None:

@@ -81,15 +81,23 @@ def sensor_state(w: SensorWindow, mask: np.ndarray | None = None) -> SensorState
         yaw_rate=_finite(w.gyro[:, 2]), speed=_finite(w.speed), upright_accel_z=upright)
 
 
+def physics_details(model: LinkageModel, w: SensorWindow, mask: np.ndarray) -> tuple[dict[str, np.ndarray],
+                                                                                      np.ndarray]:
+    """(`LinkageModel.fz_details`, in_range (N,4)) of the window: the physics part of
+    `model_inputs`, all a physics-only estimate needs (no feature rows built)."""
+    s = sensor_state(w, mask)
+    geo, in_range = model.geometry(s.x_d, s.x_a)
+    return model.fz_details(s, geo), in_range
+
+
 def model_inputs(model: LinkageModel, w: SensorWindow, mask: np.ndarray | None = None) -> ModelInputs:
     """The model's current feature row per trigger. `mask` (N, len(MASK_GROUPS)) is the presence of
     the optional groups (default: where they are finite); an absent group's features are 0 and its
     channels are kept out of the physics, so the row is what the model's 'absent' path was trained on."""
     if mask is None:
         mask = group_presence(w)
-    s = sensor_state(w, mask)
-    geo, in_range = model.geometry(s.x_d, s.x_a)
-    det = model.fz_details(s, geo)
+    det, in_range = physics_details(model, w, mask)
+    geo = det["geo"]
     ws = w.wheel_speed if mask[:, 0].all() else np.where(mask[:, :1] > 0, w.wheel_speed, 0.0)
     ua = w.upright_accel if mask[:, 1].all() else np.where(mask[:, 1:2] > 0, w.upright_accel, 0.0)
     feats = np.concatenate([
