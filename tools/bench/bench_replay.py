@@ -11,7 +11,8 @@ Estimator in 20k-row batches. "replay" is `replay_logs` end to end (no CSV; the 
 timed on its own). The model replay runs on the first ``--model-frames`` frames (a log of its
 own) because it is ~20x slower. Naive: ``for msg in can.LogReader(f): db.decode_message(...)``
 with a 1-row estimate per Dampers frame, on the first ``--naive-frames`` frames. Each figure is
-the best of ``--repeat`` runs; frames/s is frames of the log per wall second. ``--mf4-frames``:
+the best of ``--repeat`` runs; frames/s is frames of the log per wall second, /cpu-s per second
+of this process's CPU time (the fairer figure on a box shared with other work). ``--mf4-frames``:
 both readers also on an .mf4 of the log's first frames (asammdf vs python-can's MF4Reader).
 The log is the shipped demo log (models/fs_car/demo/autocross_demo.blf, 30 s of the simulator's
 FS car, ~3000 frames/s with the upright accelerometers and the transducer) looped to >= --frames.
@@ -20,6 +21,7 @@ FS car, ~3000 frames/s with the upright accelerometers and the transducer) loope
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import platform
 import sys
@@ -110,13 +112,20 @@ def naive(est, db, path: Path, limit: int | None) -> tuple[int, int, float, floa
     return n, n_est, time.perf_counter() - t0, (t_last - t_first)
 
 
+CPU: dict[str, float] = {"last": math.nan}  # process CPU seconds of the latest `best` (its best run)
+
+
 def best(fn, repeat: int) -> tuple[float, object]:
-    """Best wall time of ``repeat`` calls, and the last result."""
-    wall, out = float("inf"), None
+    """Best wall time of ``repeat`` calls, and the last result; the best CPU time (this process,
+    all its threads) in ``CPU["last"]``: on a box shared with other work the wall time waits for
+    the cores, the CPU time much less, so the stages compare better by it."""
+    wall, cpu, out = float("inf"), float("inf"), None
     for _ in range(max(1, repeat)):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    CPU["last"] = cpu
     return wall, out
 
 
@@ -135,9 +144,12 @@ def replay_rate(paths, est, reader: str, repeat: int, **kwargs) -> tuple[float, 
             os.environ[READER_ENV_VAR] = old
 
 
-def row(label: str, frames: int, wall: float, log_s: float | None = None) -> str:
+def row(label: str, frames: int, wall: float, log_s: float | None = None, cpu: float | None = None) -> str:
+    """One stage: wall seconds and frames/s, then CPU seconds and frames per CPU second."""
+    cpu = CPU["last"] if cpu is None else cpu
     rt = f", {log_s / wall:7.1f}x real time" if log_s else ""
-    return f"{label:<42}{frames:>9} frames {wall:8.3f} s {frames / wall:>13,.0f} frames/s{rt}"
+    return (f"{label:<42}{frames:>9} frames {wall:8.3f} s {frames / wall:>13,.0f} frames/s | cpu {cpu:7.3f} s "
+            f"{frames / cpu:>11,.0f} /cpu-s{rt}")
 
 
 def main() -> None:
@@ -210,8 +222,9 @@ def main() -> None:
             print(f"{kind} replay: vectorised reader {rates[(kind, 'auto')] / rates[(kind, 'python-can')]:.2f}x "
                   f"the python-can reader")
     if a.naive_frames:
+        c0 = time.process_time()
         n, _n_est, nwall, nlog = naive(est, db, a.log, a.naive_frames)
-        print(row("naive per-frame loop (physics)", n, nwall, nlog)
+        print(row("naive per-frame loop (physics)", n, nwall, nlog, time.process_time() - c0)
               + f"; replay physics is {rates[('physics', 'auto')] / (n / nwall):.0f}x it")
 
 
