@@ -146,6 +146,18 @@ class FusedGraph:
             b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
         self._binding = b
         self.lock = threading.Lock()  # the buffers are one trigger's: the estimator holds it around fill + run + read
+        self._batch_sess = None  # `set_batch_threads`: a session of its own for `run` (batches) only
+
+    def set_batch_threads(self, threads: int) -> None:
+        """Run batches (`run`, the replay path) on ``threads`` onnxruntime intra-op threads, in a
+        session of their own; `run_row` (live) keeps its one thread. 1 (the default): one session.
+        Only worth it with idle cores; the outputs do not depend on it (tests/test_fused_live.py)."""
+        from .onnx_model import _session
+
+        threads = int(threads)
+        if threads < 1:
+            raise ValueError(f"batch threads: expected an integer >= 1, got {threads}")
+        self._batch_sess = None if threads == 1 else _session(self.path, threads)[0]
 
     def bind_ring(self, ring: np.ndarray) -> None:
         """Bind the History ring (size, F) float32 as the ``ring`` input of `run_row`, by reference."""
@@ -158,11 +170,12 @@ class FusedGraph:
             lag_idx: np.ndarray) -> dict[str, np.ndarray]:
         """Batch: FUSED_OUTPUTS for (N, N_SENSORS), (N, DPC_DIM) float64, (N, G) float32 rows, the
         run's earlier rows (P, F) float32 and (N, L) int64 lag rows of [ring; these rows]."""
-        out = self.sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
-                                   "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64),
-                                   "mask": np.ascontiguousarray(mask, np.float32),
-                                   "ring": np.ascontiguousarray(ring, np.float32),
-                                   "lag_idx": np.ascontiguousarray(lag_idx, np.int64)})
+        sess = self._batch_sess if self._batch_sess is not None else self.sess
+        out = sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
+                              "dpc_prev": np.ascontiguousarray(dpc_prev, np.float64),
+                              "mask": np.ascontiguousarray(mask, np.float32),
+                              "ring": np.ascontiguousarray(ring, np.float32),
+                              "lag_idx": np.ascontiguousarray(lag_idx, np.int64)})
         return dict(zip(FUSED_OUTPUTS, out))
 
     def run_row(self) -> dict[str, np.ndarray]:

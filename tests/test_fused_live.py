@@ -223,6 +223,32 @@ def test_batch_path_keeps_the_rule(pair):
             assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all(), np.abs(x[f] - y[f]).max()
 
 
+def test_batch_threads_same_numbers(pair):
+    """`FusedGraph.set_batch_threads(2)`: replay batches on their own 2-thread session, the same
+    outputs bit for bit (the row path keeps its one-thread session)."""
+    from fsae_wheelload.canio.database import load_database
+    from fsae_wheelload.canio.decode import decode_bulk
+    from fsae_wheelload.canio.logs import read_log
+    from fsae_wheelload.window import windows_from_streams
+
+    fast, _ = pair
+    a = read_log(REPO / "models" / "fs_car" / "demo" / "autocross_demo.blf")
+    w = windows_from_streams(decode_bulk(a.t, a.ids, a.data, a.dlc, flags=a.flags, db=load_database())).rows(
+        slice(0, 3000))
+    out = []
+    try:
+        for threads in (1, 2):
+            fast.fused.set_batch_threads(threads)
+            fast.reset()
+            out.append(fast.estimate_batched(w, None, batch=1500))
+    finally:
+        fast.fused.set_batch_threads(1)
+    for k in ("fz", "sigma", "mode", "stale_bits", "physics_fz"):
+        assert np.array_equal(getattr(out[0], k), getattr(out[1], k), equal_nan=True), k
+    with pytest.raises(ValueError, match="batch threads"):
+        fast.fused.set_batch_threads(0)
+
+
 def test_busy_buffers_take_the_reference_path(pair, rt_db, rt_messages):
     """A second thread never shares the one-trigger buffers: it gets the reference path's answer."""
     fast, _ = pair

@@ -3,7 +3,7 @@ the bulk decode, the physics replay and the model replay (each with both readers
 python-can rows are the pipeline before the vectorised reader), and a naive per-frame loop.
 
     python -m tools.bench.bench_replay [--frames 1000000] [--log out/bench/replay_1M.blf]
-        [--model-frames 200000] [--no-model] [--naive-frames 20000] [--repeat 2]
+        [--model-frames 200000] [--no-model] [--naive-frames 20000] [--repeat 2] [--threads 1]
 
 Stages: read_log (``reader="auto"``: canio/blf.py's numpy reader; ``"python-can"``: one
 ``can.Message`` per frame) -> decode_bulk (vectorised per ID) -> windows_from_streams ->
@@ -162,6 +162,9 @@ def main() -> None:
     ap.add_argument("--mf4-frames", type=int, default=100_000,
                     help="also time both readers on an .mf4 of the first N frames (0: skip)")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1,
+                    help="also time the model replay with this many onnxruntime threads for its batches "
+                         "(FusedGraph.set_batch_threads; the default replay uses 1)")
     a = ap.parse_args()
     from fsae_wheelload.calibration import SelfCalConfig
     from fsae_wheelload.canio.database import load_database
@@ -217,6 +220,12 @@ def main() -> None:
                 wall, r = replay_rate([model_log], mest, rd, a.repeat)
                 rates[("model", rd)] = r.frames / wall
                 print(row(f"replay {mest.backend_name} ({rd} reader)", r.frames, wall, float(r.t[-1] - r.t[0])))
+            if a.threads > 1 and mest.fused is not None:
+                mest.fused.set_batch_threads(a.threads)
+                wall, r = replay_rate([model_log], mest, "auto", a.repeat)
+                mest.fused.set_batch_threads(1)
+                print(row(f"replay {mest.backend_name} (auto, {a.threads} ort threads)", r.frames, wall,
+                          float(r.t[-1] - r.t[0])))
     for kind in ("physics", "model"):
         if (kind, "auto") in rates:
             print(f"{kind} replay: vectorised reader {rates[(kind, 'auto')] / rates[(kind, 'python-can')]:.2f}x "
