@@ -616,8 +616,11 @@ class SelfCalibration:
         vi = np.flatnonzero(valid)
         tv, sv, azv, spv = t[vi], s[vi], az[vi], sp[vi]
         df = self._df_coef * spv * spv
-        sig = np.fromiter(map(functools.partial(math.hypot, c.drift_sigma_n), (c.drift_cla_rel * df).tolist()),
-                          float, vi.size)
+        q = c.drift_cla_rel * df
+        fresh = np.ones(q.size, bool)  # the held speed repeats over rows: one hypot per new value
+        fresh[1:] = q[1:] != q[:-1]
+        sig = np.fromiter(map(functools.partial(math.hypot, c.drift_sigma_n), q[fresh].tolist()), float,
+                          int(fresh.sum()))[np.cumsum(fresh) - 1]
         lim = 10.0 * sig
         r = np.minimum(np.maximum(sv - self._m * azv - df, -lim), lim)
         dt = np.minimum(np.maximum(tv - np.concatenate([[self._ema_t], tv[:-1]]), 0.0), tau)
@@ -639,9 +642,10 @@ class SelfCalibration:
                 e, e_t0 = self._ema, self._ema_t0
                 e += float(alpha[a]) * (float(r[a]) - e)  # type: ignore[operator]
             seg = [e]
+            put = seg.append
             for al, rr in zip(alpha[a + 1:b].tolist(), r[a + 1:b].tolist()):
                 e += al * (rr - e)
-                seg.append(e)
+                put(e)
             ema[a:b] = seg
             t0[a:b] = e_t0
         ex = (tv - t0 >= 2.0 * tau) & (np.abs(ema) > c.drift_k * sig)
