@@ -31,7 +31,11 @@ from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_stream
 
 __all__ = ["INPUT_COLUMNS", "ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
 
-DEFAULT_BATCH = 20_000
+# Rows per estimator call. Why not more: a 20 000-row batch's temporaries (the (N,4,42) table
+# lookup alone is 27 MB) are each mmap'ed, page-faulted in and unmapped again by the allocator;
+# at 4096 they stay a few MB and are reused from the heap: -22 % CPU for the physics replay on
+# the bench log, the same numbers (docs/runtime.md "Benchmarks").
+DEFAULT_BATCH = 4096
 INPUT_COLUMNS = ("speed_mps", "ax_mps2", "ay_mps2")  # ReplayResult.inputs, write_csv(inputs=True)
 
 

@@ -110,3 +110,11 @@ def test_csv_text_is_savetxt_byte_for_byte():
     for block in (4096, 1, 8999, 10_000):
         assert _csv_text(arr, fmt, "a,b,c,d,e,f", rows_per_call=block) == buf.getvalue()
     assert _csv_text(arr[:0], fmt, "a,b,c,d,e,f") == "a,b,c,d,e,f\n"
+
+
+def test_cli_batch_default_is_the_library_default():
+    from fsae_wheelload.cli import build_parser
+    from fsae_wheelload.replay import DEFAULT_BATCH
+
+    args = build_parser().parse_args(["replay", "--vehicle", "v.toml", "--out", "x.csv", "a.blf"])
+    assert args.batch == DEFAULT_BATCH
