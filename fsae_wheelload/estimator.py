@@ -381,6 +381,16 @@ class Estimator:
             parts.append(self._estimate_run(window.rows(rows), st))
         return EstimateResult.concat(parts)
 
+    def skip(self, window: SensorWindow) -> None:
+        """A trigger whose estimate is shed (the live service is behind): its sample still takes a
+        history row, the last one held, so the model's lags stay in samples (`History.hold`)."""
+        h = self.history
+        if h is None:
+            return
+        if window.run_index is not None and window.run_index[0] == 0:
+            h.reset()
+        h.hold()
+
     def _estimate_run(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None
                       ) -> EstimateResult:
         """`estimate` of rows of one contiguous run (the history continues from the last call)."""

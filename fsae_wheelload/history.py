@@ -89,6 +89,15 @@ class History:
         keep = min(self._count, self.depth)
         return self._ring[np.arange(self._count - keep, self._count) % self.size]
 
+    def hold(self) -> None:
+        """A sample without a row (a trigger the live service shed under overload): the last row is
+        repeated, so the lags keep counting samples, not answered triggers (a zero-order hold)."""
+        t = self._count
+        if t == 0:
+            return  # nothing to hold yet: the next row starts the run
+        self._ring[t % self.size] = self._ring[(t - 1) % self.size]
+        self._count = t + 1
+
     def append(self, row: np.ndarray) -> None:
         """`push` of one (F,) row without building its (1, L, F) output (the fused row path)."""
         t = self._count

@@ -326,7 +326,8 @@ class EstimatorService:
                 late = self._lateness(ts)
                 if late > self.config.deadline_s:
                     st.dropped += 1
-                    self.assembler.window()  # keep x_{t-1} in step; the estimate is skipped
+                    # keep x_{t-1} and the model's history in step with the samples; the estimate is skipped
+                    self.estimator.skip(self.assembler.window())
                     bits = int(self.tracker.status(ts, self.assembler.clock_lag).bitmask) | (self._last_bits & ~self._tracker_bits)
                     self.rlog("late", f"service behind: trigger {late * 1e3:.1f} ms late, "
                               f"estimate skipped, status sent (dropped so far: {st.dropped})")

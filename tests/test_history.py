@@ -54,3 +54,19 @@ def test_lag_index_then_append_equals_push():
         keep = min(i, h.depth)
         np.testing.assert_array_equal(h.tail(), rows[i - keep:i])
     assert h.count == rows.shape[0]
+
+
+def test_hold_keeps_lags_in_samples():
+    """A shed trigger (no row computed) holds the last row: the next row's lags still count samples."""
+    rows = np.arange(30, dtype=np.float32)[:, None]
+    h = History((0, 2, 5), 1)
+    for i in range(10):
+        h.push(rows[i:i + 1])
+    h.hold()  # sample 10 shed: row 9 stands in
+    h.hold()  # sample 11 shed
+    out = h.push(rows[12:13])[0].ravel().tolist()
+    assert h.count == 13
+    assert out == [12, 9, 7]  # lag 2 -> sample 10 (held row 9), lag 5 -> sample 7
+    h.reset()
+    h.hold()  # nothing to hold at a run's start
+    assert h.count == 0

@@ -97,3 +97,27 @@ def test_history_restarts_at_a_gap(gapped_window, fused):
     ref = make().estimate(w.rows(slice(GAP - 60, w.n)))
     got = np.concatenate([r.fz for r in rows])
     assert (np.abs(got - ref.fz[:120]) <= 0.5 + 1e-4 * np.abs(ref.fz[:120])).all()
+
+
+def test_shed_triggers_keep_the_history_in_samples(rt_db, rt_messages):
+    """Overload: the live service sheds triggers; each still takes a history row, so after the
+    overload the model's lags point at the right samples (history rows == Dampers samples)."""
+    import time
+
+    import can
+
+    from fsae_wheelload.service import EstimatorService, ServiceConfig
+
+    est = build_estimator(REPO / "models" / "fs_car" / "vehicle.toml")
+    if est.history is None:
+        pytest.skip("the shipped model has no history")
+    svc = EstimatorService(est, db=rt_db, config=ServiceConfig(deadline_s=0.004))
+    msgs = rt_messages[:1500]
+    for i, m in enumerate(msgs):
+        late = 0.050 if i % 3 == 0 and i >= 300 else 0.0  # every third frame late (shed if a trigger)
+        svc.config.deadline_s = 0.004 if late else 10.0
+        svc.handle(can.Message(timestamp=time.time() - late, arbitration_id=m.arbitration_id,
+                               is_extended_id=False, dlc=m.dlc, data=m.data))
+    st = svc.stats
+    assert st.handler_errors == 0 and st.dropped >= 30 and st.estimates >= 150
+    assert est.history.count == st.triggers  # one row per sample, estimated or shed
