@@ -45,8 +45,9 @@ def _demo_json(args, capsys) -> tuple[dict, str]:
 
 
 def test_demo_cli_serves_the_shipped_model(tmp_path, capsys):
-    """No --vehicle/--model: the shipped FS car with its shipped model, and the live answers are MODEL."""
-    d, err = _demo_json(["--plot", str(tmp_path / "d.png")], capsys)
+    """No --vehicle/--model: the shipped FS car with its shipped model, and the live answers are MODEL.
+    No deadline to speak of: a loaded 2-core box shed most triggers at the demo's 50 ms (issue 11)."""
+    d, err = _demo_json(["--plot", str(tmp_path / "d.png"), "--deadline-ms", "30000"], capsys)
     assert d["backend"] == "damper_b_pinn" and "backend: ONNX model damper_b_pinn" in err
     # every answer is MODEL once the model's history has filled (a loaded machine skips late triggers,
     # so count the warm-up in triggers, not in answers)

@@ -22,6 +22,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--duration", type=positive_float, default=30.0, help="seconds of log to play (default 30)")
     p.add_argument("--plot", type=Path, default=Path("out/demo.png"), help="plot file (default out/demo.png)")
     p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--deadline-ms", type=positive_float, default=50.0,
+                   help="a trigger older than this when its turn comes is shed (status only); default 50 ms: "
+                        "feeder, service and reader share one process here")
     p.add_argument("--json", action="store_true",
                    help="no live table; the figures (estimates, RMSE, service counters) as one JSON object")
     p.set_defaults(func=do_demo)
@@ -42,7 +45,8 @@ def do_demo(a: argparse.Namespace) -> int:
         else f"backend: physics only ({est.model_unavailable_reason})")
     msgs, source = demo_messages(a.log)
     say(f"playing {source} at {a.speed:g}x real time on a python-can virtual bus")
-    res, svc = run_demo(est, msgs, speed=a.speed, duration=a.duration, plot=plot, quiet=a.json)
+    res, svc = run_demo(est, msgs, speed=a.speed, duration=a.duration, plot=plot, quiet=a.json,
+                        deadline_s=a.deadline_ms / 1e3)
     summary = res.summary(svc)
     summary["backend"] = est.backend_name
     # how many answers the fused per-trigger graph gave (the rest: the reference path, by the rule)
