@@ -424,15 +424,10 @@ class SelfCalibration:
         return solve_offsets(self.lm, np.array(xm), f, xa, a[16] / n, self.cfg, t=t, samples=int(n))
 
     def _still_rows(self, win: SensorWindow) -> np.ndarray:
-        """`_still` at every row, bool (N,): per row in plain floats for a live window (N <=
-        `ROW_LOOP_MAX`), else the same comparisons elementwise (IEEE-identical: same operations in
-        the same order, sqrt correctly rounded; tests/test_calibration.py checks both on every row)."""
+        """`_still` at every row, bool (N,): the same comparisons elementwise (IEEE-identical: same
+        operations in the same order, sqrt correctly rounded; tests/test_calibration.py checks it
+        against `_still` on every row)."""
         c = self.cfg
-        n = win.n
-        if n <= self.ROW_LOOP_MAX:
-            return np.array([self._still(sp, ws, f, w, vd, xd) for sp, ws, f, w, vd, xd in zip(
-                win.speed.tolist(), win.wheel_speed.tolist(), win.accel.tolist(), win.gyro.tolist(),
-                win.v_d.tolist(), win.x_d.tolist())], bool).reshape(n)
         sp, f, ws = win.speed, win.accel, win.wheel_speed
         fn = np.sqrt(f[:, 0] * f[:, 0] + f[:, 1] * f[:, 1] + f[:, 2] * f[:, 2])
         ok = np.isfinite(sp) & (np.abs(sp) < c.speed_max_mps)
@@ -509,9 +504,11 @@ class SelfCalibration:
     def process(self, win: SensorWindow) -> CalRows:
         """Offsets to apply at each row (detect standstill, solve once per standstill).
 
-        The rule is per row; it runs over runs of rows: a run of moving rows, or of standstill
-        rows before the settle time or after the solve, changes no state, so it is filled at once;
-        only the averaging rows of a standstill go one by one (`_still_row`)."""
+        A live window (N <= `ROW_LOOP_MAX`) goes row by row in plain floats; a
+        long one over runs of rows (`_process_runs`): a run of moving rows, or of standstill rows
+        before the settle time or after the solve, changes no state, so it is filled at once; only
+        the averaging rows of a standstill go one by one (`_still_row`, shared). Both give the same
+        rows (tests/test_calibration.py, row by row vs whole logs vs random chunks)."""
         c = self.cfg
         n = win.n
         off = np.zeros((n, 4))
@@ -524,9 +521,42 @@ class SelfCalibration:
         if not c.enabled or n == 0:
             return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, np.zeros(n, bool),
                            events)
-        out = (off, sd, status, count, report, active)
+        if n > self.ROW_LOOP_MAX:
+            self._process_runs(win, (off, sd, status, count, report, active), events)
+            return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, active, events)
+        # live: row by row in plain floats
+        t_l, xd_l, vd_l = win.t.tolist(), win.x_d.tolist(), win.v_d.tolist()
+        f_l, w_l, sp_l, ws_l = win.accel.tolist(), win.gyro.tolist(), win.speed.tolist(), win.wheel_speed.tolist()
+        for i in range(n):
+            t = t_l[i]
+            if self._still(sp_l[i], ws_l[i], f_l[i], w_l[i], vd_l[i], xd_l[i]):
+                if self._still_since is None:
+                    self._still_since = t
+                    self._acc_t0 = None
+                if not self._done:
+                    self._still_row(win, i, events)
+            else:
+                self._still_since = None
+                self._done = False
+                self._acc_t0 = None
+            ap = self.applied
+            if ap.applied:
+                off[i] = ap.offsets_m
+                sd[i] = ap.sigma_m
+                active[i] = True
+            status[i] = int(self.current.status)
+            count[i] = self.count
+            if self.current.status != CalStatus.NONE and t >= self._next_report:
+                report[i] = True
+                self._next_report = t + c.report_period_s
+        return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, active, events)
+
+    def _process_runs(self, win: SensorWindow, out: tuple[np.ndarray, ...], events: list[Calibration]) -> None:
+        """The same rule over runs of rows (a whole log): see `process`."""
+        c = self.cfg
+        n = win.n
         t = win.t
-        monotonic = n == 1 or bool((t[1:] >= t[:-1]).all())
+        monotonic = bool((t[1:] >= t[:-1]).all())
         still = self._still_rows(win)
         cuts = [0, *(np.flatnonzero(still[1:] != still[:-1]) + 1).tolist(), n]
         for a, b in itertools.pairwise(cuts):
@@ -549,7 +579,6 @@ class SelfCalibration:
                     self._fill(out, t, monotonic, k, k + 1)
                     k += 1
             self._fill(out, t, monotonic, k, b)
-        return CalRows(off, sd, status, count, np.zeros(n, bool), np.full(n, np.nan), report, active, events)
 
     # -- after the estimator ---------------------------------------------------------
     def drift(self, win: SensorWindow, fz: np.ndarray, rows: CalRows) -> None:
@@ -557,9 +586,10 @@ class SelfCalibration:
 
         Per row in plain floats for a live window (N <= `ROW_LOOP_MAX`), else `_drift_bulk`
         (the same rule over arrays; tests/test_calibration.py checks them equal row for row)."""
-        if not self.cfg.enabled or win.n == 0:
+        n = win.n
+        if not self.cfg.enabled or n == 0:
             return
-        if win.n <= self.ROW_LOOP_MAX:
+        if n <= self.ROW_LOOP_MAX:
             self._drift_rows(win, fz, rows)
         else:
             self._drift_bulk(win, fz, rows)

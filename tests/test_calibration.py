@@ -399,12 +399,12 @@ def test_offline_arrays_equal_live_rows(rt_estimator, static, split, monkeypatch
     assert cal_whole.count == cal_other.count and cal_whole._exceed_since == cal_other._exceed_since
 
 
-def test_still_rows_twin(rt_estimator, static, monkeypatch):
+def test_still_rows_twin(rt_estimator, static):
     """The vectorised standstill test is the per-row one on every row (thresholds, NaN, inf)."""
     xs, fz_static = static
     win, _ = _mixed_session(xs, fz_static)
     cal = SelfCalibration(rt_estimator.linkage)
     vec = cal._still_rows(win)
-    monkeypatch.setattr(SelfCalibration, "ROW_LOOP_MAX", win.n)
-    rows = cal._still_rows(win)
+    rows = [cal._still(*r) for r in zip(win.speed.tolist(), win.wheel_speed.tolist(), win.accel.tolist(),
+                                        win.gyro.tolist(), win.v_d.tolist(), win.x_d.tolist())]
     assert vec.any() and not vec.all() and np.array_equal(vec, rows)
