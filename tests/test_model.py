@@ -78,7 +78,7 @@ def test_dpc_shapes_and_identity_init():
 
 def test_kl_positive_and_zero_at_prior():
     layer = BayesLinear(8, 4, prior_sigma=0.5)
-    assert float(layer.kl()) > 0
+    assert float(layer.kl().detach()) > 0
     with torch.no_grad():
         layer.w_mu.zero_(), layer.b_mu.zero_()
         rho0 = float(np.log(np.expm1(0.5)))  # softplus^-1(prior sigma)
