@@ -83,7 +83,7 @@ def test_kl_positive_and_zero_at_prior():
         layer.w_mu.zero_(), layer.b_mu.zero_()
         rho0 = float(np.log(np.expm1(0.5)))  # softplus^-1(prior sigma)
         layer.w_rho.fill_(rho0), layer.b_rho.fill_(rho0)
-    assert abs(float(layer.kl())) < 1e-4
+    assert abs(float(layer.kl().detach())) < 1e-4
 
 
 def test_elbo_terms_each_follow_their_input():
