@@ -38,14 +38,20 @@ class EngineConfig:
     def resolved_scheduler(self) -> str | None:
         return self.scheduler or os.environ.get(SCHEDULER_ENV) or None
 
+    def n_workers(self) -> int:
+        """Tasks that run at once: the LocalCluster's workers, 1 in process; for a remote scheduler
+        (whose size is not known here) one per core of this machine. Plans and estimates use it."""
+        if self.resolved_scheduler() or self.workers is None:
+            return os.cpu_count() or 1
+        return max(1, self.workers)
+
     def describe(self) -> str:
         s = self.resolved_scheduler()
         if s:
             return f"dask scheduler {s}"
         if self.workers == 0:
             return "in process (no dask)"
-        n = self.workers if self.workers is not None else (os.cpu_count() or 1)
-        return f"dask LocalCluster, {n} worker(s) x {self.threads_per_worker} thread(s)"
+        return f"dask LocalCluster, {self.n_workers()} worker(s) x {self.threads_per_worker} thread(s)"
 
 
 @dataclass
@@ -100,19 +106,22 @@ class _Progress:
 
 
 @contextmanager
-def client(config: EngineConfig) -> Iterator[Any]:
-    """A dask ``Client`` on the configured scheduler, or on a LocalCluster closed afterwards."""
+def client(config: EngineConfig, n_tasks: int | None = None) -> Iterator[Any]:
+    """A dask ``Client`` on the configured scheduler, or on a LocalCluster (no more workers than
+    ``n_tasks``) closed afterwards."""
     try:
         from distributed import Client, LocalCluster
     except ImportError as e:  # the extra is missing: say how to get it
-        raise RuntimeError("dask.distributed is not installed: pip install -e '.[season]' "
-                           "(or run with --workers 0, in this process)") from e
+        from .errors import ConfigError
+
+        raise ConfigError("dask.distributed is not installed: pip install -e '.[season]' "
+                          "(or run with --workers 0, in this process)") from e
     addr = config.resolved_scheduler()
     if addr:
         with Client(addr) as c:
             yield c
         return
-    n = config.workers if config.workers is not None else (os.cpu_count() or 1)
+    n = config.n_workers() if n_tasks is None else max(1, min(config.n_workers(), n_tasks))
     with LocalCluster(n_workers=n, threads_per_worker=config.threads_per_worker, processes=True,
                       memory_limit=config.memory_limit, host="127.0.0.1", dashboard_address=":0") as cluster, \
             Client(cluster) as c:
@@ -135,19 +144,26 @@ def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[str, tuple, dict]], 
         return out
     from distributed import as_completed
 
-    with client(config) as c:
-        futs = [c.submit(_run_one, fn, key, args, kwargs, key=f"{label}-{i}-{key}", pure=False)
-                for i, (key, args, kwargs) in enumerate(tasks)]
+    with client(config, len(tasks)) as c:
+        # dask's own unique keys (pure=False): a fixed key would be shared with another client of a
+        # team's scheduler submitting the same names, which would then get this run's results
+        futs = [c.submit(_run_one, fn, key, args, kwargs, pure=False) for key, args, kwargs in tasks]
         index = {f.key: i for i, f in enumerate(futs)}
         results: list[Outcome | None] = [None] * len(futs)
         for f in as_completed(futs):
+            i = index[f.key]
             try:
                 o = f.result()
             except Exception as e:  # noqa: BLE001 - a worker died (out of memory, killed)
-                o = Outcome(tasks[index[f.key]][0], None, f"{type(e).__name__}: {e} (worker lost)")
-            results[index[f.key]] = o
+                o = Outcome(tasks[i][0], None, f"{type(e).__name__}: {e} (worker lost)")
+            f.release()  # the worker may drop the result now: memory stays one task's, not the season's
+            futs[i] = None
+            results[i] = o
             bar.update(o)
-    return [o for o in results if o is not None]
+    missing = [tasks[i][0] for i, o in enumerate(results) if o is None]
+    if missing:  # never shift results onto the wrong task
+        raise RuntimeError(f"engine: no outcome for {len(missing)} task(s): {', '.join(missing[:5])}")
+    return results  # type: ignore[return-value]
 
 
 def add_engine_args(p: Any) -> None:

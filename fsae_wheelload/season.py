@@ -39,7 +39,11 @@ from .window import CORNERS
 __all__ = ["DROPOUT_BITS", "LOG_SUFFIXES", "SUMMARY_COLUMNS", "ReplayConfig", "SeasonResult", "expand_logs",
            "log_ids", "replay_season", "summary_row"]
 
-LOG_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv", ".mf4")  # what a folder given as input is searched for
+LOG_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv", ".mf4")  # the CAN log formats replay reads
+# What a folder given as input is searched for: the log formats that are not also every other
+# tool's text output (.csv and .log files are taken only when named or globbed), and never inside a
+# results folder (one holding summary.csv) of an earlier season run.
+FOLDER_SUFFIXES = (".blf", ".asc", ".trc", ".mf4")
 
 # A row is a dropout when an input is missing or unusable: the stale bits (0-6), NaN / range / stuck,
 # bus errors and a gap in the Dampers stream. Not MODEL (physics-only runs set it on every row),
@@ -91,7 +95,7 @@ def _is_glob(s: str) -> bool:
 
 def expand_logs(specs: Sequence[str | os.PathLike[str]], *, exclude: str | os.PathLike[str] | None = None
                 ) -> list[Path]:
-    """Files, folders (searched recursively for `LOG_SUFFIXES`) and globs (``**`` recursive) ->
+    """Files, folders (searched for `FOLDER_SUFFIXES`, outside results folders) and globs (``**``) ->
     log paths. A folder's or a glob's matches are sorted; explicit files keep their place;
     a path found twice is kept once; anything under ``exclude`` (the results folder) is skipped.
     A folder or glob that matches nothing is a `ConfigError` naming it; a missing explicit file
@@ -102,8 +106,10 @@ def expand_logs(specs: Sequence[str | os.PathLike[str]], *, exclude: str | os.Pa
     for spec in specs:
         s = os.fspath(spec)
         if os.path.isdir(s):
-            found = sorted(str(p) for p in Path(s).rglob("*") if p.is_file() and p.suffix.lower() in LOG_SUFFIXES)
-            what = f"folder {s}: no CAN logs ({' '.join(LOG_SUFFIXES)}) in it or below"
+            found = sorted(str(p) for p in Path(s).rglob("*") if p.is_file() and p.suffix.lower() in FOLDER_SUFFIXES
+                           and not _in_results_folder(p, Path(s)))
+            what = (f"folder {s}: no CAN logs ({' '.join(FOLDER_SUFFIXES)}) in it or below, outside results "
+                    "folders (.csv and .log logs: name them or use a glob)")
         elif _is_glob(s) and not os.path.exists(s):
             found = sorted(p for p in glob.glob(s, recursive=True) if os.path.isfile(p))
             what = f"glob {s!r}: matches no file"
@@ -121,14 +127,32 @@ def expand_logs(specs: Sequence[str | os.PathLike[str]], *, exclude: str | os.Pa
     return out
 
 
+def _in_results_folder(p: Path, top: Path) -> bool:
+    """``p`` lies in a folder (at or below ``top``) that holds a summary.csv: an earlier run's output."""
+    for d in p.parents:
+        if (d / "summary.csv").is_file():
+            return True
+        if d == top:
+            return False
+    return False
+
+
 def log_ids(paths: Sequence[str | os.PathLike[str]]) -> list[str]:
     """Each log's path relative to the inputs' common folder, ``/`` -> ``__``, suffix kept:
-    ``a/run1.blf`` and ``b/run1.blf`` stay apart (``a__run1.blf``, ``b__run1.blf``)."""
+    ``a/run1.blf`` and ``b/run1.blf`` stay apart (``a__run1.blf``, ``b__run1.blf``). Two logs
+    that would share an id (``a/run1.blf`` and a file named ``a__run1.blf``) are a `ConfigError`:
+    their tasks would write one folder."""
     absp = [os.path.abspath(p) for p in paths]
     if not absp:
         return []
     root = os.path.commonpath([os.path.dirname(p) for p in absp])
-    return [Path(os.path.relpath(p, root)).as_posix().replace("/", "__") for p in absp]
+    ids = [Path(os.path.relpath(p, root)).as_posix().replace("/", "__") for p in absp]
+    seen: dict[str, str] = {}
+    for i, p in zip(ids, absp):
+        if i in seen:
+            raise ConfigError(f"replay: {seen[i]} and {p} would both be written to logs/{i}/: rename one")
+        seen[i] = p
+    return ids
 
 
 def log_date(path: str | os.PathLike[str]) -> str:

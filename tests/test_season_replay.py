@@ -162,6 +162,27 @@ def test_glob_and_folder_expansion(season_logs, tmp_path):
         res.rmdir()
     from fsae_wheelload.errors import ConfigError
 
+    # an earlier run's results folder (it holds summary.csv) and text files are not logs to a folder
+    # search; .csv / .log logs are taken when named
+    old = root / "old_results"
+    (old / "logs" / "x").mkdir(parents=True)
+    (old / "summary.csv").write_text("log\n")
+    (old / "logs" / "x" / "estimates.csv").write_text("t\n")
+    (old / "logs" / "x" / "copy.blf").write_bytes(b"")
+    (root / "notes.log").write_text("a text file\n")
+    try:
+        found = [str(p) for p in expand_logs([root])]
+        assert found == all_blf
+        assert expand_logs([root / "notes.log"]) == [root / "notes.log"]
+    finally:
+        import shutil
+
+        shutil.rmtree(old)
+        (root / "notes.log").unlink()
+    # two logs that would share a results folder
+    with pytest.raises(ConfigError, match="would both be written"):
+        log_ids([root / "a" / "run1.blf", root / "a__run1.blf"])
+
     with pytest.raises(ConfigError, match="matches no file"):
         expand_logs([str(tmp_path / "**" / "*.blf")])
     with pytest.raises(ConfigError, match="no CAN logs"):

@@ -143,14 +143,6 @@ def _work(task: Task, env: Env) -> tuple[Task, dict]:
     return task, run_info(task.method, task.seed, task.fold, env)
 
 
-def parallelism(engine: EngineConfig) -> int:
-    """Trainings at once, for the estimate: the LocalCluster's workers (1 in process); a remote
-    scheduler's size is not known here: one per core of this machine."""
-    if engine.resolved_scheduler() or engine.workers is None:
-        return os.cpu_count() or 1
-    return max(1, engine.workers)
-
-
 def estimate(tasks: list[Task], env: Env, jobs: int) -> tuple[float, list[Task]]:
     """(estimated wall seconds on idle cores, the tasks not yet cached): the CPU time of cached runs of the
     same method where known (one torch thread per job: CPU time ~ wall time on an idle core), else COST_S."""
@@ -184,7 +176,7 @@ def execute(tasks: list[Task], env: Env, engine: EngineConfig, log,
 
     Ensembles only combine cached members: they run here afterwards, in this process (seconds).
     A run's result depends only on its (method, seed, fold, env), never on the worker or the order."""
-    _, pending = estimate(tasks, env, parallelism(engine))
+    _, pending = estimate(tasks, env, engine.n_workers())
     ens = [t for t in pending if t.method == "ensemble"]
     todo = [t for t in pending if t.method != "ensemble"]
     failed: list[tuple[Task, str]] = []
@@ -332,7 +324,7 @@ def main(argv=None) -> int:
         print(f"{msg} [{time.time() - t_start:.0f} s]", flush=True)
 
     tasks = plan(methods, seeds, vehicles, sensors, env, args.own_models, args.passenger_ablation_seeds)
-    est, pending = estimate(tasks, env, parallelism(engine))
+    est, pending = estimate(tasks, env, engine.n_workers())
     log(f"{machine_line()}; {load_line()}; plan: {len(tasks)} runs, {len(pending)} not cached under {runs}; "
         f"estimated {est / 60:.1f} min on {engine.describe()}, {args.threads} torch thread(s) per run")
     if args.estimate:

@@ -5,7 +5,6 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
-import os
 import subprocess
 import sys
 import time
@@ -288,17 +287,6 @@ def balanced_tasks(segs: list[Segment], vfiles: list[str], batch: int, jobs: int
     return tasks
 
 
-def task_parallelism(engine: EngineConfig) -> int:
-    """How many workers `balanced_tasks` plans for: the LocalCluster's size, 1 in process, one per
-    core of this machine for a remote scheduler (its size is not known here). Only the split into
-    tasks (the speed) depends on it, never the data."""
-    if engine.resolved_scheduler():
-        return os.cpu_count() or 1
-    if engine.workers == 0:
-        return 1
-    return engine.workers if engine.workers is not None else (os.cpu_count() or 1)
-
-
 BUILD_INFO = "build_info.json"  # how this build ran (seconds, engine): kept out of index.json, whose bytes
 # (like every segment file's) depend only on the preset, seed, vehicles, format, rate and code version
 
@@ -321,7 +309,7 @@ def build_dataset(preset: str, out: Path, engine: EngineConfig | None = None, ve
     segs = plan(preset, vfiles, seed)
     version = code_version()
     tasks = [(f"{part[0].name}+{len(part) - 1}", (part, str(out), fmt, rate, version, pad), {})
-             for _, part, pad in balanced_tasks(segs, vfiles, batch, task_parallelism(engine), rate)]
+             for _, part, pad in balanced_tasks(segs, vfiles, batch, engine.n_workers(), rate)]
     t0 = time.time()
     outcomes = map_tasks(_job, tasks, engine, label=f"dataset {preset}", progress=sys.stderr if progress else None)
     failed = [o for o in outcomes if not o.ok]
