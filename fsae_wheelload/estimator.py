@@ -365,6 +365,9 @@ class Estimator:
         ri = window.run_index
         if ri is None or self.history is None:
             return self._estimate_run(window, validity_status)
+        if window.n == 1:  # the live row (1 kHz): no array work
+            self._new_run_at(window)
+            return self._estimate_run(window, validity_status)
         starts = np.flatnonzero(ri == 0)
         if starts.size == 0:
             return self._estimate_run(window, validity_status)
@@ -384,12 +387,14 @@ class Estimator:
     def skip(self, window: SensorWindow) -> None:
         """A trigger whose estimate is shed (the live service is behind): its sample still takes a
         history row, the last one held, so the model's lags stay in samples (`History.hold`)."""
-        h = self.history
-        if h is None:
-            return
+        if self.history is not None:
+            self._new_run_at(window)
+            self.history.hold()
+
+    def _new_run_at(self, window: SensorWindow) -> None:
+        """One row: if it starts a contiguous run (run_index 0), the history restarts."""
         if window.run_index is not None and window.run_index[0] == 0:
-            h.reset()
-        h.hold()
+            self.history.reset()
 
     def _estimate_run(self, window: SensorWindow, validity_status: ValidityStatus | RowValidity | None
                       ) -> EstimateResult:
