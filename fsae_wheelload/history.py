@@ -19,7 +19,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["DEFAULT_LAGS", "History", "lag_rows", "lagged"]
+__all__ = ["DEFAULT_LAGS", "History", "lag_rows", "lagged", "run_starts"]
 
 DEFAULT_LAGS: tuple[int, ...] = (0, 5, 10, 25, 50)  # samples; 50 = 100 ms at 500 Hz
 
