@@ -129,17 +129,25 @@ def client(config: EngineConfig, n_tasks: int | None = None) -> Iterator[Any]:
 
 
 def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[str, tuple, dict]], config: EngineConfig, *,
-              label: str = "tasks", progress: TextIO | None = sys.stderr) -> list[Outcome]:
+              label: str = "tasks", progress: TextIO | None = sys.stderr,
+              on_done: Callable[[int, Outcome], None] | None = None) -> list[Outcome]:
     """Run ``fn(*args, **kwargs)`` for each ``(key, args, kwargs)``; outcomes in the order given.
 
     The order of results never depends on the number of workers or on which finished first, so
-    anything written from them is the same bytes whatever the cluster."""
+    anything written from them is the same bytes whatever the cluster. ``on_done(i, outcome)`` is
+    called as each task finishes (in finishing order: a log line, not a result to build on)."""
     bar = _Progress(len(tasks), label, progress)
+
+    def done(i: int, o: Outcome) -> None:
+        bar.update(o)
+        if on_done is not None:
+            on_done(i, o)
+
     if not config.resolved_scheduler() and config.workers == 0:
         out = []
-        for key, args, kwargs in tasks:
+        for i, (key, args, kwargs) in enumerate(tasks):
             o = _run_one(fn, key, args, kwargs)
-            bar.update(o)
+            done(i, o)
             out.append(o)
         return out
     from distributed import as_completed
@@ -159,7 +167,7 @@ def map_tasks(fn: Callable[..., Any], tasks: Sequence[tuple[str, tuple, dict]], 
             f.release()  # the worker may drop the result now: memory stays one task's, not the season's
             futs[i] = None
             results[i] = o
-            bar.update(o)
+            done(i, o)
     missing = [tasks[i][0] for i, o in enumerate(results) if o is None]
     if missing:  # never shift results onto the wrong task
         raise RuntimeError(f"engine: no outcome for {len(missing)} task(s): {', '.join(missing[:5])}")

@@ -38,3 +38,10 @@ def test_scheduler_address_from_the_environment(monkeypatch):
     assert EngineConfig().resolved_scheduler() == "tcp://10.0.0.5:8786"
     assert EngineConfig(scheduler="tcp://h:1").resolved_scheduler() == "tcp://h:1"
     assert "10.0.0.5" in EngineConfig().describe()
+
+
+def test_on_done_sees_every_outcome_once():
+    seen = []
+    out = map_tasks(_sqrt_or_fail, TASKS, EngineConfig(workers=0), progress=None,
+                    on_done=lambda i, o: seen.append((i, o.key, o.ok)))
+    assert sorted(seen) == [(i, o.key, o.ok) for i, o in enumerate(out)]

@@ -180,15 +180,21 @@ def execute(tasks: list[Task], env: Env, engine: EngineConfig, log,
     ens = [t for t in pending if t.method == "ensemble"]
     todo = [t for t in pending if t.method != "ensemble"]
     failed: list[tuple[Task, str]] = []
-    outcomes = map_tasks(run_info, [(f"{t.fold} {t.method} s{t.seed}", (t.method, t.seed, t.fold, env), {})
-                                    for t in todo], engine, label="accuracy", progress=progress) if todo else []
-    for i, (t, o) in enumerate(zip(todo, outcomes), 1):
+    finished = 0
+
+    def report(i: int, o) -> None:  # each run's line as it finishes (numbered in finishing order)
+        nonlocal finished
+        finished += 1
+        t = todo[i]
         if o.ok:
-            log(_line(t, o.value, i, len(todo)))
+            log(_line(t, o.value, finished, len(todo)))
         else:
-            err = o.error.strip().splitlines()[0]
-            failed.append((t, err))
-            log(f"  [{i}/{len(todo)}] {t.fold} {t.method} s{t.seed}: FAILED {o.error.strip()}")
+            log(f"  [{finished}/{len(todo)}] {t.fold} {t.method} s{t.seed}: FAILED {o.error.strip()}")
+
+    outcomes = map_tasks(run_info, [(f"{t.fold} {t.method} s{t.seed}", (t.method, t.seed, t.fold, env), {})
+                                    for t in todo], engine, label="accuracy", progress=progress,
+                         on_done=report) if todo else []
+    failed += [(t, o.error.strip().splitlines()[0]) for t, o in zip(todo, outcomes) if not o.ok]
     for t in ens:
         missing = [d for d in plan_deps(t, env) if load_cached(env, d.method, d.seed, Fold.parse(d.fold)) is None]
         if missing:  # run_one would train them here: they failed (or were not planned); report instead
