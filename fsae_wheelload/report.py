@@ -39,11 +39,12 @@ import numpy as np
 from .errors import ConfigError
 from .metrics import Z95, binned_rmse, coverage_95, mean_sigma, rmse
 from .mode import EstimatorMode
+from .season import corner_mean
+from .window import CORNERS
 
 __all__ = ["DEFAULT_MAX_POINTS", "LogData", "ReportError", "ReportResult", "Season", "load_season",
            "nice_edges", "render_html", "write_report"]
 
-CORNERS = ("fl", "fr", "rl", "rr")
 DEFAULT_MAX_POINTS = 5000  # samples per trace in the Fz figure: enough for the eye, a small PNG
 MIN_BIN_COUNT = 50  # samples a bin needs before its RMSE is drawn (0.1 s at 500 Hz)
 FIGURE_DPI = 100
@@ -329,24 +330,13 @@ def _modebar(fr: dict[str, float | None]) -> str:
 
 
 def _pooled_value(pooled: dict[str, Any], corner: str | None, key: str) -> float | None:
-    """A pooled metric, per corner (``pooled[corner][key]`` as `replay.metrics` writes, or a flat
-    ``rmse_fl_n``-style key) or overall (``pooled[key]``)."""
-    if corner is None:
-        v = pooled.get(key)
-    elif isinstance(pooled.get(corner), dict):
-        v = pooled[corner].get(key)
-    else:
-        v = pooled.get(f"{key[:-2]}_{corner}_n" if key.endswith("_n") else f"{key}_{corner}")
+    """A pooled metric, per corner (``pooled[corner][key]``, as `replay.metrics` writes it) or overall."""
+    v = pooled.get(key) if corner is None else (pooled.get(corner) or {}).get(key)
     try:
         x = float(v)
     except (TypeError, ValueError):
         return None
     return x if math.isfinite(x) else None
-
-
-def _mean(xs: list[float | None]) -> float | None:
-    v = [x for x in xs if x is not None]
-    return float(np.mean(v)) if v else None
 
 
 _SUMMARY_HEAD = ('<tr><th class=l rowspan=2>outing</th><th class=l rowspan=2>date</th><th class=l rowspan=2>car</th>'
@@ -396,10 +386,10 @@ def _summary_table(season: Season) -> str:
     if isinstance(pooled, dict) and pooled:
         vals = [_pooled_value(pooled, c, "rmse_n") for c in CORNERS]
         if any(v is not None for v in vals):
-            cov = _mean([_pooled_value(pooled, c, "coverage_95") for c in CORNERS])
+            cov = corner_mean([_pooled_value(pooled, c, "coverage_95") for c in CORNERS])
             allv = _pooled_value(pooled, None, "rmse_n")
-            allv = _mean(vals) if allv is None else allv  # as summary.csv's rmse_n: the corners' mean
-            phys = _mean([_pooled_value(pooled, c, "physics_rmse_n") for c in CORNERS])
+            allv = corner_mean(vals) if allv is None else allv  # as summary.csv's rmse_n
+            phys = corner_mean([_pooled_value(pooled, c, "physics_rmse_n") for c in CORNERS])
             rows.append('<tr class="pooled"><td class=l colspan="4">pooled, all outings with transducers</td>'
                         + "".join(f"<td>{_fmt(v)}</td>" for v in vals)
                         + f"<td>{_fmt(allv)}</td><td>{_fmt(phys)}</td>"

@@ -180,7 +180,8 @@ def file_sha256(path: str | os.PathLike[str] | None) -> str:
 
 
 # --------------------------------------------------------------------------- one log
-def _mean(vals: list[float | None]) -> float | None:
+def corner_mean(vals: list[float | None]) -> float | None:
+    """The mean over the corners, as summary.csv's rmse_n / coverage_95: blank if any corner is."""
     if not vals or any(v is None for v in vals):
         return None
     return round(float(np.mean(vals)), 4)
@@ -197,9 +198,9 @@ def summary_row(r: ReplayResult, m: dict[str, Any], base: dict[str, Any]) -> dic
     if "fl" in m:
         for c in CORNERS:
             row[f"rmse_{c}_n"] = m[c]["rmse_n"]
-        row["rmse_n"] = _mean([m[c]["rmse_n"] for c in CORNERS])
-        row["physics_rmse_n"] = _mean([m[c]["physics_rmse_n"] for c in CORNERS])
-        row["coverage_95"] = _mean([m[c]["coverage_95"] for c in CORNERS])
+        row["rmse_n"] = corner_mean([m[c]["rmse_n"] for c in CORNERS])
+        row["physics_rmse_n"] = corner_mean([m[c]["physics_rmse_n"] for c in CORNERS])
+        row["coverage_95"] = corner_mean([m[c]["coverage_95"] for c in CORNERS])
     for mode in EstimatorMode:
         row[f"frac_{mode.name.lower()}"] = round(m["mode_counts"][mode.name] / n, 6)
     bits = np.asarray(r.estimate.stale_bits, np.int64)
