@@ -91,21 +91,27 @@ def _compare(fast_res, ref_res):
         assert a.fz.shape == (1, 4) and a.fz.dtype == np.float64 and a.t is not None
 
 
+def _serve_both(pair, db, messages):
+    """Serve the frames through the fused and the reference estimator, hold them equal, and check that
+    the fast path answered exactly the MODEL triggers (at least one); -> the fused path's results."""
+    fast, ref = pair
+    before = fast.fused_rows
+    a = _serve(fast, db, messages)
+    _compare(a, _serve(ref, db, messages))
+    n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
+    assert fast.fused_rows - before == n_model > 0
+    return a
+
+
 FAST_CASES = ("damper out of range", "dampers NaN, accel stale")  # the rest: -m slow
 
 
 @pytest.mark.parametrize("case", ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
                                               for c in CASES])
 def test_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
-    fast, ref = pair
     window = [m for m in rt_messages if 0.9 <= m.timestamp < 3.2]
     msgs = window if case == "clean" else _mutate(rt_db, window, CASES[case][0])
-    before = fast.fused_rows
-    a = _serve(fast, rt_db, msgs)
-    b = _serve(ref, rt_db, msgs)
-    _compare(a, b)
-    n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
-    assert fast.fused_rows - before == n_model > 0
+    a = _serve_both(pair, rt_db, msgs)
     if case != "clean":
         assert any(int(r.mode[0]) != int(EstimatorMode.MODEL) for r in a)
 
@@ -129,14 +135,8 @@ V2_CASES = {
 
 @pytest.mark.parametrize("case", list(V2_CASES))
 def test_fast_path_keeps_the_rule_model_v2(case, pair, rt_db, rt_messages):
-    fast, ref = pair
     msgs = _mutate(rt_db, [m for m in rt_messages if 0.9 <= m.timestamp < 3.2], V2_CASES[case])
-    before = fast.fused_rows
-    a = _serve(fast, rt_db, msgs)
-    b = _serve(ref, rt_db, msgs)
-    _compare(a, b)
-    n_model = sum(int(r.mode[0]) == int(EstimatorMode.MODEL) for r in a)
-    assert fast.fused_rows - before == n_model > 0
+    a = _serve_both(pair, rt_db, msgs)
     env = [bool(int(r.stale_bits[0]) & int(StatusBits.ENVELOPE)) for r in a]
     if case == "outside the envelope":
         assert sum(env) > 10, sum(env)
