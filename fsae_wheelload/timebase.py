@@ -57,6 +57,8 @@ __all__ = [
     "DEFAULT_HOLD_S",
     "DEFAULT_MAX_DRIFT",
     "DEFAULT_PERIOD_S",
+    "ACCEL_ORDER",
+    "ACCEL_SAMPLES",
     "RATE_ORDER",
     "RATE_SAMPLES",
     "ClockRows",
@@ -66,6 +68,7 @@ __all__ = [
     "damper_rate_offline",
     "message_period_s",
     "sample_clock",
+    "sg_derivative_weights",
     "sg_rate_weights",
 ]
 
@@ -76,6 +79,10 @@ DEFAULT_MAX_DRIFT = 1e-2
 # Tuned on val (tools/bench/tune_rate_filter.py; docs/physics.md has the table).
 RATE_SAMPLES = 19
 RATE_ORDER = 2
+# The damper acceleration (deriv 2) for the unsprung inertia without upright accelerometers,
+# tuned on val by tools/bench/tune_accel_filter.py (docs/physics.md has the table).
+ACCEL_SAMPLES = 15
+ACCEL_ORDER = 3
 
 _NS = 1_000_000_000
 
@@ -223,41 +230,50 @@ def sample_clock(stamps: np.ndarray, config: TimeBaseConfig | None = None, chunk
 
 # ---------------------------------------------------------------------------- Savitzky-Golay rate
 @lru_cache(maxsize=32)
-def sg_rate_weights(samples: int, order: int, period_s: float) -> tuple[tuple[float, ...], ...]:
-    """Endpoint Savitzky-Golay first-derivative weights [1/s], for n = 0..samples points.
+def sg_derivative_weights(samples: int, order: int, period_s: float,
+                          deriv: int = 1) -> tuple[tuple[float, ...], ...]:
+    """Endpoint Savitzky-Golay weights of the ``deriv``-th derivative [1/s^deriv], for n = 0..samples points.
 
     Entry n (oldest first, length n) is the least-squares polynomial fit to n samples at
-    -(n-1)..0 periods, differentiated at 0; n <= 1: rate 0. While the run is shorter than
-    ``samples`` the order drops to max(1, order x n // samples) (and never above n-1): a
-    high-order endpoint derivative over a few points amplifies noise far more than it
-    removes lag (order 2 over 3 points: 2.5 x the noise of the 2-point difference), so a
-    start-up is a growing straight-line fit until the full window is there.
+    -(n-1)..0 periods, differentiated ``deriv`` times at 0; n <= deriv: 0. While the run is
+    shorter than ``samples`` the order drops to max(deriv, order x n // samples) (and never
+    above n-1): a high-order endpoint derivative over a few points amplifies noise far more
+    than it removes lag (order 2 over 3 points: 2.5 x the noise of the 2-point difference), so a
+    start-up is a growing lowest-order fit until the full window is there.
     """
-    if samples < 1 or order < 1:
-        raise ValueError(f"Savitzky-Golay rate: samples >= 1 and order >= 1 expected, got {samples}, {order}")
-    out: list[tuple[float, ...]] = [(), (0.0,)]
-    for n in range(2, samples + 1):
-        p = min(order, n - 1, max(1, order * n // samples))
+    if samples < 1 or order < deriv or deriv not in (1, 2):
+        raise ValueError(f"Savitzky-Golay derivative {deriv}: samples >= 1, order >= {deriv} and deriv 1 or 2 "
+                         f"expected, got samples {samples}, order {order}")
+    out: list[tuple[float, ...]] = [()] + [(0.0,) * n for n in range(1, deriv + 1)]
+    for n in range(deriv + 1, samples + 1):
+        p = min(order, n - 1, max(deriv, order * n // samples))
         pos = np.arange(-(n - 1), 1, dtype=np.float64)
         V = np.vander(pos, p + 1, increasing=True)  # columns 1, j, j^2, ...
-        w = np.linalg.pinv(V)[1] / period_s  # d/dt of the fit at j = 0
+        # d/dt of the fit at j = 0 (1st derivative: c1 / T; 2nd: 2 c2 / T^2)
+        w = np.linalg.pinv(V)[1] / period_s if deriv == 1 else np.linalg.pinv(V)[2] * 2.0 / (period_s * period_s)
         out.append(tuple(float(x) for x in w))
     return tuple(out[: samples + 1])
 
 
+def sg_rate_weights(samples: int, order: int, period_s: float) -> tuple[tuple[float, ...], ...]:
+    """`sg_derivative_weights` of the first derivative (the damper rate)."""
+    return sg_derivative_weights(samples, order, period_s, 1)
+
+
 class DamperRateFilter:
-    """The live side: the last K samples of the run and the per-corner rate, no numpy.
+    """The live side: the last K samples of the run and the per-corner derivative, no numpy.
 
     ``push(x, run_index)`` with x the four travels [m] (NaN = SNA) returns the four rates
-    [m/s]. A corner's fit uses only its samples since the run start and since its last SNA.
+    [m/s] (``deriv`` 1) or accelerations [m/s^2] (``deriv`` 2). A corner's fit uses only its
+    samples since the run start and since its last SNA.
     """
 
     __slots__ = ("_count", "_ring", "_w", "k")
 
     def __init__(self, samples: int = RATE_SAMPLES, order: int = RATE_ORDER,
-                 period_s: float = DEFAULT_PERIOD_S) -> None:
+                 period_s: float = DEFAULT_PERIOD_S, deriv: int = 1) -> None:
         self.k = int(samples)
-        self._w = sg_rate_weights(self.k, int(order), float(period_s))
+        self._w = sg_derivative_weights(self.k, int(order), float(period_s), int(deriv))
         self._ring: deque[tuple[float, ...]] = deque(maxlen=self.k)
         self._count = [0, 0, 0, 0]
 
@@ -296,8 +312,10 @@ class DamperRateFilter:
 
 
 def damper_rate_offline(x: np.ndarray, run_index: np.ndarray, samples: int = RATE_SAMPLES,
-                        order: int = RATE_ORDER, period_s: float = DEFAULT_PERIOD_S) -> np.ndarray:
-    """`DamperRateFilter` over a whole log: x (N,4) [m], run_index (N,) -> rates (N,4) [m/s].
+                        order: int = RATE_ORDER, period_s: float = DEFAULT_PERIOD_S,
+                        deriv: int = 1) -> np.ndarray:
+    """`DamperRateFilter` over a whole log: x (N,4) [m], run_index (N,) -> rates (N,4) [m/s]
+    (``deriv`` 2: accelerations [m/s^2]).
 
     Same weights, same summation order (padded positions add exactly 0.0), so bit-identical.
     Rows whose fit has all ``samples`` points (nearly all) take one scalar weight per lag over
@@ -305,7 +323,7 @@ def damper_rate_offline(x: np.ndarray, run_index: np.ndarray, samples: int = RAT
     of the table, as before.
     """
     k = int(samples)
-    table = sg_rate_weights(k, int(order), float(period_s))
+    table = sg_derivative_weights(k, int(order), float(period_s), int(deriv))
     x = np.asarray(x, np.float64)
     nrow, ncol = x.shape
     out = np.zeros((nrow, ncol), np.float64)

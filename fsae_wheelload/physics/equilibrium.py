@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import forces
-from .lut import LookupTable
+from .lut import FIELDS, LookupTable
 from .vehicle import G, Vehicle
 
 
@@ -58,6 +58,7 @@ class CornerConstants:
     brakes_outboard: np.ndarray  # bool (4,)
     drive_inboard: np.ndarray  # bool (4,)
     driven: np.ndarray  # bool (4,)
+    wheel_per_damper: np.ndarray  # (4,) d(wheel travel)/d(x_d) at mid travel, centred rack (motion ratio^-1)
 
     @classmethod
     def from_vehicle(cls, v: Vehicle, lut: LookupTable) -> CornerConstants:
@@ -66,6 +67,11 @@ class CornerConstants:
         ang = lut.table[:, :, lut.shape[1] // 2, -4]  # carrier_angle along x_d at centred rack
         sign = np.sign(ang[:, -1] - ang[:, 0])
         rk = [c.rocker for c in cs]
+        # Central difference of the table's wheel travel over the two nodes around mid travel.
+        wt = lut.table[:, :, lut.shape[1] // 2, FIELDS["wheel_travel"]][..., 0]  # (4, nd)
+        mid = lut.shape[0] // 2
+        step = (lut.xd_max - lut.xd_min) / (lut.shape[0] - 1)
+        ratio = (wt[:, mid + 1] - wt[:, mid - 1]) / (2.0 * step)
         return cls(
             u1=np.stack([c.points["u1"] for c in cs]),
             n_uca=_unit(np.stack([c.points["u2"] - c.points["u1"] for c in cs])),
@@ -82,6 +88,7 @@ class CornerConstants:
             brakes_outboard=np.array([a.brakes_outboard for a in axles]),
             drive_inboard=np.array([a.drive_inboard for a in axles]),
             driven=np.array([a.driven for a in axles]),
+            wheel_per_damper=ratio,
         )
 
 
@@ -232,6 +239,7 @@ class SensorState:
     speed: np.ndarray  # (N,) m/s
     upright_accel_z: np.ndarray | None = None  # (N,4) upright specific force z, if fitted
     yaw_accel: np.ndarray | None = None  # (N,) rad/s^2, if available
+    damper_accel: np.ndarray | None = None  # (N,4) d^2 x_d/dt^2 [m/s^2] (timebase, deriv 2), if computed
 
     @property
     def n(self) -> int:
@@ -330,9 +338,14 @@ class LinkageModel:
         return c_x, np.minimum(np.maximum(c_y.reshape(-1, 4), -3.0), 3.0)
 
     def unsprung_specific_force(self, s: SensorState) -> np.ndarray:
-        """a_u - g for each upright (N,4,3): the upright accelerometer's z where fitted,
-        else the chassis IMU's (the wheel's own bounce is then left out: the learned model's job)."""
+        """a_u - g for each upright (N,4,3): the upright accelerometer's z where fitted, else the
+        chassis IMU's plus the wheel's own bounce relative to the body where the damper
+        acceleration is known, z_u'' ~ (dz_w/dx_d) x_d'' (docs/physics.md "Unsprung inertia
+        without upright accelerometers"; the body's pitch/roll acceleration at the corner and
+        d(motion ratio)/dx_d x_d'^2 are left out)."""
         f = np.repeat(s.accel[:, None, :], 4, axis=1)
+        if s.damper_accel is not None:
+            f[..., 2] += self.k.wheel_per_damper * s.damper_accel
         if s.upright_accel_z is not None:
             f[..., 2] = np.where(np.isfinite(s.upright_accel_z), s.upright_accel_z, f[..., 2])
         return f
