@@ -19,6 +19,7 @@ from fsae_wheelload.timebase import (
     TimeBaseConfig,
     damper_rate_offline,
     sample_clock,
+    sg_derivative_weights,
     sg_rate_weights,
 )
 
@@ -73,15 +74,30 @@ def test_clock_live_equals_offline(chunk):
     assert (off.lag_s >= 0).all() and off.lag_s.max() < cfg.gap_s + T
 
 
-def test_rate_live_equals_offline_bit_for_bit():
+@pytest.mark.parametrize("k,p", [(15, 3), (9, 2)])
+def test_sg_second_derivative_weights_differentiate_polynomials(k, p):
+    table = sg_derivative_weights(k, p, T, 2)
+    assert table[1] == (0.0,) and table[2] == (0.0, 0.0) and len(table) == k + 1
+    for n in range(3, k + 1):
+        w = np.array(table[n])
+        j = np.arange(-(n - 1), 1) * T
+        np.testing.assert_allclose(w @ (3.0 + 0.25 * j + 20.0 * j**2), 40.0, rtol=1e-7)  # a parabola: exact at any n
+    w = np.array(table[k])
+    j = np.arange(-(k - 1), 1) * T
+    np.testing.assert_allclose(w @ (0.1 + 0.3 * j + 20.0 * j**2 + 500.0 * j**3 * (p >= 3)), 40.0, rtol=1e-6)
+    assert sg_derivative_weights(k, p, T, 1) == sg_rate_weights(k, p, T)  # the rate is the same function
+
+
+@pytest.mark.parametrize("deriv,k,p", [(1, 19, 2), (2, 15, 3)])
+def test_rate_live_equals_offline_bit_for_bit(deriv, k, p):
     rng = np.random.default_rng(1)
     stamps = _awkward_stamps(1)
     x = np.cumsum(rng.normal(0, 2e-4, (stamps.size, 4)), 0) + rng.normal(0, 2e-5, (stamps.size, 4))
     x[rng.random(x.shape) < 0.003] = np.nan  # SNA values restart one corner's fit
     run = sample_clock(stamps).run_index
-    f = DamperRateFilter(period_s=T)
+    f = DamperRateFilter(k, p, period_s=T, deriv=deriv)
     live = np.array([f.push(tuple(row), int(r)) for row, r in zip(x, run)])
-    off = damper_rate_offline(x, run, period_s=T)
+    off = damper_rate_offline(x, run, k, p, period_s=T, deriv=deriv)
     assert np.isfinite(off).all()
     assert np.array_equal(live.view(np.int64), off.view(np.int64))
 
