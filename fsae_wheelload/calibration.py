@@ -26,7 +26,8 @@ estimator's Fz balance, which is what the Fz needs (docs/physics.md says why).
 
 The state machine is one pure function of the rows in order (`SelfCalibration.process`, plain
 floats per row), used live (one row per trigger) and in replay (all rows of a log), so both
-give the same offsets; the heavy solve runs once per detected standstill (~10 ms).
+give the same offsets; the heavy solve runs once per detected standstill (~1 ms,
+`python -m tools.bench.selfcal --static-figures`).
 
 Drift alarm (StatusBits.CAL_DRIFT): r = sum Fz_physics - m f_z - downforce, low-passed
 (time constant `drift_tau_s`); set while |r| > drift_k x sigma_r for longer than

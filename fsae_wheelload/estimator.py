@@ -161,7 +161,7 @@ class Estimator:
     def __init__(self, vehicle: Vehicle, lut: LookupTable, backend: Backend | None = None,
                  channel_map: ChannelMap | None = None, *, physics: PhysicsBackend | None = None,
                  degraded_sigma_factor: float = 3.0, model_unavailable_reason: str | None = None,
-                 fused: Any = None) -> None:
+                 fused: Any = None, sensor_set: S.SensorSet | None = None) -> None:
         self.vehicle, self.lut = vehicle, lut
         self.channel_map = channel_map if channel_map is not None else ChannelMap.default()
         self.linkage = LinkageModel(vehicle, lut)
@@ -186,7 +186,7 @@ class Estimator:
         self._range = ([float(a) for a in t.xd_min], [float(b) for b in t.xd_max], float(t.xa_min[0]),
                        float(t.xa_max[0]))
         self._envelope: np.ndarray | None = None
-        logger = S.from_vehicle(vehicle)
+        logger = sensor_set if sensor_set is not None else S.from_vehicle(vehicle)  # the logger's channels
         ms = getattr(self.model, "sensor_set", None)
         # What the estimator may look at: the model's set as trained, less what this logger lacks.
         self.sensor_set: S.SensorSet = logger if ms is None else S.SensorSet(

@@ -202,3 +202,15 @@ def test_shipped_model_loads_without_torch_for_the_shipped_logger():
     assert d["finite"] and d["vs_physics_n"] > 1.0  # the model's own answer, not the physics passed through
     v = load_vehicle(ROOT / "models" / "fs_car" / "vehicle.toml")
     assert 0.8 < d["total_n"] / (v.total_mass * 9.80665) < 1.5  # the car's weight plus its downforce
+
+
+def test_sensor_set_argument_overrides_the_vehicle_files_logger(rt_estimator, clean):
+    """`Estimator(sensor_set=)`: a physics-only estimator for a logger other than the vehicle file's
+    (fit_physics_band's upright rows) uses the upright accelerometers; the default blanks them."""
+    up = S.SensorSet(S.MODEL_CORE, WHEEL_SPEED_CHANNELS + UPRIGHT_CHANNELS, "with uprights")
+    v, lut, cmap = rt_estimator.vehicle, rt_estimator.lut, rt_estimator.channel_map
+    default = Estimator(v, lut, None, cmap).estimate(clean)
+    with_up = Estimator(v, lut, None, cmap, sensor_set=up).estimate(clean)
+    same_file = _est(rt_estimator, None, logger=up).estimate(clean)  # the same set from a [logger] table
+    assert not np.allclose(with_up.physics_fz, default.physics_fz)
+    np.testing.assert_array_equal(with_up.physics_fz, same_file.physics_fz)

@@ -29,17 +29,30 @@ import numpy as np
 
 from fsae_wheelload.backend import BAND_FILE, PhysicsBackend
 from fsae_wheelload.canio.decode import decode_bulk, read_log
-from fsae_wheelload.estimator import build_estimator
+from fsae_wheelload.estimator import Estimator, build_estimator
 from fsae_wheelload.metrics import Z95
 from fsae_wheelload.mode import EstimatorMode
+from fsae_wheelload.sensor_set import MODEL_CORE, SensorSet
 from fsae_wheelload.timebase import RATE_ORDER, RATE_SAMPLES
-from fsae_wheelload.window import windows_from_streams
+from fsae_wheelload.window import UPRIGHT_CHANNELS, WHEEL_SPEED_CHANNELS, windows_from_streams
 
 VEHICLES = ("fs_car", "compact", "sedan", "sports_car", "suv", "van")
 RELS = np.round(np.arange(0.0, 0.2001, 0.0025), 4)
 
 
-def errors(est, logs: list[Path]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def estimators(toml: Path) -> dict[str, Estimator]:
+    """{"upright": every channel the logs carry, "no_upright": without the upright accelerometers}, physics
+    only. The vehicle file's [logger] set is not used: the default FS car has no upright accelerometers,
+    and the band must suit a logger with them too."""
+    base = build_estimator(toml, physics_only=True)
+    no_up = SensorSet(MODEL_CORE, ("steer_wheel",) + WHEEL_SPEED_CHANNELS, "fit_physics_band: no upright accelerometers")
+    every = SensorSet(MODEL_CORE, no_up.optional + UPRIGHT_CHANNELS, "fit_physics_band: every channel")
+    return {k: Estimator(base.vehicle, base.lut, None, base.channel_map, physics=base.physics, sensor_set=s,
+                         model_unavailable_reason="physics only (requested)")
+            for k, s in (("upright", every), ("no_upright", no_up))}
+
+
+def errors(ests: dict[str, Estimator], logs: list[Path]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """{"upright", "no_upright"} -> (physics Fz, truth) flattened over rows x corners."""
     out: dict[str, list] = {"upright": [], "no_upright": []}
     for log in logs:
@@ -48,9 +61,7 @@ def errors(est, logs: list[Path]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         if w.fz_true is None:
             continue
         for key, parts in out.items():
-            if key == "no_upright":
-                w.upright_accel = np.full_like(w.upright_accel, np.nan)
-            r = est.estimate_batched(w)
+            r = ests[key].estimate_batched(w)
             ok = (r.mode == int(EstimatorMode.PHYSICS_FALLBACK))[:, None] & np.isfinite(w.fz_true) \
                 & np.isfinite(r.physics_fz)
             parts.append((r.physics_fz[ok], w.fz_true[ok]))
@@ -100,9 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     for name in names:
         t0 = time.perf_counter()
         toml = a.models / name / "vehicle.toml"
-        est = build_estimator(toml, physics_only=True)
-        val = errors(est, segments(a.data, name, "val"))
-        test = errors(est, segments(a.data, name, "test"))
+        ests = estimators(toml)
+        val = errors(ests, segments(a.data, name, "val"))
+        test = errors(ests, segments(a.data, name, "test"))
         if not val:
             print(f"{name:<11}no val segments with truth under {a.data}")
             continue

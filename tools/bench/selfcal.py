@@ -1,6 +1,7 @@
 """Self-calibration on simulated logs whose pot offsets are known (issue 9 item 4).
 
     python -m tools.bench.selfcal [--out data/selfcal] [--duration 20] [--seeds 3] [--json FILE]
+    python -m tools.bench.selfcal --static-figures     # docs/physics.md: sensitivity, sigma, cost
 
 Simulates FS-car `standstill` segments (parked 40 % of the log, drive, stop, parked), in two
 batches: the car exactly as its vehicle file (`--symmetric`) and with the simulator's static
@@ -153,14 +154,57 @@ def table(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def static_figures(vehicle_path: str = FS) -> str:
+    """docs/physics.md's self-calibration figures for a car at rest as its vehicle file says: the
+    Fz an offset of 1 mm at each pot causes (the solve's input), the heave the drift alarm sees,
+    the posterior sigma of each offset, and the cost of one solve."""
+    import time
+
+    from fsae_wheelload.calibration import SelfCalConfig, solve_offsets
+    from fsae_wheelload.physics.equilibrium import LinkageModel, SensorState
+    from fsae_wheelload.physics.lut import lut_for
+    from fsae_wheelload.physics.vehicle import G, load_vehicle
+
+    lm = LinkageModel(v := load_vehicle(vehicle_path), lut_for(v))
+    x0, _ = lm.steady_state()
+
+    def fz(x: np.ndarray) -> np.ndarray:
+        s = SensorState(x, np.zeros_like(x), np.zeros(len(x)), np.tile([0.0, 0.0, G], (len(x), 1)),
+                        np.zeros(len(x)), np.zeros(len(x)))
+        return lm.fz(s)
+
+    d = fz(x0[None] + 1e-3 * np.eye(4)) - fz(x0[None])  # row i: 1 mm read at pot i
+    cfg = SelfCalConfig()
+    t0 = time.perf_counter()
+    solve_offsets(lm, x0, np.array([0.0, 0.0, G]), 0.0, 0.0, cfg)  # the first solve in the process
+    first = time.perf_counter() - t0
+    n = 20
+    t0 = time.perf_counter()
+    for _ in range(n):
+        cal = solve_offsets(lm, x0, np.array([0.0, 0.0, G]), 0.0, 0.0, cfg)
+    each = (time.perf_counter() - t0) / n
+    lines = [f"{vehicle_path} at rest (steady_state), SelfCalConfig defaults:",
+             "Fz change [N] (FL FR RL RR) per 1 mm offset read at one pot:"]
+    lines += [f"  pot {c}: " + " ".join(f"{x:+7.1f}" for x in d[i]) for i, c in enumerate(("FL", "FR", "RL", "RR"))]
+    lines.append("heave the drift alarm sees (sum Fz) per 1 mm [N]: " + " ".join(f"{x:.1f}" for x in d.sum(1)))
+    lines.append("posterior sigma of each offset [mm]: " + " ".join(f"{x * 1e3:.2f}" for x in cal.sigma_m))
+    lines.append(f"one solve: {each * 1e3:.1f} ms (first in the process {first * 1e3:.1f} ms); status {cal.status.name}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m tools.bench.selfcal", description=__doc__.splitlines()[0])
+    ap.add_argument("--static-figures", action="store_true",
+                    help="print the offset sensitivity, posterior sigma and solve cost at rest, and stop")
     ap.add_argument("--out", type=Path, default=Path("data/selfcal"))
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--seeds", type=int, default=3, help="segments per batch (symmetric, asymmetric)")
     ap.add_argument("--reuse", action="store_true", help="evaluate the segments already in --out")
     ap.add_argument("--json", type=Path, help="write the rows as JSON")
     a = ap.parse_args(argv)
+    if a.static_figures:
+        print(static_figures())
+        return 0
     if not a.reuse:
         build(a.out, a.duration, a.seeds)
     rows = evaluate(a.out)
