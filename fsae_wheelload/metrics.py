@@ -10,10 +10,11 @@ number in a table means the same thing everywhere.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass, fields
 
 import numpy as np
 
-__all__ = ["Z95", "binned_rmse", "coverage_95", "gaussian_nll", "max_error_mean_over_segments", "mean_sigma", "rmse"]
+__all__ = ["Z95", "ErrorSums", "binned_rmse", "coverage_95", "gaussian_nll", "max_error_mean_over_segments", "mean_sigma", "rmse"]
 
 Z95 = 1.959963984540054  # central 95 % interval of a Gaussian: mean +- Z95 sigma
 
@@ -105,3 +106,85 @@ def binned_rmse(x: np.ndarray, est: np.ndarray, true: np.ndarray, edges: np.ndar
             out[b] = rmse(est[rows], true[rows])
             count[b] = ok[rows].sum(0)
     return out, count
+
+
+_SUM_FIELDS = ("n_err", "se", "n_cov", "inside", "n_sig", "sig", "n_nll", "nll", "n_phys", "se_phys")
+
+
+@dataclass(frozen=True)
+class ErrorSums:
+    """The additive per-corner sums behind the metrics above: a season pools its logs by adding
+    these (a few hundred bytes a log), never by concatenating the logs' rows (~0.5 GB an hour).
+
+    `of` sums each segment on its own and adds the segments in order, so the sums of one
+    replay of several logs equal the sum of the logs' own sums bit for bit; the figures are the
+    functions above up to the summation order (float round-off, ~1e-15 relative)."""
+
+    n_err: np.ndarray  # (4,) rows with estimate and truth finite
+    se: np.ndarray  # sum of squared errors [N^2] over those rows
+    n_cov: np.ndarray  # rows with estimate, sigma and truth finite
+    inside: np.ndarray  # of those, truth inside the 95 % interval
+    n_sig: np.ndarray  # rows with sigma and truth finite
+    sig: np.ndarray  # sum of sigma over those [N]
+    n_nll: np.ndarray  # rows with estimate, sigma > 0 and truth finite
+    nll: np.ndarray  # sum of the Gaussian NLL over those [nats]
+    n_phys: np.ndarray  # rows with physics-only estimate and truth finite
+    se_phys: np.ndarray  # sum of the physics-only squared errors [N^2]
+    seg_max: np.ndarray  # (S, 4) each segment's largest |error| [N], -inf where it has no usable row
+
+    @staticmethod
+    def zero(corners: int = 4) -> ErrorSums:
+        z = np.zeros(corners)
+        return ErrorSums(*(z.copy() for _ in _SUM_FIELDS), np.empty((0, corners)))
+
+    @staticmethod
+    def of(est: np.ndarray, sigma: np.ndarray, true: np.ndarray, phys: np.ndarray,
+           segments: np.ndarray | Sequence[int] | None = None) -> ErrorSums:
+        """Sums of (N,4) estimate, sigma, truth and physics-only estimate; ``segments`` labels the rows."""
+        est, sigma, true, phys = (np.asarray(a, float) for a in (est, sigma, true, phys))
+        seg = np.zeros(est.shape[0], int) if segments is None else np.asarray(segments).reshape(-1)
+        out = ErrorSums.zero(est.shape[1])
+        for sv in np.unique(seg):
+            rows = seg == sv
+            out = out + ErrorSums._one(est[rows], sigma[rows], true[rows], phys[rows])
+        return out
+
+    @staticmethod
+    def _one(est: np.ndarray, sigma: np.ndarray, true: np.ndarray, phys: np.ndarray) -> ErrorSums:
+        def total(x: np.ndarray, ok: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return ok.sum(0).astype(float), np.where(ok, x, 0.0).sum(0)
+
+        ok_e = _mask(est, true)
+        err = est - true
+        ok_c = _mask(est, sigma, true)
+        ok_s = _mask(sigma, true)
+        ok_n = ok_c & (sigma > 0)
+        s = np.where(ok_n, sigma, 1.0)
+        nll = 0.5 * np.log(2 * np.pi * s**2) + 0.5 * ((true - est) / s) ** 2
+        ok_p = _mask(phys, true)
+        n_e, se = total(err**2, ok_e)
+        n_c, inside = total((np.abs(true - est) <= Z95 * sigma).astype(float), ok_c)
+        n_s, sg = total(sigma, ok_s)
+        n_n, nl = total(nll, ok_n)
+        n_p, sp = total((phys - true) ** 2, ok_p)
+        mx = np.where(ok_e, np.abs(err), -np.inf).max(0, initial=-np.inf)[None, :]
+        return ErrorSums(n_e, se, n_c, inside, n_s, sg, n_n, nl, n_p, sp, mx)
+
+    def __add__(self, other: ErrorSums) -> ErrorSums:
+        return ErrorSums(*(getattr(self, f) + getattr(other, f) for f in _SUM_FIELDS),
+                         np.concatenate([self.seg_max, other.seg_max]))
+
+    def figures(self) -> dict[str, np.ndarray]:
+        """(4,) per corner: rmse_n, max_error_n, coverage_95, mean_sigma_n, nll, physics_rmse_n (NaN: no row)."""
+        def ratio(s: np.ndarray, n: np.ndarray) -> np.ndarray:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                return np.where(n > 0, s / np.maximum(n, 1), np.nan)
+
+        good = np.isfinite(self.seg_max)
+        mx = ratio(np.where(good, self.seg_max, 0.0).sum(0), good.sum(0))
+        return {"rmse_n": np.sqrt(ratio(self.se, self.n_err)), "max_error_n": mx,
+                "coverage_95": ratio(self.inside, self.n_cov), "mean_sigma_n": ratio(self.sig, self.n_sig),
+                "nll": ratio(self.nll, self.n_nll), "physics_rmse_n": np.sqrt(ratio(self.se_phys, self.n_phys))}
+
+    def to_dict(self) -> dict[str, list]:
+        return {f.name: getattr(self, f.name).tolist() for f in fields(self)}

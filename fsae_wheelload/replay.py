@@ -25,11 +25,11 @@ from .canio.database import load_database
 from .canio.decode import FLAG_ERROR, DecodeCounters, DecodedMessage, decode_bulk, read_log, require_messages
 from .canio.validity import ValidityConfig, ValidityTracker
 from .estimator import EstimateResult, Estimator, RowValidity
-from .metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
+from .metrics import ErrorSums
 from .mode import EstimatorMode
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
-__all__ = ["INPUT_COLUMNS", "ReplayResult", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
+__all__ = ["INPUT_COLUMNS", "ReplayResult", "ReplayTotals", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
 
 # Rows per estimator call. Why not more: a 20 000-row batch's temporaries (the (N,4,42) table
 # lookup alone is 27 MB) are each mmap'ed, page-faulted in and unmapped again by the allocator;
@@ -159,32 +159,74 @@ def _replay_one(path: str | os.PathLike[str], estimator: Estimator, db: Any, bat
                         cal_rows, cal_events, inputs)
 
 
+@dataclass
+class ReplayTotals:
+    """Everything `metrics` reports, as totals that add log by log: a season's workers send
+    these back (`replay_season`), not the logs' rows, and its pooled metrics are their sum.
+
+    ``a + b`` is b's logs after a's (b's segments renumbered); `metrics` of a replay of several
+    logs equals `metrics` of the sum of the logs' own totals (ErrorSums: bit for bit)."""
+
+    errors: ErrorSums | None  # None: no transducer truth in any log
+    mode_counts: dict[str, int]
+    frames: int
+    triggers: int
+    counters: DecodeCounters
+    backend: str
+    segments: int
+    cal: dict[str, Any] | None = None  # events, cal_active_rows, drift_rows (None: self-calibration off)
+
+    @staticmethod
+    def of(r: ReplayResult) -> ReplayTotals:
+        e = r.estimate
+        errors = None
+        if r.truth is not None and np.isfinite(r.truth).any():
+            errors = ErrorSums.of(e.fz, e.sigma, r.truth, e.physics_fz, r.segment)
+        cal = None
+        if r.calibration is not None:
+            cal = {"events": list(r.cal_events), "cal_active_rows": int(r.calibration.active.sum()),
+                   "drift_rows": int(r.calibration.drift.sum())}
+        return ReplayTotals(errors, r.mode_counts(), r.frames, r.n, r.counters, e.backend_name, len(r.logs), cal)
+
+    def __add__(self, other: ReplayTotals) -> ReplayTotals:
+        if self.errors is None or other.errors is None:
+            errors = self.errors if other.errors is None else other.errors
+        else:
+            errors = self.errors + other.errors
+        cal = None
+        if self.cal is not None and other.cal is not None:
+            k = self.segments
+            cal = {"events": self.cal["events"] + [{**ev, "segment": int(ev["segment"]) + k}
+                                                    for ev in other.cal["events"]],
+                   "cal_active_rows": self.cal["cal_active_rows"] + other.cal["cal_active_rows"],
+                   "drift_rows": self.cal["drift_rows"] + other.cal["drift_rows"]}
+        modes = {m: self.mode_counts.get(m, 0) + other.mode_counts.get(m, 0)
+                 for m in dict.fromkeys([*self.mode_counts, *other.mode_counts])}
+        return ReplayTotals(errors, modes, self.frames + other.frames, self.triggers + other.triggers,
+                            DecodeCounters.total([self.counters, other.counters]), self.backend,
+                            self.segments + other.segments, cal)
+
+    def metrics(self) -> dict[str, Any]:
+        """Per-corner accuracy (when truth exists), mode counts and frame counts."""
+        out: dict[str, Any] = {}
+        if self.errors is not None:
+            vals = self.errors.figures()
+            for i, c in enumerate(CORNERS):
+                out[c] = {k: _num(v[i]) for k, v in vals.items()}
+        out["mode_counts"] = dict(self.mode_counts)
+        out["frames"] = self.frames
+        out["triggers"] = self.triggers
+        out["decode"] = self.counters.as_dict()
+        out["backend"] = self.backend
+        out["segments"] = self.segments
+        if self.cal is not None:
+            out["selfcal"] = dict(self.cal)
+        return out
+
+
 def metrics(r: ReplayResult) -> dict[str, Any]:
-    """Per-corner accuracy (when truth exists), mode counts and frame counts."""
-    out: dict[str, Any] = {}
-    e = r.estimate
-    if r.truth is not None:
-        vals = {
-            "rmse_n": rmse(e.fz, r.truth),
-            "max_error_n": max_error_mean_over_segments(e.fz, r.truth, r.segment),
-            "coverage_95": coverage_95(e.fz, e.sigma, r.truth),
-            "mean_sigma_n": mean_sigma(e.sigma, r.truth),
-            "nll": gaussian_nll(e.fz, e.sigma, r.truth),
-            "physics_rmse_n": rmse(e.physics_fz, r.truth),
-        }
-        for i, c in enumerate(CORNERS):
-            out[c] = {k: _num(v[i]) for k, v in vals.items()}
-    out["mode_counts"] = r.mode_counts()
-    out["frames"] = r.frames
-    out["triggers"] = r.n
-    out["decode"] = r.counters.as_dict()
-    out["backend"] = e.backend_name
-    out["segments"] = len(r.logs)
-    if r.calibration is not None:
-        c = r.calibration
-        out["selfcal"] = {"events": r.cal_events, "cal_active_rows": int(c.active.sum()),
-                          "drift_rows": int(c.drift.sum())}
-    return out
+    """Per-corner accuracy (when truth exists), mode counts and frame counts (`ReplayTotals`)."""
+    return ReplayTotals.of(r).metrics()
 
 
 def _num(x: float) -> float | None:

@@ -6,20 +6,23 @@ commands and the results-folder layout (another tool, `report`, reads it: keep i
 Each task gets only paths and a small picklable `ReplayConfig`; the worker builds its own
 estimator (an onnxruntime session is never pickled), replays its log exactly as `replay` does
 for that log alone (`replay_logs([log])`), writes ``logs/<log_id>/`` itself and sends back its
-`ReplayResult`. The client pools the results of the logs that worked with `ReplayResult.concat`
-(the one way `replay_logs` joins several logs), so the pooled metrics are those of
-`replay --json` over the same logs, whatever the number of workers. A failing log becomes a
-``status=failed`` row; the others go on.
+`ReplayTotals` (sums, counts and maxima: a few kB, not the log's rows). The client adds the
+totals of the logs that worked, in log order, so the pooled metrics are those of `replay --json`
+over the same logs (tests/test_season_replay.py), whatever the number of workers, and a season of
+100 h needs no client holding 100 h of rows. A failing log becomes a ``status=failed`` row; the
+others go on.
 """
 
 from __future__ import annotations
 
 import csv
 import datetime
+import functools
 import glob
 import hashlib
 import io
 import json
+import operator
 import os
 import shutil
 import time
@@ -33,7 +36,7 @@ import numpy as np
 from .canio.validity import StatusBits
 from .errors import ConfigError
 from .mode import EstimatorMode
-from .replay import DEFAULT_BATCH, ReplayResult, metrics, replay_logs, write_csv
+from .replay import DEFAULT_BATCH, ReplayResult, ReplayTotals, replay_logs, write_csv
 from .window import CORNERS
 
 __all__ = ["DROPOUT_BITS", "LOG_SUFFIXES", "SUMMARY_COLUMNS", "ReplayConfig", "SeasonResult", "expand_logs",
@@ -222,18 +225,20 @@ def _peak_rss_mib() -> float | None:
 
 
 def replay_one_log(log: str, given: str, log_id: str, out_dir: str, config: ReplayConfig,
-                   base: dict[str, Any]) -> tuple[ReplayResult, dict[str, Any], float | None]:
+                   base: dict[str, Any]) -> tuple[ReplayTotals, dict[str, Any], float | None]:
     """The engine task: replay one log, write ``logs/<log_id>/`` (estimates.csv, metrics.json);
-    returns the result, its summary row and the process's peak RSS (MiB) after it."""
+    returns the log's totals (not its rows: the client pools a season from these), its summary
+    row and the process's peak RSS (MiB) after it."""
     r = config.replay(log)
     r.logs = [given]
-    m = metrics(r)
+    totals = ReplayTotals.of(r)
+    m = totals.metrics()
     row = summary_row(r, m, {**base, "log": given, "log_id": log_id, "date": log_date(log)})
     d = Path(out_dir) / "logs" / log_id
     d.mkdir(parents=True, exist_ok=True)
     write_csv(r, d / "estimates.csv", inputs=True)
     (d / "metrics.json").write_text(json.dumps({**m, "summary": row}, indent=1) + "\n")
-    return r, row, _peak_rss_mib()
+    return totals, row, _peak_rss_mib()
 
 
 # --------------------------------------------------------------------------- the season
@@ -284,15 +289,15 @@ def replay_season(logs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
     outcomes = map_tasks(replay_one_log, tasks, engine, label="replay",
                          progress=sys.stderr if progress == "stderr" else progress)
     rows: list[dict[str, Any]] = []
-    parts: list[ReplayResult] = []
+    parts: list[ReplayTotals] = []
     failed: list[str] = []
     errors: dict[str, str] = {}
     peaks: list[float | None] = []
     for g, lid, o in zip(given, ids, outcomes):
         if o.ok:
-            r, row, rss = o.value
+            totals, row, rss = o.value
             peaks.append(rss)
-            parts.append(r)
+            parts.append(totals)
             rows.append(row)
             continue
         first = _first_line(o.error or "")
@@ -304,7 +309,7 @@ def replay_season(logs: Sequence[str | os.PathLike[str]], out_dir: str | os.Path
         stale = out / "logs" / lid
         if stale.is_dir():  # an earlier run's results for this log would look current
             shutil.rmtree(stale)
-    pooled = metrics(ReplayResult.concat(parts)) if parts else None
+    pooled = functools.reduce(operator.add, parts).metrics() if parts else None
     wall = round(time.perf_counter() - t0, 3)
     _write_summary_csv(rows, out / "summary.csv")
     (out / "pooled_metrics.json").write_text(json.dumps(pooled, indent=1) + "\n")

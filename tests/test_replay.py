@@ -10,7 +10,14 @@ from conftest import FS_CAR
 
 from fsae_wheelload.cli import main
 from fsae_wheelload.demo import write_log
-from fsae_wheelload.metrics import coverage_95, gaussian_nll, max_error_mean_over_segments, mean_sigma, rmse
+from fsae_wheelload.metrics import (
+    ErrorSums,
+    coverage_95,
+    gaussian_nll,
+    max_error_mean_over_segments,
+    mean_sigma,
+    rmse,
+)
 
 VEH = ["--vehicle", str(FS_CAR), "--physics-only"]
 
@@ -29,6 +36,33 @@ def test_metrics_by_hand():
     nll = gaussian_nll(np.zeros((1, 4)), np.ones((1, 4)), np.ones((1, 4)))
     np.testing.assert_allclose(nll, 0.5 * np.log(2 * np.pi) + 0.5)
     assert np.isnan(rmse(np.full((2, 4), np.nan), np.zeros((2, 4)))).all()
+
+
+def test_error_sums_give_the_metric_functions_and_add_segment_by_segment():
+    rng = np.random.default_rng(3)
+    n = 3000
+    true = rng.normal(1000, 200, (n, 4))
+    est = true + rng.normal(0, 30, (n, 4))
+    sig = np.abs(rng.normal(30, 5, (n, 4)))
+    phys = true + rng.normal(0, 60, (n, 4))
+    est[rng.random((n, 4)) < 0.01] = np.nan
+    true[rng.random((n, 4)) < 0.02] = np.nan
+    sig[:10, 1] = 0.0  # no NLL there
+    true[2000:, 3] = np.nan  # the last segment has no usable row at RR
+    seg = np.repeat([0, 1, 2], 1000)
+    whole = ErrorSums.of(est, sig, true, phys, seg)
+    f = whole.figures()
+    ref = {"rmse_n": rmse(est, true), "max_error_n": max_error_mean_over_segments(est, true, seg),
+           "coverage_95": coverage_95(est, sig, true), "mean_sigma_n": mean_sigma(sig, true),
+           "nll": gaussian_nll(est, sig, true), "physics_rmse_n": rmse(phys, true)}
+    for k, v in ref.items():
+        np.testing.assert_allclose(f[k], v, rtol=1e-12, err_msg=k)
+    parts = ErrorSums.zero()
+    for i in range(3):  # a season: each log's sums on their own, added in log order
+        rows = seg == i
+        parts = parts + ErrorSums.of(est[rows], sig[rows], true[rows], phys[rows])
+    assert parts.to_dict() == whole.to_dict()
+    assert np.isnan(ErrorSums.zero().figures()["rmse_n"]).all()
 
 
 def test_replay_cli_csv_table_plot(rt_log, tmp_path, capsys):

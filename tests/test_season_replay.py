@@ -213,3 +213,20 @@ def test_cli_import_does_not_import_dask():
     r = subprocess.run([sys.executable, "-c", code], check=False, cwd=REPO, capture_output=True, text=True,
                        env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_a_task_sends_back_totals_not_rows(season_logs, tmp_path):
+    """The client pools a season from a few kB per log (a 100 h season must not need 100 h of rows)."""
+    import pickle
+
+    from fsae_wheelload.replay import ReplayTotals, metrics
+    from fsae_wheelload.season import ReplayConfig, replay_one_log
+
+    log = season_logs / "a" / "run1.blf"
+    cfg = ReplayConfig(vehicle=str(FS_CAR))
+    totals, row, _ = replay_one_log(str(log), "a/run1.blf", "a__run1.blf", str(tmp_path), cfg, {})
+    assert isinstance(totals, ReplayTotals) and row["log_id"] == "a__run1.blf"
+    assert len(pickle.dumps(totals)) < 8192
+    r = cfg.replay(str(log))
+    r.logs = ["a/run1.blf"]
+    assert totals.metrics() == metrics(r) and totals.triggers == r.n > 1000
