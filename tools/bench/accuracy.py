@@ -284,6 +284,9 @@ def main(argv=None) -> int:
     p.add_argument("--vehicles", default=None, help=f"comma list of {','.join(VEHICLES)}")
     p.add_argument("--sensors", default=",".join(SENSORS), help="sensor sets (columns)")
     p.add_argument("--steps", type=int, default=None, help="step cap of every learned method")
+    p.add_argument("--physics-weight", type=float, default=None,
+                   help="weight of the physics term in every PINN method's loss (default: TrainConfig's; "
+                        "docs/model.md tunes it on val with this)")
     p.add_argument("--threads", type=int, default=1, help="torch threads per job")
     p.add_argument("--estimate", action="store_true", help="print the plan and its estimated duration, run nothing")
     p.add_argument("--own-models", action="store_true",
@@ -305,6 +308,10 @@ def main(argv=None) -> int:
     budget = QUICK if args.quick else Budget()
     if args.steps:
         budget = replace(budget, max_steps=args.steps)
+    if args.physics_weight is not None:
+        if not args.physics_weight >= 0:
+            p.error(f"--physics-weight: expected a number >= 0, got {args.physics_weight}")
+        budget = replace(budget, physics_weight=args.physics_weight)
     sub = "quick" if args.quick else ""
     out = Path(args.out or (f"data/bench/{sub}/results.md" if sub else "docs/results.md"))
     img = Path(args.img or (out.parent / "img" if sub else "docs/img"))

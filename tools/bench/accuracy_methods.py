@@ -231,8 +231,11 @@ def run_ridge_res(fd, seed, env):
 def train_config(env: Env, seed: int, **kw) -> TrainConfig:
     """The bench budget as a TrainConfig (fields the library no longer has are left out)."""
     b = env.budget
-    kw = {"max_steps": b.max_steps, "eval_every": b.eval_every, "patience": b.patience, "batch": b.batch,
-          "min_delta_rel": b.min_delta_rel, "max_minutes": math.inf, "seed": seed, **kw}
+    base = {"max_steps": b.max_steps, "eval_every": b.eval_every, "patience": b.patience, "batch": b.batch,
+            "min_delta_rel": b.min_delta_rel, "max_minutes": math.inf, "seed": seed}
+    if b.physics_weight is not None:  # --physics-weight; a method's own value (the data-only MLP's 0) stays
+        base["physics_weight"] = b.physics_weight
+    kw = {**base, **kw}
     fields = TrainConfig.__dataclass_fields__
     return TrainConfig(**{k: v for k, v in kw.items() if k in fields})
 

@@ -98,6 +98,7 @@ class Budget:
     test_segments: int = 0  # 0 = every test segment; --quick: the first few per vehicle
     ensemble: int = 5
     mc_samples: int = 32
+    physics_weight: float | None = None  # the physics term's weight of every PINN method; None: TrainConfig's
 
 
 @dataclass(frozen=True)

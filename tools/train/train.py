@@ -40,7 +40,7 @@ class TrainConfig:
     min_delta_rel: float = 0.0  # an improvement smaller than this share of the val RMSE does not reset patience
     lr_patience: int = 3  # evaluations without val improvement -> LR / 2
     min_lr: float = 1e-4
-    physics_weight: float = 0.1  # chosen on val (docs/model.md): 1 held the model near the physics
+    physics_weight: float = 0.01  # chosen on val (docs/model.md): 1 and 0.1 held the passenger cars near the physics
     physics_sigma: str = "learned"  # "learned" | "empirical" | a number in N (all corners and the sum)
     sigma_data: float = 5.0
     kl_weight: float = 1.0
