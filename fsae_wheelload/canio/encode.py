@@ -114,19 +114,26 @@ def _quantise(sl: SignalLayout, v: float, lo: float, hi: float, stats: EncodeSta
     return min(max(raw, sl.raw_min), sl.raw_max)
 
 
-def _pack(lay: MessageLayout, raws: Sequence[int]) -> bytes:
-    le = 0
-    be = 0
-    for sl, raw in zip(lay.signals, raws):
+def _words(signals: Sequence[SignalLayout], raws: Sequence[int], le: int = 0, be: int = 0) -> tuple[int, int]:
+    """OR each raw value into the frame read as one little-endian / big-endian word."""
+    for sl, raw in zip(signals, raws):
         bits = (raw & sl.mask) << sl.shift
         if sl.big_endian:
             be |= bits
         else:
             le |= bits
-    out = le.to_bytes(lay.length, "little")
+    return le, be
+
+
+def _frame_bytes(length: int, le: int, be: int) -> bytes:
+    out = le.to_bytes(length, "little")
     if be:
-        out = bytes(a | b for a, b in zip(out, be.to_bytes(lay.length, "big")))
+        out = bytes(a | b for a, b in zip(out, be.to_bytes(length, "big")))
     return out
+
+
+def _pack(lay: MessageLayout, raws: Sequence[int]) -> bytes:
+    return _frame_bytes(lay.length, *_words(lay.signals, raws))
 
 
 # ---------------------------------------------------------------- estimator outputs
@@ -180,6 +187,14 @@ class OutputEncoder:
             m: [_quantise(sl, math.nan, *r, None) for sl, r in zip(lay.signals, self._ranges[m])]
             for m, lay in self._lay.items()
         }
+        # Per corner message: the words of the signals nobody sets, packed once, and the four corner
+        # signals with their ranges (the per-trigger path packs only those four).
+        self._corner_plan: dict[str, tuple[MessageLayout, int, int, tuple]] = {}
+        for m in (self.ESTIMATE, self.SIGMA):
+            lay, order = self._lay[m], self._order[m]
+            rest = [i for i in range(len(lay.signals)) if i not in order]
+            le0, be0 = _words([lay.signals[i] for i in rest], [self._defaults[m][i] for i in rest])
+            self._corner_plan[m] = (lay, le0, be0, tuple((lay.signals[i], *self._ranges[m][i]) for i in order))
         self.alive_counter = 0  # value the next status frame carries
         self.stats = EncodeStats()
         # Optional: DamperZeroOffsets (self-calibration); a team DBC without it just never sends it.
@@ -204,13 +219,14 @@ class OutputEncoder:
         )
 
     def _corner_frame(self, mname: str, values: Any, timestamp: float | None) -> can.Message:
-        lay = self._lay[mname]
-        vals = _four(values)
-        raws = list(self._defaults[mname])
-        rng = self._ranges[mname]
-        for k, i in enumerate(self._order[mname]):
-            raws[i] = _quantise(lay.signals[i], vals[k], *rng[i], self.stats)
-        return self._message(lay, _pack(lay, raws), timestamp)
+        lay, le, be, plan = self._corner_plan[mname]
+        # a float array of 4 (the estimator's row): its floats as they are; anything else through _four
+        vals = values.tolist() if type(values) is np.ndarray and values.shape == (4,) and values.dtype.kind == "f" \
+            else _four(values)
+        st = self.stats
+        le, be = _words([p[0] for p in plan], [_quantise(sl, v, lo, hi, st) for v, (sl, lo, hi) in zip(vals, plan)],
+                        le, be)
+        return self._message(lay, _frame_bytes(lay.length, le, be), timestamp)
 
     # -- public ---------------------------------------------------------
     def estimate(self, fz_n: Any, timestamp: float | None = None) -> can.Message:
