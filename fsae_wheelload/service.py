@@ -63,6 +63,7 @@ from .window_assembler import WindowAssembler
 
 __all__ = ["EstimatorService", "RateLimitedLog", "ServiceConfig", "ServiceListener", "ServiceStats", "make_bus_factory"]
 
+_MODE_NAMES = {int(m): m.name for m in EstimatorMode}  # mode value -> name, without an enum call per trigger
 log = logging.getLogger(__name__)
 
 
@@ -373,7 +374,7 @@ class EstimatorService:
         st.inference_us_last = us
         st.inference_us_max = max(st.inference_us_max, us)
         mode = int(res.mode[0])
-        st.mode_counts[EstimatorMode(mode).name] += 1
+        st.mode_counts[_MODE_NAMES[mode]] += 1
         st.estimates += 1
         bits = int(res.stale_bits[0])
         self._last_mode, self._last_bits = mode, bits
