@@ -117,23 +117,29 @@ class WindowAssembler:
         return [g(n, _NAN) for n in names]
 
     def window(self, t: float | None = None) -> SensorWindow:
-        """The window at the latest damper sample (or at time ``t``, fixed-rate mode)."""
-        v = self.values.get
-        x_a = np.array([v("rack", _NAN)])
-        accel = np.array([self._held(ACCEL_CHANNELS)])
-        x_d = np.array([self._x])
-        v_d = np.array([self._v])
-        now = (x_a[0],) + self._x + self._v + tuple(accel[0])
-        prev = np.array([now if self._prev is None else self._prev])
+        """The window at the latest damper sample (or at time ``t``, fixed-rate mode).
+
+        Once per trigger: every value goes into one float row, and the window's fields are views of it
+        (one array allocation instead of one per field)."""
+        g = self.values.get
+        x, v = self._x, self._v
+        now = (g("rack", _NAN),) + x + v + (g("accel_x", _NAN), g("accel_y", _NAN), g("accel_z", _NAN))
+        prev = now if self._prev is None else self._prev
+        tt = self.last_trigger_t if t is None else float(t)
+        flat = [*now, *prev, tt, g("steer_wheel", _NAN), g("speed", _NAN), self.clock.lag_s]
+        flat += [g(n, _NAN) for n in _ROW_CHANNELS]
+        row = np.array(flat)[None, :]  # (1, 49)
         truth = None
         if all(c in self.values for c in TRUTH_CHANNELS):
             truth = np.array([self._held(TRUTH_CHANNELS)])
-        tt = self.last_trigger_t if t is None else float(t)
-        assert prev.shape == (1, DPC_DIM)
         return SensorWindow(
-            t=np.array([tt]), x_d=x_d, v_d=v_d, x_a=x_a, steer_wheel=np.array([v("steer_wheel", _NAN)]),
-            accel=accel, gyro=np.array([self._held(GYRO_CHANNELS)]), speed=np.array([v("speed", _NAN)]),
-            wheel_speed=np.array([self._held(WHEEL_SPEED_CHANNELS)]),
-            upright_accel=np.array([self._held(UPRIGHT_CHANNELS)]), dpc_prev=prev, fz_true=truth,
+            t=row[0, 24:25], x_d=row[:, 1:5], v_d=row[:, 5:9], x_a=row[0, 0:1], steer_wheel=row[0, 25:26],
+            accel=row[:, 9:12], gyro=row[:, 28:31], speed=row[0, 26:27], wheel_speed=row[:, 31:35],
+            upright_accel=row[:, 35:39], dpc_prev=row[:, 12:24], fz_true=truth,
             run_index=np.array([max(self.run_index, 0)]), time_gap=np.array([self.time_gap]),
-            clock_lag=np.array([self.clock.lag_s]))
+            clock_lag=row[0, 27:28])
+
+
+# `window`'s row after [x_t (DPC_DIM), x_{t-1} (DPC_DIM), t, steer_wheel, speed, clock lag]: gyro, wheel speeds, uprights.
+_ROW_CHANNELS = GYRO_CHANNELS + WHEEL_SPEED_CHANNELS + UPRIGHT_CHANNELS
+assert DPC_DIM == 12  # the row layout above: x_t at 0:12 (x_a, x_d, v_d, accel), x_{t-1} at 12:24
