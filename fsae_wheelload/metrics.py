@@ -61,12 +61,22 @@ def max_error_mean_over_segments(est: np.ndarray, true: np.ndarray,
     return _mean(mx, good)
 
 
+def _inside(est: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(1.0 where truth is inside the central 95 % interval, rows where all three are finite)."""
+    return (np.abs(true - est) <= Z95 * sigma).astype(float), _mask(est, sigma, true)
+
+
+def _nll(est: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(Gaussian NLL per sample [nats], rows where it is defined: all finite and sigma > 0)."""
+    ok = _mask(est, sigma, true) & (sigma > 0)
+    s = np.where(ok, sigma, 1.0)
+    return 0.5 * np.log(2 * np.pi * s**2) + 0.5 * ((true - est) / s) ** 2, ok
+
+
 def coverage_95(est: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Fraction of truth inside the central 95 % predictive interval."""
     est, sigma, true = (np.asarray(a, float) for a in (est, sigma, true))
-    ok = _mask(est, sigma, true)
-    inside = np.abs(true - est) <= Z95 * sigma
-    return _mean(inside.astype(float), ok)
+    return _mean(*_inside(est, sigma, true))
 
 
 def mean_sigma(sigma: np.ndarray, true: np.ndarray | None = None) -> np.ndarray:
@@ -79,10 +89,7 @@ def mean_sigma(sigma: np.ndarray, true: np.ndarray | None = None) -> np.ndarray:
 def gaussian_nll(est: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> np.ndarray:
     """Gaussian negative log-likelihood per sample (nats), mean per corner."""
     est, sigma, true = (np.asarray(a, float) for a in (est, sigma, true))
-    ok = _mask(est, sigma, true) & (sigma > 0)
-    s = np.where(ok, sigma, 1.0)
-    nll = 0.5 * np.log(2 * np.pi * s**2) + 0.5 * ((true - est) / s) ** 2
-    return _mean(nll, ok)
+    return _mean(*_nll(est, sigma, true))
 
 
 def binned_rmse(x: np.ndarray, est: np.ndarray, true: np.ndarray, edges: np.ndarray
@@ -156,17 +163,11 @@ class ErrorSums:
 
         ok_e = _mask(est, true)
         err = est - true
-        ok_c = _mask(est, sigma, true)
-        ok_s = _mask(sigma, true)
-        ok_n = ok_c & (sigma > 0)
-        s = np.where(ok_n, sigma, 1.0)
-        nll = 0.5 * np.log(2 * np.pi * s**2) + 0.5 * ((true - est) / s) ** 2
-        ok_p = _mask(phys, true)
         n_e, se = total(err**2, ok_e)
-        n_c, inside = total((np.abs(true - est) <= Z95 * sigma).astype(float), ok_c)
-        n_s, sg = total(sigma, ok_s)
-        n_n, nl = total(nll, ok_n)
-        n_p, sp = total((phys - true) ** 2, ok_p)
+        n_c, inside = total(*_inside(est, sigma, true))
+        n_s, sg = total(sigma, _mask(sigma, true))
+        n_n, nl = total(*_nll(est, sigma, true))
+        n_p, sp = total((phys - true) ** 2, _mask(phys, true))
         mx = np.where(ok_e, np.abs(err), -np.inf).max(0, initial=-np.inf)[None, :]
         return ErrorSums(n_e, se, n_c, inside, n_s, sg, n_n, nl, n_p, sp, mx)
 

@@ -29,7 +29,8 @@ from .metrics import ErrorSums
 from .mode import EstimatorMode
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
-__all__ = ["INPUT_COLUMNS", "ReplayResult", "ReplayTotals", "metrics", "replay_arrays", "replay_logs", "row_validity", "write_csv"]
+__all__ = ["INPUT_COLUMNS", "ReplayResult", "ReplayTotals", "metrics", "replay_arrays", "replay_logs", "row_validity",
+           "write_csv"]
 
 # Rows per estimator call. Why not more: a 20 000-row batch's temporaries (the (N,4,42) table
 # lookup alone is 27 MB) are each mmap'ed, page-faulted in and unmapped again by the allocator;

@@ -53,12 +53,12 @@ from typing import Any, NamedTuple
 import numpy as np
 
 __all__ = [
+    "ACCEL_ORDER",
+    "ACCEL_SAMPLES",
     "DEFAULT_GAP_S",
     "DEFAULT_HOLD_S",
     "DEFAULT_MAX_DRIFT",
     "DEFAULT_PERIOD_S",
-    "ACCEL_ORDER",
-    "ACCEL_SAMPLES",
     "RATE_ORDER",
     "RATE_SAMPLES",
     "ClockRows",

@@ -25,7 +25,6 @@ import numpy as np
 from .canio.decode import DecodedFrame
 from .timebase import RATE_ORDER, DamperRateFilter, SampleClock, TimeBaseConfig
 from .window import (
-    ACCEL_CHANNELS,
     DPC_DIM,
     GYRO_CHANNELS,
     RATE_SAMPLES,
