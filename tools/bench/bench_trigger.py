@@ -1,6 +1,7 @@
 """The service's own cost per frame and per trigger, without a bus or other threads.
 
     python -m tools.bench.bench_trigger [--frames N] [--fused-alt OTHER_FUSED.onnx]
+    python -m tools.bench.bench_trigger --stages     # where a fused trigger's time goes, stage by stage
 
 Feeds the shipped demo log's frames straight into `EstimatorService.handle` (what the
 Notifier thread calls on a logger) and times each call: the latency floor of the live loop
@@ -15,6 +16,9 @@ graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says h
 triggers the fast path answered (the rest went down the reference path by the rule).
 --fused-alt adds a fourth service with another fused file for the same network (e.g. the
 previous export, kept aside) in the same rotation, to compare two graphs under one load.
+--stages times the fused service alone, each stage of a trigger wrapped with a timer (window,
+tracker status, self-calibration, the estimate and the graph inside it, encode): the profile
+behind the per-trigger figure, without cProfile's per-call overhead.
 """
 
 from __future__ import annotations
@@ -62,12 +66,63 @@ def executed_nodes(path) -> str:
     return f"{sum(ops.values())} nodes executed ({top}, ...)"
 
 
+STAGES = (("assembler", "window", "window assembly"), ("tracker", "status", "validity status"),
+          ("selfcal", "process", "self-calibration, before"), ("estimator", "estimate", "estimate (graph included)"),
+          ("graph", "run_row", "  of it: onnxruntime run_row"), ("selfcal", "drift", "self-calibration, drift"),
+          ("encoder", "encode", "encode (3 frames)"), ("svc", "_estimate_and_send", "estimate + encode + send"))
+
+
+def stages(msgs: list, warm: int) -> str:
+    """p50 / p99 of each stage of the fused service's triggers (STAGES), and of the whole trigger frame."""
+    est = build_estimator(VEHICLE)
+    if est.fused is None:
+        raise SystemExit(f"fused graph unavailable: {est.fused_reason}")
+    svc = EstimatorService(est, config=ServiceConfig(stats_interval_s=0))
+    for m in msgs[:warm]:
+        svc.handle(m)
+    owners = {"assembler": svc.assembler, "tracker": svc.tracker, "selfcal": svc.selfcal, "estimator": est,
+              "graph": est.fused, "encoder": svc.encoder, "svc": svc}
+    times: dict[str, list[float]] = {label: [] for _, _, label in STAGES}
+    pc = time.perf_counter
+
+    def timed(fn, acc):
+        def call(*a, **k):
+            t0 = pc()
+            try:
+                return fn(*a, **k)
+            finally:
+                acc.append(pc() - t0)
+        return call
+
+    for owner, name, label in STAGES:
+        obj = owners[owner]
+        setattr(obj, name, timed(getattr(obj, name), times[label]))  # an instance attribute shadows the method
+    trig_id = svc.db.get_message_by_name(svc.assembler.trigger).frame_id
+    trig: list[float] = []
+    for m in msgs[warm:]:
+        t0 = pc()
+        svc.handle(m)
+        if m.arbitration_id == trig_id:
+            trig.append(pc() - t0)
+    lines = [f"{'trigger frame, all of handle':>32}  {_stats(np.array(trig) * 1e6)}"]
+    lines += [f"{label:>32}  {_stats(np.array(v) * 1e6)}" for label, v in times.items() if v]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=30000)
     ap.add_argument("--block", type=int, default=1000, help="frames per service turn (the services alternate)")
     ap.add_argument("--fused-alt", default=None, help="another fused .onnx for the same network, timed alongside")
+    ap.add_argument("--stages", action="store_true", help="time each stage of the fused service's triggers, and stop")
     a = ap.parse_args(argv)
+    if a.stages:
+        msgs = list(can.LogReader(DEMO))[: a.frames]
+        print(f"{machine_line()}; {load_line()}")
+        print(f"demo log {DEMO}: fused service alone, {len(msgs) - len(msgs) // 10} frames timed after "
+              f"{len(msgs) // 10} warm-up frames; each stage wrapped with a timer (~0.3 us each)")
+        print(stages(msgs, len(msgs) // 10))
+        return 0
     fused = build_estimator(VEHICLE)
     if fused.model is None:
         raise SystemExit(f"no model: {fused.model_unavailable_reason}")
