@@ -79,8 +79,9 @@ DEFAULT_MAX_DRIFT = 1e-2
 # Tuned on val (tools/bench/tune_rate_filter.py; docs/physics.md has the table).
 RATE_SAMPLES = 19
 RATE_ORDER = 2
-# The damper acceleration (deriv 2) for the unsprung inertia without upright accelerometers,
-# tuned on val by tools/bench/tune_accel_filter.py (docs/physics.md has the table).
+# The damper acceleration (deriv 2): the FS car's val optimum for the unsprung inertia without upright
+# accelerometers (tools/bench/tune_accel_filter.py). No runtime path uses it: on noisy pots it does not
+# pay (docs/physics.md "Unsprung inertia without upright accelerometers").
 ACCEL_SAMPLES = 15
 ACCEL_ORDER = 3
 

@@ -189,12 +189,13 @@ class OutputEncoder:
         }
         # Per corner message: the words of the signals nobody sets, packed once, and the four corner
         # signals with their ranges (the per-trigger path packs only those four).
-        self._corner_plan: dict[str, tuple[MessageLayout, int, int, tuple]] = {}
+        self._corner_plan: dict[str, tuple[MessageLayout, int, int, tuple, tuple]] = {}
         for m in (self.ESTIMATE, self.SIGMA):
             lay, order = self._lay[m], self._order[m]
             rest = [i for i in range(len(lay.signals)) if i not in order]
             le0, be0 = _words([lay.signals[i] for i in rest], [self._defaults[m][i] for i in rest])
-            self._corner_plan[m] = (lay, le0, be0, tuple((lay.signals[i], *self._ranges[m][i]) for i in order))
+            self._corner_plan[m] = (lay, le0, be0, tuple(lay.signals[i] for i in order),
+                                    tuple((lay.signals[i], *self._ranges[m][i]) for i in order))
         self.alive_counter = 0  # value the next status frame carries
         self.stats = EncodeStats()
         # Optional: DamperZeroOffsets (self-calibration); a team DBC without it just never sends it.
@@ -219,13 +220,12 @@ class OutputEncoder:
         )
 
     def _corner_frame(self, mname: str, values: Any, timestamp: float | None) -> can.Message:
-        lay, le, be, plan = self._corner_plan[mname]
+        lay, le, be, signals, plan = self._corner_plan[mname]
         # a float array of 4 (the estimator's row): its floats as they are; anything else through _four
         vals = values.tolist() if type(values) is np.ndarray and values.shape == (4,) and values.dtype.kind == "f" \
             else _four(values)
         st = self.stats
-        le, be = _words([p[0] for p in plan], [_quantise(sl, v, lo, hi, st) for v, (sl, lo, hi) in zip(vals, plan)],
-                        le, be)
+        le, be = _words(signals, [_quantise(sl, v, lo, hi, st) for v, (sl, lo, hi) in zip(vals, plan)], le, be)
         return self._message(lay, _frame_bytes(lay.length, le, be), timestamp)
 
     # -- public ---------------------------------------------------------
