@@ -408,3 +408,25 @@ def test_still_rows_twin(rt_estimator, static):
     rows = [cal._still(*r) for r in zip(win.speed.tolist(), win.wheel_speed.tolist(), win.accel.tolist(),
                                         win.gyro.tolist(), win.v_d.tolist(), win.x_d.tolist())]
     assert vec.any() and not vec.all() and np.array_equal(vec, rows)
+
+
+def test_static_figures_of_the_docs():
+    """`python -m tools.bench.selfcal --static-figures` (docs/physics.md): a pot read 1 mm long raises its
+    own corner and lowers the other wheel of its axle only (the bar), and the heave is the row's sum."""
+    import re
+
+    from tools.bench.selfcal import static_figures
+
+    out = static_figures()
+    rows = {m.group(1): [float(x) for x in m.group(2).split()]
+            for m in re.finditer(r"pot (FL|FR|RL|RR):\s+(.+)", out)}
+    assert set(rows) == {"FL", "FR", "RL", "RR"}
+    for i, c in enumerate(("FL", "FR", "RL", "RR")):
+        d = rows[c]
+        mate = i ^ 1  # the other wheel of the axle
+        assert d[i] > 50.0 and d[mate] < -20.0
+        assert all(abs(d[j]) < 0.5 for j in range(4) if j not in (i, mate))
+    heave = [float(x) for x in re.search(r"per 1 mm \[N\]: (.+)", out).group(1).split()]
+    assert heave == pytest.approx([sum(rows[c]) for c in ("FL", "FR", "RL", "RR")], abs=0.11)
+    sig = [float(x) for x in re.search(r"sigma of each offset \[mm\]: (.+)", out).group(1).split()]
+    assert all(0.0 < s < 1.0 for s in sig) and "status ACTIVE" in out
