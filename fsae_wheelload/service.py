@@ -84,6 +84,13 @@ class ServiceConfig:
     # long. 0.5 ms keeps the estimator's wait below its own cost (p99 3.2 -> 1.9 ms in
     # tools/bench/bench_latency at 500 Hz). Process-wide; None leaves it alone.
     gil_switch_interval_s: float | None = 0.0005
+    # The receive thread waits in the interface's recv (select) between frames, and the core
+    # idles: a virtual CPU that halts, or a core that drops into a C-state, comes back with cold
+    # caches, and a trigger after an idle gap costs ~1.4x at p50 and ~3x at p99 (docs/runtime.md
+    # "Busy polling"). True: recv(timeout=0) in a loop, the core stays busy (100 % of one core; for
+    # a logger that gives the service a core of its own). The supervisor still gets the GIL
+    # every gil_switch_interval_s.
+    busy_poll: bool = False
     # Trigger mode: status with bit 0 while no trigger is handled for the Dampers stale timeout,
     # every watchdog_period_s (None: EstimatorStatus's GenMsgCycleTime from the DBC, else Dampers',
     # else 10 ms). 0 disables it.
@@ -440,7 +447,7 @@ class EstimatorService:
             raise RuntimeError("EstimatorService.run needs a bus_factory")
         try:
             self.bus = self.bus_factory()
-            self.notifier = can.Notifier(self.bus, [self.listener], timeout=0.1)
+            self.notifier = can.Notifier(self.bus, [self.listener], timeout=0.0 if self.config.busy_poll else 0.1)
         except Exception as e:  # noqa: BLE001 - interface missing, device down, server not up yet
             self.stats.connect_failures += 1
             self.rlog("connect", f"cannot open the CAN bus ({type(e).__name__}: {e}); retrying")

@@ -14,11 +14,13 @@ pytest.importorskip("msgpack", reason="msgpack is not installed (dev extra; pyth
 from tools.bench.bench_live import run_one
 
 
-def test_service_over_udp_multicast(rt_db, tmp_path):
-    # half speed (250 Hz Dampers) and no deadline: this checks the plumbing, not a loaded CI box's speed
-    r = run_one(speed=0.5, physics_only=True, seconds=3.0, warmup=0.5,
-                service_args=["--deadline-ms", "1e6"], workdir=str(tmp_path))
-    assert r.backend == "physics"
+@pytest.mark.parametrize("poll", ["wait", "busy"])
+def test_service_over_udp_multicast(rt_db, tmp_path, poll):
+    # half speed (250 Hz Dampers) and no deadline: this checks the plumbing, not a loaded CI box's speed;
+    # "busy": the receive thread polls recv(0) without sleeping (--busy-poll) and must lose nothing either
+    args = ["--deadline-ms", "1e6"] + (["--busy-poll"] if poll == "busy" else [])
+    r = run_one(speed=0.5, physics_only=True, seconds=3.0, warmup=0.5, service_args=args, workdir=str(tmp_path))
+    assert r.backend == "physics" and r.poll == poll
     assert r.n_dampers >= 500  # ~2.5 s counted at 250 Hz
     # every Dampers frame answered; UDP drops datagrams when a starved service's socket buffer fills
     # (seen at load average 12 on 2 cores): allow 10 %

@@ -34,6 +34,9 @@ def add_subparser(subparsers) -> None:
     p.add_argument("--duration", type=positive_float, help="stop after this many seconds")
     p.add_argument("--deadline-ms", type=positive_float, default=4.0,
                    help="skip (count dropped) triggers later than this")
+    p.add_argument("--busy-poll", action="store_true",
+                   help="poll the bus without sleeping (keeps one core busy and its caches warm: lower latency "
+                        "on a core given to the service; docs/runtime.md)")
     add_selfcal_args(p, "JSON file: damper zero offsets loaded at start and saved after every standstill calibration")
     p.add_argument("--json", action="store_true", help="final service statistics as one JSON object on stdout")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging on stderr")
@@ -52,7 +55,8 @@ def do_run(a: argparse.Namespace) -> int:
         raise UsageError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
     est = build_estimator_from_args(a, strict_model=False)
-    cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3, selfcal=selfcal_config(a),
+    cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3, busy_poll=a.busy_poll,
+                        selfcal=selfcal_config(a),
                         selfcal_state_path=str(a.selfcal_state) if a.selfcal_state else None)
     svc = EstimatorService(est, make_bus_factory(a.interface, a.channel, a.bitrate), config=cfg)
 

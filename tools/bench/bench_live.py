@@ -1,6 +1,6 @@
 """Cross-process live latency: feeder, service and recorder in three processes over UDP multicast.
 
-    python -m tools.bench.bench_live [--seconds 8] [--speeds 1 2] [--backends physics model]
+    python -m tools.bench.bench_live [--seconds 8] [--speeds 1 2] [--backends physics model] [--poll wait busy]
 
 * **feeder**: plays the shipped demo log (models/fs_car/demo/autocross_demo.blf: Dampers 500 Hz
   plus its other sensor frames and the wheel-force transducer, ~3 000 frames/s) onto python-can's
@@ -8,6 +8,9 @@
   with ``--background`` frames/s of unrelated IDs;
 * **service**: ``python -m fsae_wheelload.cli run --interface udp_multicast`` in its own process,
   exactly as deployed (its default deadline and settings), physics-only or with the shipped model;
+  ``--poll wait`` is the default receive loop (the thread sleeps in recv between frames),
+  ``--poll busy`` adds ``--busy-poll`` (recv(0) in a loop: one core kept busy, its caches warm;
+  the CPU column then counts the spinning too);
 * **recorder**: receives everything (raw datagrams, kernel receive stamps, python-can's own
   unpacking), writes it to an .npz for this process to evaluate.
 
@@ -224,6 +227,7 @@ class LiveResult:
     service_summary: str
     load_avg: float
     status_frames: list[bytes]  # every status frame in arrival order (for tests)
+    poll: str = "wait"  # the service's receive loop: "wait" (default) or "busy" (--busy-poll)
 
     @property
     def shed(self) -> int:
@@ -237,9 +241,10 @@ class LiveResult:
         lat = self.lat_us
         pct = (lambda q: f"{np.percentile(lat, q):8.0f}") if lat.size else (lambda q: "     nan")
         mx = f"{lat.max():8.0f}" if lat.size else "     nan"
-        return (f"{self.damper_hz:6.0f} Hz  {self.backend:>14}  n={self.n_dampers:5d}  p50 {pct(50)} us  "
+        cpu = "(spins)" if self.poll == "busy" else "us/trigger"
+        return (f"{self.damper_hz:6.0f} Hz  {self.backend:>14}  {self.poll:>4} poll  n={self.n_dampers:5d}  p50 {pct(50)} us  "
                 f"p99 {pct(99)} us  max {mx} us  shed {self.shed:5d} ({100 * self.shed / max(self.n_dampers, 1):5.1f} %)"
-                f"  lost {self.lost:4d}  CPU {self.cpu_us_per_trigger:6.0f} us/trigger  "
+                f"  lost {self.lost:4d}  CPU {self.cpu_us_per_trigger:6.0f} {cpu}  "
                 f"load {self.load_avg:.2f}")
 
 
@@ -263,6 +268,7 @@ def run_one(speed: float, physics_only: bool, seconds: float, warmup: float = 1.
     err = str(tmp / f"service_{port}.log")
     me = [sys.executable, "-m", "tools.bench.bench_live"]
     rec = subprocess.Popen(me + ["--role", "recorder", "--port", str(port), "--out", out], cwd=REPO)
+    poll = "busy" if "--busy-poll" in (service_args or []) else "wait"
     svc = start_service(port, physics_only, service_args, err)
     procs = [rec, svc]
     try:
@@ -320,7 +326,7 @@ def run_one(speed: float, physics_only: bool, seconds: float, warmup: float = 1.
                       lat_us=lat, cpu_us_per_trigger=(cpu1 - cpu0) / max(n, 1) * 1e6,
                       watchdog_frames=int(watchdog.sum()), tx_packets=tx,
                       service_summary=summary[-1] if summary else "", load_avg=load,
-                      status_frames=[bytes(b) for b in st_data])
+                      status_frames=[bytes(b) for b in st_data], poll=poll)
 
 
 def main() -> None:
@@ -328,6 +334,8 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=8.0, help="wall seconds of play per run")
     ap.add_argument("--speeds", type=float, nargs="+", default=[1.0, 2.0], help="x real time (1: 500 Hz Dampers)")
     ap.add_argument("--backends", nargs="+", default=["physics", "model"], choices=["physics", "model"])
+    ap.add_argument("--poll", nargs="+", default=["wait", "busy"], choices=["wait", "busy"],
+                    help="the service's receive loop: its default (wait) and/or --busy-poll (busy)")
     ap.add_argument("--background", type=float, default=0.0, help="extra unrelated frames/s")
     ap.add_argument("--warmup", type=float, default=1.0, help="seconds at the start of each run not counted")
     ap.add_argument("--service-arg", action="append", default=[], help="extra `fsae-wheelload run` argument")
@@ -348,13 +356,14 @@ def main() -> None:
           f"({a.warmup:g} s warm-up not counted), background {a.background:g} frames/s, "
           f"udp_multicast {GROUP} TTL 0")
     args = [x for s in a.service_arg for x in re.split(r"\s+", s.strip()) if x]
-    for backend in a.backends:
-        for speed in a.speeds:
-            r = run_one(speed, backend == "physics", a.seconds, a.warmup, a.background, args)
-            print(r.line(), flush=True)
-            print(f"    service: {r.service_summary}", flush=True)
-            print(f"    watchdog status frames {r.watchdog_frames}, non-loopback TX packets during the run "
-                  f"{r.tx_packets}", flush=True)
+    runs = [(b, s, p) for b in a.backends for s in a.speeds for p in a.poll]
+    for backend, speed, poll in runs:
+        extra = args + (["--busy-poll"] if poll == "busy" and "--busy-poll" not in args else [])
+        r = run_one(speed, backend == "physics", a.seconds, a.warmup, a.background, extra)
+        print(r.line(), flush=True)
+        print(f"    service: {r.service_summary}", flush=True)
+        print(f"    watchdog status frames {r.watchdog_frames}, non-loopback TX packets during the run "
+              f"{r.tx_packets}", flush=True)
 
 
 if __name__ == "__main__":
