@@ -156,6 +156,55 @@ def test_export_parity_torch_vs_ort(onnx_file):
     assert np.std(got[2], axis=0).max() > 1.0  # the noise inputs matter (nothing was optimised away)
 
 
+@pytest.mark.parametrize("kw", [{}, {"dpc": False}, {"bayes": False}, {"dropout": "standard"}, {"dropout": "none"},
+                                {"aleatoric": False}, {"residual": False}, {"feature_mask": tuple(i % 5 != 2 for i in range(F))}])
+def test_lean_head_equals_predictive_head(kw):
+    """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
+    reference head's maths: every output, every model variant the bench trains, rows far outside the
+    envelope, absent groups whose features hold garbage, non-trivial envelope and calibration."""
+    from tools.train.lean_head import LeanHead
+    from tools.train.network import PredictiveHead
+
+    net = _net(**kw)
+    rng = np.random.default_rng(5)
+    n = net.norm
+    n.feat_mean, n.feat_std = list(rng.normal(0, 3, F)), list(rng.uniform(0.5, 4.0, F))
+    n.env_lo, n.env_hi = list(rng.uniform(-3.0, -1.0, F)), list(rng.uniform(1.0, 3.0, F))
+    n.dpc_mean, n.dpc_std = list(rng.normal(0, 2, DPC_DIM)), list(rng.uniform(0.5, 2.0, DPC_DIM))
+    n.ddpc_std, n.res_scale = list(rng.uniform(0.1, 1.0, DPC_DIM)), list(rng.uniform(50, 150, 4))
+    n.out_offset, n.cal_model, n.cal_phys = list(rng.uniform(200, 900, 4)), [1.2, 0.9, 1.1, 1.3], [1.1, 1.0, 0.8, 1.4]
+    net = _rebuilt(net, n)
+    b, k = 40, 7
+    inp = _inputs(b, seed=9)
+    z = inp["history"] * 0.3
+    z[:12] *= 6.0  # these rows reach past the envelope by various amounts
+    hist = np.array(n.feat_mean) + np.array(n.feat_std) * z
+    hist[3, 1, 7] += 60.0  # far outside the envelope
+    inp["history"] = hist
+    t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
+    noise = t(rng.normal(size=(k, b, net.n_noise)))
+    wnoise = t(rng.normal(size=(k, b, net.n_out)))
+    args = (t(inp["history"]), t(inp["dpc_now"]), t(inp["dpc_prev"]), t(inp["fz_phys"]), t(inp["mask"]), noise,
+            wnoise if net.cfg.bayes else None)
+    with torch.no_grad():
+        ref = PredictiveHead(net).eval()(*args)
+        got = LeanHead(net).eval()(*args)
+    w = ref[4]
+    assert float(w.max()) == 1.0 and bool(((w > 0) & (w < 1)).any()) and float((w == 0).float().mean()) > 0.1
+    for name, a, g in zip(("mean", "sigma", "samples", "envelope", "blend"), ref, got):
+        assert a.shape == g.shape, name
+        scale = float(a.abs().max()) + 1.0
+        assert float((a - g).abs().max()) <= 1e-5 * scale, (name, float((a - g).abs().max()))
+
+
+def _rebuilt(net: DamperBPINN, norm: Normalisation) -> DamperBPINN:
+    """The same weights under a new normalisation (the buffers are built from it)."""
+    new = DamperBPINN(net.cfg, norm)
+    new.load_state_dict({k: v for k, v in net.state_dict().items() if k in dict(new.named_parameters())},
+                        strict=False)
+    return new.eval()
+
+
 def test_metadata_present(onnx_file, vehicle_lut):
     _, p = onnx_file
     meta = read_metadata(p)

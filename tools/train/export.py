@@ -27,6 +27,7 @@ from fsae_wheelload import features as feat
 from fsae_wheelload.onnx_model import MODEL_FORMAT_VERSION, NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.sensor_set import DEFAULT, MASK_GROUPS, SensorSet
 
+from .lean_head import LeanHead
 from .network import DamperBPINN, PredictiveHead
 
 OPSET = 17
@@ -40,7 +41,7 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
     """Write the graph + metadata; same weights and arguments -> the same bytes (no clock in it)."""
     path = Path(path)
     net = net.eval()
-    head = PredictiveHead(net).eval()
+    head = LeanHead(net).eval()  # PredictiveHead's maths in fewer nodes (tests/test_model.py: parity)
     b, k = 3, 2
     nl = len(net.cfg.lags)
     args = (torch.zeros(b, nl, net.cfg.n_features), torch.zeros(b, net.cfg.dpc_dim), torch.zeros(b, net.cfg.dpc_dim),
