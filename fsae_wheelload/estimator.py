@@ -205,6 +205,15 @@ class Estimator:
         self._mask_base = np.array([[0.0 if self.sensor_set.status(g) == "absent" else 1.0
                                      for g in S.MASK_GROUPS]], np.float32)
         self._required_groups = [j for j, g in enumerate(S.MASK_GROUPS) if self.sensor_set.status(g) == "required"]
+        # Without a model: the physics-only graph beside the vehicle file (fsae_wheelload.fused.FusedPhysics) for
+        # the live row, so the fallback is not the slowest mode; False (fused=False) = the reference path.
+        self.phys_graph, self.phys_graph_reason = (None, "disabled") if fused is False else (
+            (None, "a model is loaded") if self.model is not None else _find_physics_graph(vehicle, lut))
+        lacking = [c for c in _RULE_CHANNELS if c not in self.sensor_set.channels]
+        if self.phys_graph is not None and lacking:
+            self.phys_graph, self.phys_graph_reason = None, f"the sensor set lacks {', '.join(sorted(lacking))}"
+        self.phys_graph_rows = 0  # triggers answered by the physics-only graph
+        self.phys_graph_errors = 0
 
     def reset(self) -> None:
         """Start a new contiguous run (a new log, a gap): the model's history restarts."""
@@ -276,21 +285,7 @@ class Estimator:
         if f.ring is not h.ring:  # another estimator's ring was bound to this graph (a shared FusedGraph)
             f.bind_ring(h.ring)
         h.lag_index_into(f.lag_idx[0])
-        if status is None or not status.invalid_channels:
-            f.mask[:] = self._mask_base
-        else:  # sensor_set.presence: a group the tracker flags is absent (the graph adds the finiteness test)
-            f.mask[:] = 0.0
-            for j, chans in self._mask_groups:
-                f.mask[0, j] = 0.0 if status.invalid_channels & chans else 1.0
-        b = f.sensors[0]
-        b[0:4] = w.x_d[0]
-        b[4:8] = w.v_d[0]
-        b[8] = w.x_a[0]
-        b[9:12] = w.accel[0]
-        b[12:15] = w.gyro[0]
-        b[15] = w.speed[0]
-        b[16:20] = w.upright_accel[0]
-        b[20:24] = w.wheel_speed[0]
+        b = self._fill_row(f.sensors, f.mask, w, status)
         f.dpc_prev[0] = w.dpc_prev[0]
         try:
             out = f.run_row()
@@ -322,6 +317,66 @@ class Estimator:
             bits |= int(StatusBits.TIME_GAP)
         return EstimateResult(np.array([mu]), np.array([sd]), np.array([_MODE_MODEL]), np.array([bits]),
                               out["fz_phys"].astype(np.float64), self.backend_name, w.t)
+
+    def _fill_row(self, sensors: np.ndarray, mask: np.ndarray, w: SensorWindow, status: ValidityStatus | None
+                  ) -> np.ndarray:
+        """Write one window row into a graph's ``sensors`` (fused.SENSOR_NAMES order) and ``mask`` buffers
+        (`sensor_set.presence` less its finiteness test, which the graph does); returns the sensor row."""
+        if status is None or not status.invalid_channels:
+            mask[:] = self._mask_base
+        else:  # a group the tracker flags is absent
+            mask[:] = 0.0
+            for j, chans in self._mask_groups:
+                mask[0, j] = 0.0 if status.invalid_channels & chans else 1.0
+        b = sensors[0]
+        b[0:4] = w.x_d[0]
+        b[4:8] = w.v_d[0]
+        b[8] = w.x_a[0]
+        b[9:12] = w.accel[0]
+        b[12:15] = w.gyro[0]
+        b[15] = w.speed[0]
+        b[16:20] = w.upright_accel[0]
+        b[20:24] = w.wheel_speed[0]
+        return b
+
+    def _estimate_physics_row(self, w: SensorWindow, status: ValidityStatus | None) -> EstimateResult | None:
+        """An estimator without a model, one live row by the physics-only graph, or None for the reference path.
+
+        Taken only where the rule's answer is PHYSICS_FALLBACK without a doubt: no rule channel invalid in
+        the tracker, dampers and rack finite and inside the table, IMU accel and gyro finite, finite Fz.
+        Then Fz = the graph's, sigma = the physics band, stale bits = the tracker's + MODEL (+ TIME_GAP),
+        as the reference path gives."""
+        if status is not None and not status.invalid_channels.isdisjoint(_RULE_CHANNELS):
+            return None
+        g = self.phys_graph
+        if not g.lock.acquire(blocking=False):
+            return None
+        try:
+            b = self._fill_row(g.sensors, g.mask, w, status)
+            lo, hi, alo, ahi = self._range
+            x = b[0:4].tolist()
+            if not (lo[0] <= x[0] <= hi[0] and lo[1] <= x[1] <= hi[1] and lo[2] <= x[2] <= hi[2]
+                    and lo[3] <= x[3] <= hi[3] and alo <= float(b[8]) <= ahi and math.isfinite(sum(b[9:15].tolist()))):
+                return None
+            try:
+                out = g.run_row()
+            except Exception as e:  # noqa: BLE001 - the reference path answers
+                self.phys_graph_errors += 1
+                self._log_model(f"physics graph {g.path} raised ({type(e).__name__}: {e}); reference path")
+                return None
+            fz = out["fz_phys"][0].tolist()
+            if not (out["in_range"][0].all() and math.isfinite(sum(fz))):
+                return None
+        finally:
+            g.lock.release()
+        floor, rel = self.physics.sigma_floor_n, self.physics.sigma_rel
+        bits = (0 if status is None else int(status.bitmask)) | int(StatusBits.MODEL)
+        if w.time_gap is not None and w.time_gap[0]:
+            bits |= int(StatusBits.TIME_GAP)
+        self.phys_graph_rows += 1
+        f = np.array([fz])
+        return EstimateResult(f, np.array([[floor + rel * abs(v) for v in fz]]), np.array([_MODE_PHYS]),
+                              np.array([bits]), f.copy(), self.backend_name, w.t)
 
     def _fused_batch(self, w: SensorWindow, mask: np.ndarray, chunk: int = 1024) -> dict[str, np.ndarray] | None:
         """FUSED_OUTPUTS for every row of ``w`` (chunks keep the K x rows activations in cache),
@@ -400,8 +455,12 @@ class Estimator:
                       ) -> EstimateResult:
         """`estimate` of rows of one contiguous run (the history continues from the last call)."""
         n = window.n
-        if n == 1 and self.fused is not None and self.model is not None and not isinstance(validity_status, RowValidity):
-            res = self._estimate_fused_row(window, validity_status)
+        if n == 1 and not isinstance(validity_status, RowValidity):
+            res = None
+            if self.fused is not None and self.model is not None:
+                res = self._estimate_fused_row(window, validity_status)
+            elif self.phys_graph is not None and self.model is None:
+                res = self._estimate_physics_row(window, validity_status)
             if res is not None:
                 return res
         window = S.apply(window, self.sensor_set)
@@ -544,7 +603,10 @@ class Estimator:
                 "model_unavailable_reason": self.model_unavailable_reason,
                 "fused": str(self.fused.path) if self.fused is not None else None, "fused_reason": self.fused_reason,
                 "fused_rows": self.fused_rows, "fused_batch_rows": self.fused_batch_rows,
-                "fused_errors": self.fused_errors}
+                "fused_errors": self.fused_errors,
+                "physics_graph": str(self.phys_graph.path) if self.phys_graph is not None else None,
+                "physics_graph_reason": self.phys_graph_reason, "physics_graph_rows": self.phys_graph_rows,
+                "physics_graph_errors": self.phys_graph_errors}
 
 
 def _find_fused(model: Backend | None, vehicle: Vehicle, lut: LookupTable) -> tuple[Any, str | None]:
@@ -566,6 +628,25 @@ def _find_fused(model: Backend | None, vehicle: Vehicle, lut: LookupTable) -> tu
         return FusedGraph(fp, vehicle, lut, network_path=path), None
     except Exception as e:  # noqa: BLE001 - ModelError or onnxruntime's own: never fatal, the reference path works
         log.warning("fused graph not used: %s", e)
+        return None, str(e)
+
+
+def _find_physics_graph(vehicle: Vehicle, lut: LookupTable) -> tuple[Any, str | None]:
+    """(FusedPhysics, None) for ``physics_fused.onnx`` beside the vehicle file, or (None, why not)."""
+    try:
+        from .fused import FusedPhysics, physics_fused_path
+    except ImportError as e:
+        return None, f"physics graph unavailable ({e})"
+    path = getattr(vehicle, "path", None)
+    if path is None:
+        return None, "no vehicle file"
+    fp = physics_fused_path(path)
+    if not fp.is_file():
+        return None, f"{fp} not found (export it: python -m tools.train.physics_graph --physics-only --vehicle {path})"
+    try:
+        return FusedPhysics(fp, vehicle, lut), None
+    except Exception as e:  # noqa: BLE001 - never fatal: the reference path works
+        log.warning("physics graph not used: %s", e)
         return None, str(e)
 
 

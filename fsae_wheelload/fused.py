@@ -49,12 +49,21 @@ SENSOR_NAMES: tuple[str, ...] = (
 N_SENSORS = len(SENSOR_NAMES)
 FUSED_INPUTS = ("sensors", "dpc_prev", "mask", "ring", "lag_idx")
 FUSED_OUTPUTS = ("fz_mean", "fz_sigma", "fz_phys", "in_range", "model_valid", "features", "presence", "blend")
+# The physics-only graph (an estimator without a model): the same physics, cut to its Fz and in-range flags.
+PHYSICS_FUSED_FILE = "physics_fused.onnx"
+PHYSICS_FUSED_INPUTS = ("sensors", "mask")
+PHYSICS_FUSED_OUTPUTS = ("fz_phys", "in_range")
 
 
 def fused_path(model_path: str | Path) -> Path:
     """``damper_b_pinn.onnx`` -> ``damper_b_pinn_fused.onnx`` (written beside it by the export)."""
     p = Path(model_path)
     return p.with_name(p.stem + "_fused" + p.suffix)
+
+
+def physics_fused_path(vehicle_path: str | Path) -> Path:
+    """The physics-only graph of a vehicle: ``physics_fused.onnx`` beside its vehicle file."""
+    return Path(vehicle_path).with_name(PHYSICS_FUSED_FILE)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -66,6 +75,75 @@ def sensor_rows(w) -> np.ndarray:
     return np.concatenate([w.x_d, w.v_d, w.x_a[:, None], w.accel, w.gyro, w.speed[:, None], w.upright_accel,
                            w.wheel_speed],
                           axis=1).astype(np.float64)
+
+
+def _check_meta(p: Path, meta: dict, vehicle, lut, need: tuple[str, ...], remake: str) -> None:
+    """The checks every fused file passes: its format, sensor layout, mask groups, vehicle and table."""
+    from .onnx_model import ModelError, lut_hash
+    from .sensor_set import MASK_GROUPS
+
+    need = ("fused_format_version", "sensor_names", "vehicle_hash", "lut_hash", "mask_groups") + need
+    missing = [k for k in need if k not in meta]
+    if missing:
+        raise ModelError(f"{p}: fused-graph metadata lacks {', '.join(missing)} (not a fused fsae-wheelload model?)")
+    if meta["fused_format_version"] != str(FUSED_FORMAT_VERSION):
+        raise ModelError(f"{p}: fused format {meta['fused_format_version']}, this runtime reads {FUSED_FORMAT_VERSION}"
+                         f": re-export it (`{remake}`)")
+    if tuple(json.loads(meta["sensor_names"])) != SENSOR_NAMES:
+        raise ModelError(f"{p}: sensor layout differs from this runtime's: re-export it (`{remake}`)")
+    if tuple(json.loads(meta["mask_groups"])) != MASK_GROUPS:
+        raise ModelError(f"{p}: presence-mask groups differ from this runtime's {MASK_GROUPS}: re-export it")
+    if meta["vehicle_hash"] != vehicle.file_hash:
+        raise ModelError(f"{p}: made for vehicle hash {meta['vehicle_hash']}, {vehicle.path} has {vehicle.file_hash}"
+                         f": re-export it (`{remake}`)")
+    if meta["lut_hash"] != lut_hash(lut):
+        raise ModelError(f"{p}: made with lookup-table hash {meta['lut_hash']}, the table has {lut_hash(lut)}"
+                         f": re-export it (`{remake}`)")
+
+
+class FusedPhysics:
+    """The physics-only graph (`physics_fused.onnx`) for an estimator without a model: ``run_row``
+    on preallocated buffers (``sensors`` (1, N_SENSORS) float64, ``mask`` (1, G) float32, written in
+    place by the caller) -> ``out`` {fz_phys (1, 4) float32, in_range (1, 4) bool}. ``lock`` as
+    `FusedGraph`. A file made for another vehicle, table or runtime raises `model.ModelError`."""
+
+    def __init__(self, path: str | Path, vehicle, lut, threads: int = 1):
+        import onnxruntime as ort
+
+        from .onnx_model import ModelError, _session
+        from .sensor_set import MASK_GROUPS
+
+        self.path = p = Path(path)
+        self.sess, meta = _session(p, threads)
+        self.meta = meta = dict(meta)
+        remake = f"python -m tools.train.physics_graph --physics-only --vehicle {vehicle.path}"
+        _check_meta(p, meta, vehicle, lut, ("physics_only",), remake)
+        inputs = tuple(i.name for i in self.sess.get_inputs())
+        outputs = tuple(o.name for o in self.sess.get_outputs())
+        if set(inputs) != set(PHYSICS_FUSED_INPUTS) or outputs != PHYSICS_FUSED_OUTPUTS:
+            raise ModelError(f"{p}: graph inputs {list(inputs)} / outputs {list(outputs)}, this runtime feeds "
+                             f"{list(PHYSICS_FUSED_INPUTS)} and reads {list(PHYSICS_FUSED_OUTPUTS)}")
+        self.sensors = np.zeros((1, N_SENSORS))
+        self.mask = np.zeros((1, len(MASK_GROUPS)), np.float32)
+        self.out = {"fz_phys": np.zeros((1, 4), np.float32), "in_range": np.zeros((1, 4), bool)}
+        b = self.sess.io_binding()
+        for n in PHYSICS_FUSED_INPUTS:
+            b.bind_cpu_input(n, getattr(self, n))
+        for n, a in self.out.items():
+            b.bind_ortvalue_output(n, ort.OrtValue.ortvalue_from_numpy(a))
+        self._binding = b
+        self.lock = threading.Lock()
+
+    def run_row(self) -> dict[str, np.ndarray]:
+        """One row from the bound buffers; the returned arrays are overwritten by the next call."""
+        self.sess.run_with_iobinding(self._binding)
+        return self.out
+
+    def run(self, sensors: np.ndarray, mask: np.ndarray) -> dict[str, np.ndarray]:
+        """Batch: (N, N_SENSORS) float64 and (N, G) float32 rows -> PHYSICS_FUSED_OUTPUTS."""
+        out = self.sess.run(None, {"sensors": np.ascontiguousarray(sensors, np.float64),
+                                   "mask": np.ascontiguousarray(mask, np.float32)})
+        return dict(zip(PHYSICS_FUSED_OUTPUTS, out))
 
 
 class FusedGraph:
@@ -84,32 +162,17 @@ class FusedGraph:
         import onnxruntime as ort
 
         from .features import FEATURE_NAMES, N_FEATURES
-        from .onnx_model import ModelError, _session, lut_hash
+        from .onnx_model import ModelError, _session
         from .sensor_set import MASK_GROUPS
         from .window import DPC_DIM
 
         self.path = p = Path(path)
         self.sess, meta = _session(p, threads)
         self.meta = meta = dict(meta)
-        need = ("fused_format_version", "sensor_names", "feature_names", "vehicle_hash", "lut_hash", "n_samples",
-                "history_lags", "mask_groups")
-        missing = [k for k in need if k not in meta]
-        if missing:
-            raise ModelError(f"{p}: fused-graph metadata lacks {', '.join(missing)} (not a fused fsae-wheelload model?)")
-        if meta["fused_format_version"] != str(FUSED_FORMAT_VERSION):
-            raise ModelError(f"{p}: fused format {meta['fused_format_version']}, this runtime reads {FUSED_FORMAT_VERSION}"
-                             f": re-export it (`python -m tools.train.physics_graph --model {network_path or '...'}`)")
-        if tuple(json.loads(meta["sensor_names"])) != SENSOR_NAMES:
-            raise ModelError(f"{p}: sensor layout differs from this runtime's: re-export it "
-                             f"(`python -m tools.train.physics_graph --model {network_path or '...'}`)")
+        remake = f"python -m tools.train.physics_graph --model {network_path or '...'}"
+        _check_meta(p, meta, vehicle, lut, ("feature_names", "n_samples", "history_lags"), remake)
         if tuple(json.loads(meta["feature_names"])) != FEATURE_NAMES:
             raise ModelError(f"{p}: feature names/order differ from this runtime: re-export it")
-        if tuple(json.loads(meta["mask_groups"])) != MASK_GROUPS:
-            raise ModelError(f"{p}: presence-mask groups differ from this runtime's {MASK_GROUPS}: re-export it")
-        if meta["vehicle_hash"] != vehicle.file_hash:
-            raise ModelError(f"{p}: made for vehicle hash {meta['vehicle_hash']}, {vehicle.path} has {vehicle.file_hash}")
-        if meta["lut_hash"] != lut_hash(lut):
-            raise ModelError(f"{p}: made with lookup-table hash {meta['lut_hash']}, the table has {lut_hash(lut)}")
         if network_path is not None:
             h = file_sha256(network_path)
             if meta.get("network_sha256") != h:

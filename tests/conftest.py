@@ -39,6 +39,18 @@ def rt_estimator():
     return build_estimator(FS_CAR, physics_only=True)
 
 
+@pytest.fixture(scope="session")
+def rt_reference_estimator(rt_estimator):
+    """rt_estimator without its per-trigger physics graph (fused=False): the numpy reference path for
+    every row, so a live row and an offline batch agree bit for bit where a test holds the time base,
+    the assembly or the self-calibration to that (the graph's own parity: tests/test_physics_fused.py)."""
+    from fsae_wheelload.estimator import Estimator
+
+    e = rt_estimator
+    return Estimator(e.vehicle, e.lut, None, e.channel_map, physics=e.physics, fused=False,
+                     model_unavailable_reason=e.model_unavailable_reason)
+
+
 RT_SECONDS = 4.0
 
 

@@ -179,18 +179,18 @@ def test_drift_alarm_sustained_not_noise(rt_estimator, static):
     assert rows.drift[-1] and (rows.bits()[-1] & DRIFT)
 
 
-def test_live_equals_offline(rt_estimator, static):
+def test_live_equals_offline(rt_reference_estimator, static):
     xs, fz_static = static
     parts = [make_window(xs, (2, -1, 0.5, 0), seconds=3.0, t0=0.0, seed=5, fz_true=fz_static),
              make_window(xs, (2, -1, 0.5, 0), seconds=1.0, speed=4.0, t0=3.0, seed=6, fz_true=fz_static)]
     win = SensorWindow(**{k: None if getattr(parts[0], k) is None else np.concatenate([getattr(p, k) for p in parts])
                           for k in parts[0].__dataclass_fields__})
-    off_cal = SelfCalibration(rt_estimator.linkage)
-    res_off, rows_off = estimate_calibrated(rt_estimator, off_cal, win, None, batch=700)
-    live_cal = SelfCalibration(rt_estimator.linkage)
+    off_cal = SelfCalibration(rt_reference_estimator.linkage)
+    res_off, rows_off = estimate_calibrated(rt_reference_estimator, off_cal, win, None, batch=700)
+    live_cal = SelfCalibration(rt_reference_estimator.linkage)
     fz, bits, offs = [], [], []
     for i in range(win.n):
-        r, rows = estimate_calibrated(rt_estimator, live_cal, win.rows(slice(i, i + 1)), None)
+        r, rows = estimate_calibrated(rt_reference_estimator, live_cal, win.rows(slice(i, i + 1)), None)
         fz.append(r.fz[0])
         bits.append(int(r.stale_bits[0]))
         offs.append(rows.offsets[0])

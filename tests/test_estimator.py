@@ -188,13 +188,20 @@ def test_validity_status_invalidates_channels(rt_estimator, clean):
     assert (r.mode[1::2] == EstimatorMode.PHYSICS_FALLBACK).all()  # recovers row by row
 
 
-def test_batch_equals_single_rows(rt_estimator, clean):
-    batch = rt_estimator.estimate(clean)
+@pytest.mark.parametrize("path", ["reference", "physics graph"])
+def test_batch_equals_single_rows(path, rt_estimator, rt_reference_estimator, clean):
+    """One row at a time = the batch: to the bit on the numpy path; within float32 round-off where the
+    single rows go through the physics-only graph (fused.FusedPhysics) and the batch through numpy."""
+    est = rt_reference_estimator if path == "reference" else rt_estimator
+    atol = 1e-9 if path == "reference" else 0.05
+    rows0 = est.phys_graph_rows
+    batch = est.estimate(clean)
     for i in range(clean.n):
-        one = rt_estimator.estimate(clean.rows(slice(i, i + 1)))
-        np.testing.assert_allclose(one.fz[0], batch.fz[i], rtol=0, atol=1e-9)
-        np.testing.assert_allclose(one.sigma[0], batch.sigma[i], rtol=0, atol=1e-9)
-        assert one.mode[0] == batch.mode[i]
+        one = est.estimate(clean.rows(slice(i, i + 1)))
+        np.testing.assert_allclose(one.fz[0], batch.fz[i], rtol=0, atol=atol)
+        np.testing.assert_allclose(one.sigma[0], batch.sigma[i], rtol=0, atol=atol)
+        assert one.mode[0] == batch.mode[i] and one.stale_bits[0] == batch.stale_bits[i]
+    assert (est.phys_graph_rows - rows0 == clean.n) == (path == "physics graph")
 
 
 # ---------------------------------------------------------------------------- live == offline

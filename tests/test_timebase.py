@@ -114,8 +114,8 @@ def demo():
 
 
 @pytest.fixture(scope="module")
-def offline(demo, rt_estimator, rt_db):
-    return replay_logs([demo[0]], rt_estimator, db=rt_db)
+def offline(demo, rt_reference_estimator, rt_db):
+    return replay_logs([demo[0]], rt_reference_estimator, db=rt_db)
 
 
 def _restamp(msgs, stamps):
@@ -153,10 +153,10 @@ def _arrivals(kind: str, stamps: np.ndarray) -> np.ndarray:
 
 
 @pytest.mark.parametrize("kind", ["log", "stall5", "stall20", "stall50", "jitter"])
-def test_arrival_stalls_and_jitter_do_not_move_the_estimate(kind, demo, offline, rt_estimator, rt_db):
+def test_arrival_stalls_and_jitter_do_not_move_the_estimate(kind, demo, offline, rt_reference_estimator, rt_db):
     _, msgs = demo
     stamps = np.array([m.timestamp for m in msgs])
-    svc, live = _live(rt_estimator, rt_db, _restamp(msgs, _arrivals(kind, stamps)))
+    svc, live = _live(rt_reference_estimator, rt_db, _restamp(msgs, _arrivals(kind, stamps)))
     n = live["fz"].shape[0]
     assert abs(n - DEMO_S / T) <= 1
     ref = offline.estimate
@@ -195,28 +195,28 @@ def test_arrival_stalls_with_the_model_stay_within_sigma(kind, demo, rt_db):
     assert ratio.max() <= 1.0
 
 
-def test_log_played_at_2x_equals_1x(demo, rt_estimator, rt_db, tmp_path):
+def test_log_played_at_2x_equals_1x(demo, rt_reference_estimator, rt_db, tmp_path):
     _, msgs = demo
     stamps = np.array([m.timestamp for m in msgs])
     fast = _restamp(msgs, stamps[0] + (stamps - stamps[0]) / 2)
-    _, one = _live(rt_estimator, rt_db, msgs)
-    svc, two = _live(rt_estimator, rt_db, fast)
+    _, one = _live(rt_reference_estimator, rt_db, msgs)
+    svc, two = _live(rt_reference_estimator, rt_db, fast)
     for k in ("fz", "sigma", "mode", "stale_bits"):
         np.testing.assert_array_equal(two[k], one[k], err_msg=k)
     assert svc.assembler.gaps == 0
-    off1 = replay_logs([write_log(msgs, tmp_path / "x1.blf")], rt_estimator, db=rt_db).estimate
-    off2 = replay_logs([write_log(fast, tmp_path / "x2.blf")], rt_estimator, db=rt_db).estimate
+    off1 = replay_logs([write_log(msgs, tmp_path / "x1.blf")], rt_reference_estimator, db=rt_db).estimate
+    off2 = replay_logs([write_log(fast, tmp_path / "x2.blf")], rt_reference_estimator, db=rt_db).estimate
     np.testing.assert_array_equal(off2.fz, off1.fz)
     np.testing.assert_array_equal(off2.fz, one["fz"])
 
 
-def test_real_gap_sets_bit15_breaks_history_live_equals_offline(demo, rt_estimator, rt_db, tmp_path):
+def test_real_gap_sets_bit15_breaks_history_live_equals_offline(demo, rt_reference_estimator, rt_db, tmp_path):
     _, msgs = demo
     t0 = msgs[0].timestamp
     cut = [m for m in msgs if not (m.arbitration_id == 256 and 2.0 <= m.timestamp - t0 < 2.3)]  # 150 samples
-    svc, live = _live(rt_estimator, rt_db, cut)
+    svc, live = _live(rt_reference_estimator, rt_db, cut)
     assert svc.assembler.gaps == 1
-    off = replay_logs([write_log(cut, tmp_path / "gap.blf")], rt_estimator, db=rt_db)
+    off = replay_logs([write_log(cut, tmp_path / "gap.blf")], rt_reference_estimator, db=rt_db)
     np.testing.assert_array_equal(live["fz"], off.estimate.fz)
     np.testing.assert_array_equal(live["stale_bits"], off.estimate.stale_bits)
     tt = off.t - t0

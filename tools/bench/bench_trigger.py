@@ -8,11 +8,12 @@ Notifier thread calls on a logger) and times each call: the latency floor of the
 on this CPU, free of the in-process virtual bus (which deep-copies every frame per
 receiver) and of feeder/reader threads sharing the GIL (`bench_latency` measures that).
 
-Three services in one run, taking turns in blocks of --block frames (so a load change on a
+Four services in one run, taking turns in blocks of --block frames (so a load change on a
 shared machine hits all of them alike and the ratios hold, while each works with its own
-caches warm, as the one service on a logger does): physics-only; the model by the reference path
-(`features.model_inputs` + `OnnxBackend`, fused=False); the model by the fused per-trigger
-graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says how many
+caches warm, as the one service on a logger does): physics-only by the numpy reference path
+(fused=False) and by the physics-only graph (`fused.FusedPhysics`, models/fs_car/physics_fused.onnx);
+the model by the reference path (`features.model_inputs` + `OnnxBackend`, fused=False); the
+model by the fused per-trigger graph (`fsae_wheelload.fused`, one onnxruntime call). The fused rows line says how many
 triggers the fast path answered (the rest went down the reference path by the rule).
 --fused-alt adds a fourth service with another fused file for the same network (e.g. the
 previous export, kept aside) in the same rotation, to compare two graphs under one load.
@@ -128,7 +129,13 @@ def main(argv: list[str] | None = None) -> int:
         raise SystemExit(f"no model: {fused.model_unavailable_reason}")
     ref = Estimator(fused.vehicle, fused.lut, fused.model, fused.channel_map, fused=False)
     phys = build_estimator(VEHICLE, physics_only=True)
-    runs = {"physics": phys, "model, reference path": ref, "model, fused graph": fused}
+    phys_ref = Estimator(phys.vehicle, phys.lut, None, phys.channel_map, physics=phys.physics, fused=False,
+                         model_unavailable_reason="physics only (reference path)")
+    runs = {"physics, reference path": phys_ref, "physics, graph": phys, "model, reference path": ref,
+            "model, fused graph": fused}
+    if phys.phys_graph is None:
+        print(f"physics-only graph unavailable: {phys.phys_graph_reason}")
+        del runs["physics, graph"]
     if fused.fused is None:
         print(f"fused graph unavailable: {fused.fused_reason}")
         del runs["model, fused graph"]
@@ -151,6 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     trig = {k: [] for k in svcs}
     other = {k: [] for k in svcs}
     rows0 = fused.fused_rows
+    prow0 = phys.phys_graph_rows
     alt0 = alt.fused_rows if alt is not None else 0
     pc = time.perf_counter
     timed = msgs[warm:]
@@ -168,10 +176,14 @@ def main(argv: list[str] | None = None) -> int:
     base = {k: np.median(np.array(v)) for k, v in trig.items()}
     for k in svcs:
         us = np.array(trig[k]) * 1e6
-        ratio = f"  x{base['model, reference path'] / base[k]:.2f} vs reference model" if k != "physics" else ""
+        ref_k = "physics, reference path" if k.startswith("physics") else "model, reference path"
+        ratio = f"  x{base[ref_k] / base[k]:.2f} vs {ref_k}" if k != ref_k else ""
         print(f"{k:>22}  trigger frame (decode + window + estimate + encode) n={len(us):6d} {_stats(us)}{ratio}")
     for k in svcs:
         print(f"{k:>22}  other frame   {_stats(np.array(other[k]) * 1e6)}")
+    if phys.phys_graph is not None:
+        print(f"physics-only graph {phys.phys_graph.path}: {phys.phys_graph_rows - prow0} of "
+              f"{len(trig['physics, graph'])} triggers by the fast path; {executed_nodes(phys.phys_graph.path)}")
     if fused.fused is not None:
         n = len(trig["model, fused graph"])
         print(f"fused graph {fused.fused.path} ({fused.fused.n_samples} MC samples, constant bank): "

@@ -14,6 +14,11 @@ out, whatever its insides) with this graph by ONNX composition, and turns its no
 into a seeded constant bank of K draws shared by every row.
 
     python -m tools.train.physics_graph --model models/fs_car/damper_b_pinn.onnx  # -> *_fused.onnx
+    python -m tools.train.physics_graph --physics-only --vehicle models/fs_car/vehicle.toml  # -> physics_fused.onnx
+
+`export_physics_only` cuts the same graph down to the physics Fz and the table's in-range flags
+(sensors and presence mask in): the per-trigger path of an estimator without a model
+(`fsae_wheelload.fused.FusedPhysics`), so the physics-only fallback is not the slowest mode.
 """
 
 from __future__ import annotations
@@ -36,9 +41,12 @@ from fsae_wheelload.fused import (
     FUSED_FORMAT_VERSION,
     FUSED_OUTPUTS,
     N_SENSORS,
+    PHYSICS_FUSED_INPUTS,
+    PHYSICS_FUSED_OUTPUTS,
     SENSOR_NAMES,
     file_sha256,
     fused_path,
+    physics_fused_path,
 )
 from fsae_wheelload.onnx_model import NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.physics import forces
@@ -369,6 +377,36 @@ def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 5
     return onnx.load_from_string(buf.getvalue())
 
 
+def export_physics_only(model: LinkageModel, out: str | Path | None = None) -> Path:
+    """The physics graph cut to PHYSICS_FUSED_INPUTS -> PHYSICS_FUSED_OUTPUTS (sensors, presence mask
+    -> physics Fz, in-range), one file beside the vehicle file (default ``physics_fused.onnx``)."""
+    from fsae_wheelload.onnx_model import lut_hash
+
+    v = model.vehicle
+    out = physics_fused_path(v.path) if out is None else Path(out)
+    full = export_physics(model)
+    full = onnx.shape_inference.infer_shapes(full)
+    cut = onnx.utils.Extractor(full).extract_model(list(PHYSICS_FUSED_INPUTS), list(PHYSICS_FUSED_OUTPUTS))
+    cut.ir_version = full.ir_version
+    del cut.opset_import[:]
+    cut.opset_import.extend(full.opset_import)
+    meta = {
+        "fused_format_version": str(FUSED_FORMAT_VERSION),
+        "physics_only": "1",
+        "sensor_names": json.dumps(list(SENSOR_NAMES)),
+        "mask_groups": json.dumps(list(MASK_GROUPS)),
+        "vehicle_hash": v.file_hash,
+        "lut_hash": lut_hash(model.lut),
+        "vehicle_file": Path(v.path).name,
+        "fused_inputs": "sensors (B,S) float64 raw SI, NaN where missing; mask (B,G) float32 1 = the sensor set has "
+                        "the group and the tracker does not flag it",
+        "fused_outputs": "fz_phys (B,4) N, the linkage statics (NaN inputs replaced as features.sensor_state does); "
+                         "in_range (B,4) every corner inside the hard-point table",
+    }
+    return save_model(cut, out, meta, "linkage physics alone, per-trigger graph of the physics-only estimator "
+                                      "(fsae-wheelload)")
+
+
 def noise_bank(n_samples: int, noise_dim: int, wnoise_dim: int, noise_sigma: float, seed: int
                ) -> tuple[np.ndarray, np.ndarray]:
     """(noise (K,1,H) * sigma, wnoise (K,1,O)) float32, drawn like OnnxBackend draws per call."""
@@ -466,12 +504,18 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.train.physics_graph", description=__doc__.split("\n\n")[0])
     p.add_argument("--model", default="models/fs_car/damper_b_pinn.onnx", help="the exported network")
     p.add_argument("--vehicle", default=None, help="vehicle.toml (default: beside the model)")
-    p.add_argument("--out", default=None, help="default: <model>_fused.onnx")
+    p.add_argument("--physics-only", action="store_true",
+                   help="write the physics graph alone (the estimator without a model), beside --vehicle")
+    p.add_argument("--out", default=None, help="default: <model>_fused.onnx, or physics_fused.onnx beside the vehicle")
     p.add_argument("--samples", type=int, default=None, help=f"MC draws in the constant bank (default {BANK_SAMPLES})")
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
     vpath = Path(a.vehicle) if a.vehicle else Path(a.model).parent / "vehicle.toml"
     v = load_vehicle(vpath)
+    if a.physics_only:
+        out = export_physics_only(LinkageModel(v, lut_for(v)), a.out)
+        print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB)")
+        return 0
     out = export_fused(a.model, LinkageModel(v, lut_for(v)), a.out, n_samples=a.samples, seed=a.seed)
     print(f"wrote {out} ({out.stat().st_size / 1024:.0f} KiB)")
     return 0
