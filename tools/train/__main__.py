@@ -72,6 +72,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=positive_int, default=2)
     p.add_argument("--hidden", default="64,64")
     p.add_argument("--noise-sigma", type=float, default=1.0)
+    p.add_argument("--linear-skip", action="store_true",
+                   help="a linear path from the input to the residual beside the MLP (ModelConfig.linear_skip)")
     p.add_argument("--n-samples", type=positive_int, default=32)
     p.add_argument("--all-vehicles", action="store_true", help="also train on segments of other vehicles")
     p.add_argument("--cache", default=None, help="decoded-segment cache (default: train_cache/ beside --out)")
@@ -129,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
-    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags)
+    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, linear_skip=args.linear_skip)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
                      physics_weight=args.physics_weight, physics_sigma=args.physics_sigma,

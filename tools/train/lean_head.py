@@ -16,6 +16,7 @@ all exactly (up to float32 rounding), at export:
   the exponent: cal^2 (exp(lv) s^2 + sd^2) = exp(lv + ln(cal^2 s^2)) + cal^2 sd^2;
 * the envelope: relu(z - hi) + relu(lo - z) = relu(|z - mid| - half) for lo <= hi, in raw units
   (|h - c| istd - half), divided by (d1 - d0) so the blend weight is one Clip;
+* the linear skip (``ModelConfig.linear_skip``) folded like the first layer;
 * the blend: mean - fz_phys = s mean(r) (residual model), and
   max(sqrt(var), sigma_m) = sqrt(sigma_m^2 + w relu(sp^2 - sigma_m^2 + (1 - w)(mean - fz_phys)^2)).
 """
@@ -49,17 +50,25 @@ class LeanHead(nn.Module):
         self.n_groups = g = len(cfg.group_features)
         mu, istd, used = d(net.feat_mean), d(net.feat_istd), d(net.feat_used)
         onehot, base = d(net.group_onehot), d(net.keep_base)
-        # -- first layer: normalisation and the keep mask's constant part folded in
+        # -- first layer (and the linear skip): normalisation and the keep mask's constant part folded in
+        def fold(w: torch.Tensor, bias: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """[z_flat, mask] w + bias = [h keep, mask] a + c, for w (L F + G, n)."""
+            wz = w[: nl * nf].reshape(nl, nf, -1)
+            m = (mu * istd)[:, None] * wz.sum(0)  # (F, n)
+            parts = [(istd[None, :, None] * wz).reshape(nl * nf, -1)]
+            if g:
+                parts.append(w[nl * nf:] - onehot @ m)
+            return torch.cat(parts, 0), bias - base @ m
+
         lin0 = net.hidden[0]
-        w0, b0 = d(lin0.weight).T, d(lin0.bias)  # (L F + G, H0)
-        wz = w0[: nl * nf].reshape(nl, nf, -1)
-        m = (mu * istd)[:, None] * wz.sum(0)  # (F, H0)
-        a_h = (istd[None, :, None] * wz).reshape(nl * nf, -1)
-        parts = [a_h]
-        if g:
-            parts.append(w0[nl * nf:] - onehot @ m)
-        reg("a0", torch.cat(parts, 0))
-        biases = [b0 - base @ m] + [d(lin.bias) for lin in net.hidden[1:]]
+        a0, c0 = fold(d(lin0.weight).T, d(lin0.bias))
+        reg("a0", a0)
+        biases = [c0] + [d(lin.bias) for lin in net.hidden[1:]]
+        self.skip = getattr(net, "skip", None) is not None
+        if self.skip:
+            a_s, c_s = fold(d(net.skip.weight).T, d(net.skip.bias))
+            reg("skip_w", a_s)
+            reg("skip_b", c_s)
         for i, lin in enumerate(net.hidden[1:], 1):
             reg(f"w{i}", d(lin.weight).T)
         if g:
@@ -191,6 +200,8 @@ class LeanHead(nn.Module):
         if self.bayes and wnoise is not None:
             o = o + torch.sqrt((h * h) @ self.out_vw + self.out_vb) * wnoise
         r = o[..., :N_CORNERS]
+        if self.skip:
+            r = r + torch.addmm(self.skip_b, x, self.skip_w)
         m_r = r.mean(0)
         dr = r - m_r
         sig2 = (dr * dr).mean(0) * self.var_r_scale + self.ale_floor

@@ -63,6 +63,10 @@ class ModelConfig:
     logvar_min: float = -9.0
     logvar_max: float = 4.0
     feature_mask: tuple[bool, ...] | None = None  # None = all features used
+    # A linear path from the (normalised) input to the residual mean, beside the MLP: r = MLP(x) + x W_s.
+    # Extrapolates linearly where the SiLU trunk saturates (a ridge on the physics residual does well on
+    # the aggressive segments); deterministic, so the MC spread stays the Bayesian layer's and NS-Dropout's.
+    linear_skip: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -205,6 +209,12 @@ class DamperBPINN(nn.Module):
             self.out.weight.data *= 0.1
             nn.init.zeros_(self.out.bias)
         self.dpc = DPC(cfg.dpc_dim, cfg.dpc_hidden, tuple(cfg.hidden)) if cfg.dpc else None
+        if getattr(cfg, "linear_skip", False):
+            self.skip = nn.Linear(cfg.n_features * len(cfg.lags) + g, N_CORNERS)
+            nn.init.zeros_(self.skip.weight)
+            nn.init.zeros_(self.skip.bias)
+        else:
+            self.skip = None
 
     @property
     def n_noise(self) -> int:
@@ -279,6 +289,8 @@ class DamperBPINN(nn.Module):
         else:
             o = self.out(h)
         r = o[..., :N_CORNERS]
+        if self.skip is not None:
+            r = r + self.skip(x)
         if self.cfg.aleatoric:
             logvar = self.cfg.logvar_min + (self.cfg.logvar_max - self.cfg.logvar_min) * torch.sigmoid(
                 o[..., N_CORNERS:] + 0.8)  # init: logvar ~ 0, var ~ s^2
