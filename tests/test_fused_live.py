@@ -79,7 +79,8 @@ def _serve(est, db, messages):
     return got
 
 
-def _compare(fast_res, ref_res):
+def _compare(fast_res, ref_res, atol: float = 0.5, rtol: float = 1e-4):
+    """Same modes and stale bits on every trigger; Fz, sigma, physics Fz within atol + rtol |ref|."""
     assert len(fast_res) == len(ref_res) > 0
     for a, b in zip(fast_res, ref_res):
         assert a.mode.tolist() == b.mode.tolist()
@@ -87,7 +88,7 @@ def _compare(fast_res, ref_res):
         for x, y in ((a.fz, b.fz), (a.sigma, b.sigma), (a.physics_fz, b.physics_fz)):
             np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y))
             f = np.isfinite(y)
-            assert (np.abs(x[f] - y[f]) <= 0.5 + 1e-4 * np.abs(y[f])).all(), (x, y, a.mode)
+            assert (np.abs(x[f] - y[f]) <= atol + rtol * np.abs(y[f])).all(), (x, y, a.mode)
         assert a.fz.shape == (1, 4) and a.fz.dtype == np.float64 and a.t is not None
 
 
@@ -104,14 +105,18 @@ def _serve_both(pair, db, messages):
 
 
 FAST_CASES = ("damper out of range", "dampers NaN, accel stale")  # the rest: -m slow
+FAULT_CASES = ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow) for c in CASES]
 
 
-@pytest.mark.parametrize("case", ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
-                                              for c in CASES])
-def test_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
+def case_frames(case, rt_db, rt_messages):
+    """2.3 s of the runtime frames, clean or with a test_faults case applied."""
     window = [m for m in rt_messages if 0.9 <= m.timestamp < 3.2]
-    msgs = window if case == "clean" else _mutate(rt_db, window, CASES[case][0])
-    a = _serve_both(pair, rt_db, msgs)
+    return window if case == "clean" else _mutate(rt_db, window, CASES[case][0])
+
+
+@pytest.mark.parametrize("case", FAULT_CASES)
+def test_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
+    a = _serve_both(pair, rt_db, case_frames(case, rt_db, rt_messages))
     if case != "clean":
         assert any(int(r.mode[0]) != int(EstimatorMode.MODEL) for r in a)
 

@@ -11,20 +11,18 @@ from __future__ import annotations
 
 import shutil
 
-import numpy as np
 import pytest
 
 pytest.importorskip("onnxruntime")
 
 from conftest import FS_CAR
-from test_faults import CASES, _mutate
+from test_fused_live import FAULT_CASES, _compare, _serve, case_frames
 
 from fsae_wheelload.estimator import Estimator, build_estimator
 from fsae_wheelload.fused import FusedPhysics, physics_fused_path
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.onnx_model import ModelError
 from fsae_wheelload.physics.vehicle import load_vehicle
-from fsae_wheelload.service import EstimatorService
 
 GRAPH = physics_fused_path(FS_CAR)
 pytestmark = pytest.mark.skipif(not GRAPH.is_file(), reason="no shipped physics-only graph")
@@ -40,43 +38,20 @@ def pair():
     return fast, ref
 
 
-def _serve(est, db, messages):
-    got = []
-    svc = EstimatorService(est, db=db, on_estimate=lambda res, frames: got.append(res))
-    for m in messages:
-        svc.handle(m)
-    assert svc.stats.handler_errors == 0
-    return got
-
-
 def _serve_both(pair, db, messages):
     fast, ref = pair
     before = fast.phys_graph_rows
-    a, b = _serve(fast, db, messages), _serve(ref, db, messages)
-    assert len(a) == len(b) > 0
-    for x, y in zip(a, b):
-        assert x.mode.tolist() == y.mode.tolist()
-        assert x.stale_bits.tolist() == y.stale_bits.tolist()
-        for p, q in ((x.fz, y.fz), (x.sigma, y.sigma), (x.physics_fz, y.physics_fz)):
-            np.testing.assert_array_equal(np.isfinite(p), np.isfinite(q))
-            f = np.isfinite(q)
-            assert (np.abs(p[f] - q[f]) <= 0.05 + 1e-5 * np.abs(q[f])).all(), (p, q, x.mode)
-        assert x.fz.shape == (1, 4) and x.fz.dtype == np.float64
+    a = _serve(fast, db, messages)
+    _compare(a, _serve(ref, db, messages), atol=0.05, rtol=1e-5)
     n_fast = fast.phys_graph_rows - before
     n_phys = sum(int(r.mode[0]) == int(EstimatorMode.PHYSICS_FALLBACK) for r in a)
     assert 0 < n_fast <= n_phys
     return a, n_fast, n_phys
 
 
-FAST_CASES = ("damper out of range", "dampers NaN, accel stale")  # the rest: -m slow
-
-
-@pytest.mark.parametrize("case", ["clean"] + [c if c in FAST_CASES else pytest.param(c, marks=pytest.mark.slow)
-                                              for c in CASES])
+@pytest.mark.parametrize("case", FAULT_CASES)
 def test_physics_fast_path_keeps_the_rule(case, pair, rt_db, rt_messages):
-    window = [m for m in rt_messages if 0.9 <= m.timestamp < 3.2]
-    msgs = window if case == "clean" else _mutate(rt_db, window, CASES[case][0])
-    a, n_fast, n_phys = _serve_both(pair, rt_db, msgs)
+    a, n_fast, n_phys = _serve_both(pair, rt_db, case_frames(case, rt_db, rt_messages))
     if case == "clean":
         assert n_fast == n_phys == len(a)  # every clean trigger by the graph
     else:
