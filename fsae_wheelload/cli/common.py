@@ -141,9 +141,6 @@ def build_estimator_from_args(a: argparse.Namespace, *, strict_model: bool):
     if est.model is None:
         print(f"model unavailable: {est.model_unavailable_reason} -> PHYSICS_FALLBACK (status bit 10)",
               file=sys.stderr)
-        print(f"physics per-trigger graph: {est.phys_graph.path}" if est.phys_graph is not None else
-              f"physics per-trigger graph not used ({est.phys_graph_reason}): the numpy reference path",
-              file=sys.stderr)
     else:
         print(f"model backend: {est.backend_name}", file=sys.stderr)
     return est

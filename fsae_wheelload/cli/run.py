@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import sys
 
 from .common import (
     UsageError,
@@ -55,6 +56,10 @@ def do_run(a: argparse.Namespace) -> int:
         raise UsageError(f"--interface: unknown python-can interface {a.interface!r}; expected one of "
                          f"{', '.join(sorted(can.VALID_INTERFACES))}")
     est = build_estimator_from_args(a, strict_model=False)
+    if est.model is None:  # the live row's path without a model (docs/runtime.md "Without a model")
+        print(f"physics per-trigger graph: {est.phys_graph.path}" if est.phys_graph is not None else
+              f"physics per-trigger graph not used ({est.phys_graph_reason}): the numpy reference path",
+              file=sys.stderr)
     cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3, busy_poll=a.busy_poll,
                         selfcal=selfcal_config(a),
                         selfcal_state_path=str(a.selfcal_state) if a.selfcal_state else None)
