@@ -190,6 +190,9 @@ def test_lean_head_equals_predictive_head(kw):
     with torch.no_grad():
         ref = PredictiveHead(net).eval()(*args)
         got = LeanHead(net).eval()(*args)
+        mean_pass = [h.eval()(*args[:5], None, None) for h in (PredictiveHead(net), LeanHead(net))]
+    for a, g in zip(*mean_pass):  # no noise: the mean pass
+        assert float((a - g).abs().max()) <= 1e-5 * (float(a.abs().max()) + 1.0)
     w = ref[4]
     assert float(w.max()) == 1.0 and bool(((w > 0) & (w < 1)).any()) and float((w == 0).float().mean()) > 0.1
     for name, a, g in zip(("mean", "sigma", "samples", "envelope", "blend"), ref, got):

@@ -191,8 +191,11 @@ class LeanHead(nn.Module):
             a = F.silu(a)
             if noise is not None and self.dropout != "none":
                 a = a * self._mult(noise[..., j:j + nk], nk)
-            elif k == 0:
-                a = a.unsqueeze(0)
+            else:
+                if noise is None and self.dropout == "ns":
+                    a = a * 0.75  # the mean pass: h = 0 -> E[H] = 0.75, as DamperBPINN.forward
+                if k == 0:
+                    a = a.unsqueeze(0)
             h = a
             j += nk
         # output layer (local reparameterisation: mean + sqrt(var) eps)
