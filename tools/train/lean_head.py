@@ -64,7 +64,7 @@ class LeanHead(nn.Module):
         a0, c0 = fold(d(lin0.weight).T, d(lin0.bias))
         reg("a0", a0)
         biases = [c0] + [d(lin.bias) for lin in net.hidden[1:]]
-        self.skip = getattr(net, "skip", None) is not None
+        self.skip = net.skip is not None
         if self.skip:
             a_s, c_s = fold(d(net.skip.weight).T, d(net.skip.bias))
             reg("skip_w", a_s)

@@ -209,7 +209,7 @@ class DamperBPINN(nn.Module):
             self.out.weight.data *= 0.1
             nn.init.zeros_(self.out.bias)
         self.dpc = DPC(cfg.dpc_dim, cfg.dpc_hidden, tuple(cfg.hidden)) if cfg.dpc else None
-        if getattr(cfg, "linear_skip", False):
+        if cfg.linear_skip:
             self.skip = nn.Linear(cfg.n_features * len(cfg.lags) + g, N_CORNERS)
             nn.init.zeros_(self.skip.weight)
             nn.init.zeros_(self.skip.bias)
