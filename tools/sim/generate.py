@@ -169,7 +169,7 @@ def vehicle_files(filter_names: list[str] | None = None) -> list[str]:
 
 PRESETS = {
     # segments per vehicle x scenario x style (fs_car gets more: the shipped model trains on it)
-    "default": {"per_style": 2, "per_style_fs": 4, "duration": 20.0, "scenarios": SCENARIOS},
+    "default": {"per_style": 3, "per_style_fs": 4, "duration": 20.0, "scenarios": SCENARIOS},
     "small": {"per_style": 1, "per_style_fs": 1, "duration": 4.0, "scenarios": ("skidpad", "slalom", "rough_road")},
 }
 
@@ -178,33 +178,46 @@ SPLIT_FRACTIONS = {"test": 0.15, "val": 0.15}  # the rest trains: 70 / 15 / 15 b
 
 
 def assign_splits(segs: list[Segment], offset: int, seed: int) -> None:
-    """70 / 15 / 15 by whole segment over one vehicle's segments, spread over its scenarios.
+    """70 / 15 / 15 by whole segment over one vehicle's segments, val and test held out in pairs.
 
-    Each scenario's segments are ranked by a seeded permutation; the test (then the validation)
-    split takes rank 0 of every scenario in turn (the scenario order rotated by `offset`, so
-    different vehicles hold out different scenarios when there are fewer test slots than
-    scenarios), then rank 1, and so on: with 8 segments per scenario (the FS car) every scenario
-    has a test and a validation segment; with 4 (the passenger cars) the held-out scenarios
-    rotate between the cars. Styles alternate along the ranks, so both are held out about equally.
-    Deterministic; the data never depend on the split."""
+    Validation chooses early stopping, windows, calibration and the envelope threshold, so it must
+    see every kind of driving the test split holds: a scenario x style cell held out in test is held
+    out in val too (stratified by cell). Each scenario's segments are ranked by a seeded
+    permutation and paired within a style (ranks 0-1 one style, 2-3 the other, ...; the first
+    style alternating between scenarios); the pairs are dealt out rank by rank over the
+    scenarios (their order rotated by `offset`, so different vehicles hold out different scenarios
+    when there are fewer slots than scenarios), the first of a pair to test and the second to val.
+    With 8 segments per scenario (the FS car) every scenario has a test and a validation segment
+    of the same style; with 6 (the passenger cars) the held-out scenarios rotate between the cars, and every
+    held-out cell keeps a training segment.
+    A pair whose split is full gives its place to the other one. Deterministic; the data never depend
+    on the split."""
     scenarios = list(dict.fromkeys(s.scenario for s in segs))
-    rank: dict[int, tuple[int, int]] = {}
     styles = list(dict.fromkeys(s.style for s in segs))
+    pairs: list[tuple[tuple[int, int], list[int]]] = []  # ((pair rank, scenario slot), members)
     for si, sc in enumerate(scenarios):
         rng = np.random.default_rng([seed, offset, si])
         per_style = [[i for i, s in enumerate(segs) if s.scenario == sc and s.style == st] for st in styles]
         per_style = [[m[k] for k in rng.permutation(len(m))] for m in per_style]
-        # styles alternate along the ranks, the first one alternating between scenarios
         first = (si + offset) % len(styles)
         per_style = per_style[first:] + per_style[:first]
-        order = [i for group in itertools.zip_longest(*per_style) for i in group if i is not None]
-        for r, i in enumerate(order):
-            rank[i] = (r, (si - offset) % len(scenarios))
-    queue = sorted(range(len(segs)), key=lambda i: rank[i])
+        chunks = [[m[k:k + 2] for k in range(0, len(m), 2)] for m in per_style]
+        order = [c for group in itertools.zip_longest(*chunks) for c in group if c is not None]
+        for r, c in enumerate(order):
+            pairs.append(((r, (si - offset) % len(scenarios)), c))
+    pairs.sort(key=lambda p: p[0])
     n_test = round(SPLIT_FRACTIONS["test"] * len(segs)) if len(segs) >= 2 else 0
     n_val = round(SPLIT_FRACTIONS["val"] * len(segs)) if len(segs) >= 3 else 0
-    for pos, i in enumerate(queue):
-        segs[i].split = "test" if pos < n_test else "val" if pos < n_test + n_val else "train"
+    for s in segs:
+        s.split = "train"
+    held = {"test": 0, "val": 0}
+    quota = {"test": n_test, "val": n_val}
+    for _, members in pairs:
+        for i, prefer in zip(members, (("test", "val"), ("val", "test"))):
+            sp = next((sp for sp in prefer if held[sp] < quota[sp]), None)
+            if sp is not None:
+                segs[i].split = sp
+                held[sp] += 1
 
 
 def plan(preset: str, vehicles: list[str], seed: int = 0) -> list[Segment]:
