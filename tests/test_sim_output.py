@@ -186,3 +186,18 @@ def test_dataset_report_flags_a_broken_segment(tmp_path):
     arrays["fz"][10, 0] = np.nan
     np.savez(path, **arrays)
     assert dataset_report(tmp_path / "ds")["problems"] == [f"{seg}: non-finite state"]
+
+
+def test_lost_control_flags_a_rollover_or_nan_and_redraw_keeps_cell_and_split():
+    T, B = 50, 3
+    out = {"roll": np.zeros((T, B), np.float32), "pitch": np.zeros((T, B), np.float32),
+           "fz": np.full((T, B, 4), 1000.0, np.float32)}
+    out["roll"][:, 0] = 0.18  # hard cornering: kept
+    out["roll"][40:, 1] = -0.6  # rolled over
+    out["fz"][45, 2, 3] = np.nan  # integrator blew up
+    assert gen.lost_control(out).tolist() == [False, True, True]
+    seg = gen.Segment(FS, "rough_road", "smooth", 50944, 20.0, name="van/rough_road/smooth_50944", split="test")
+    gen.redraw(seg)
+    assert seg.seed == 50944 + gen.REDRAW_SEED_STEP
+    assert seg.name == f"van/rough_road/smooth_{seg.seed}"
+    assert (seg.scenario, seg.style, seg.split) == ("rough_road", "smooth", "test")

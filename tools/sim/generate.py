@@ -82,19 +82,61 @@ def simulate(segments: list[Segment], rate_hz: float = 1000.0,
     set on it as `static_asymmetry` for its manifest.
 
     A segment's result depends only on itself and the batch padding (`scenarios.pad_spec`):
-    pass the pad spec of a larger group to get exactly that group's results for a subset."""
+    pass the pad spec of a larger group to get exactly that group's results for a subset.
+    A segment that loses control (`lost_control`) is redrawn in place (`redraw`: new seed and
+    name, same cell and split) and simulated again, so every returned truth is a drivable segment."""
     assert len({s.vehicle for s in segments}) == 1 and len({s.duration for s in segments}) == 1
     sim = simulator(segments[0].vehicle, rate_hz)
     dur = segments[0].duration
-    progs = [programme(sim, s.scenario, s.style, s.seed, dur, PRE_ROLL) for s in segments]
-    drv = driver_inputs(sim, progs, [s.seed for s in segments], [s.style for s in segments], dur, PRE_ROLL, pad)
-    asym = static_asymmetry(sim, [s.seed for s in segments]) if asymmetry else None
-    out = sim.run(drv, dur, pre_roll=PRE_ROLL, asymmetry=asym)
-    for b, seg in enumerate(segments):
-        seg.static_asymmetry = {
-            "cg_offset_y_mm": 0.0 if asym is None else round(float(asym.cg_offset_y[b]) * 1e3, 3),
-            "perch_offset_mm": [0.0] * 4 if asym is None else [round(float(x) * 1e3, 3) for x in asym.perch_offset[b]]}
-    return sim, [{k: out[k][:, b] for k in TRUTH_KEYS} for b in range(len(segments))]
+    truths: list[dict[str, np.ndarray] | None] = [None] * len(segments)
+    todo = list(range(len(segments)))
+    for attempt in range(MAX_REDRAWS + 1):
+        batch = [segments[i] for i in todo]
+        progs = [programme(sim, s.scenario, s.style, s.seed, dur, PRE_ROLL) for s in batch]
+        # a redrawn segment's programme may need more road than the group's pad: the larger of both
+        pad_b = pad if attempt == 0 or pad is None else tuple(max(a, b) for a, b in zip(pad, pad_spec(progs)))
+        drv = driver_inputs(sim, progs, [s.seed for s in batch], [s.style for s in batch], dur, PRE_ROLL, pad_b)
+        asym = static_asymmetry(sim, [s.seed for s in batch]) if asymmetry else None
+        out = sim.run(drv, dur, pre_roll=PRE_ROLL, asymmetry=asym)
+        lost = lost_control(out)
+        for b, seg in enumerate(batch):
+            seg.static_asymmetry = {
+                "cg_offset_y_mm": 0.0 if asym is None else round(float(asym.cg_offset_y[b]) * 1e3, 3),
+                "perch_offset_mm": [0.0] * 4 if asym is None else [round(float(x) * 1e3, 3) for x in asym.perch_offset[b]]}
+            if not lost[b]:
+                truths[todo[b]] = {k: out[k][:, b] for k in TRUTH_KEYS}
+        todo = [i for b, i in enumerate(todo) if lost[b]]
+        if not todo:
+            break
+        for i in todo:
+            redraw(segments[i])
+    if todo:
+        raise RuntimeError(f"{', '.join(segments[i].key() for i in todo)}: lost control in {MAX_REDRAWS + 1} draws "
+                           f"(|roll| or |pitch| > {LOST_CONTROL_RAD} rad or a non-finite state)")
+    return sim, truths  # type: ignore[return-value]
+
+
+LOST_CONTROL_RAD = 0.35  # 20 deg of body roll or pitch: the car rolled over or spun; no tyre-load data in that
+MAX_REDRAWS = 3
+REDRAW_SEED_STEP = 1_000_000_007
+
+
+def lost_control(out: dict[str, np.ndarray]) -> np.ndarray:
+    """(B,) True where a simulated segment left the car's operating envelope (rolled over, a non-finite state).
+
+    Its data are not a wheel-load segment (a rollover has zero load on two wheels for the rest of
+    the log, then the integrator blows up), so `simulate` redraws it with another seed."""
+    rp = np.stack([out["roll"], out["pitch"]], -1)  # (T, B, 2)
+    finite = np.isfinite(out["fz"]).all(axis=(0, 2)) & np.isfinite(rp).all(axis=(0, 2))
+    return ~finite | (np.abs(np.nan_to_num(rp, nan=np.inf)).max(axis=(0, 2)) > LOST_CONTROL_RAD)
+
+
+def redraw(seg: Segment) -> None:
+    """The same scenario cell with another seed (deterministic), its name following it; the split is kept."""
+    old = seg.seed
+    seg.seed = old + REDRAW_SEED_STEP
+    if seg.name:
+        seg.name = seg.name[: seg.name.rfind(f"_{old}")] + f"_{seg.seed}"
 
 
 def write_segment(out_dir: Path, seg: Segment, sim: Simulator, truth: dict[str, np.ndarray], fmt: str = "blf",

@@ -376,6 +376,7 @@ class Simulator:
         gT, rc = g.gT, g.rc
         cpx, cpz = gT[SF["cp_x"]], gT[SF["cp_z"]]
         fr_ = (s.s_trav[:, None] + cpx) / c.road_ds
+        np.nan_to_num(fr_, copy=False)  # a segment that lost control (NaN state) must not crash its batch
         np.maximum(fr_, 0.0, out=fr_)
         np.minimum(fr_, c.road_top, out=fr_)
         ir = fr_.astype(np.intp)
