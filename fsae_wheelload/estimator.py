@@ -92,6 +92,7 @@ log = logging.getLogger(__name__)
 
 _MODE_MODEL = int(EstimatorMode.MODEL)
 _MODE_PHYS = int(EstimatorMode.PHYSICS_FALLBACK)
+_UPRIGHT_GROUP = S.MASK_GROUPS.index("upright_accel")  # presence-mask column: the physics band with them
 _MODE_DEG = int(EstimatorMode.DEGRADED)
 _MODE_NONE = int(EstimatorMode.NO_OUTPUT)
 # Channels the rule's "usable" test reads: a tracker-invalid one sends the row down the reference path.
@@ -370,6 +371,9 @@ class Estimator:
         finally:
             g.lock.release()
         floor, rel = self.physics.sigma_floor_n, self.physics.sigma_rel
+        if self.physics.upright_floor_n is not None and g.mask[0, _UPRIGHT_GROUP] > 0.5 \
+                and math.isfinite(sum(b[16:20].tolist())):  # the graph used the upright accelerometers
+            floor, rel = self.physics.upright_floor_n, self.physics.upright_rel or 0.0
         bits = (0 if status is None else int(status.bitmask)) | int(StatusBits.MODEL)
         if w.time_gap is not None and w.time_gap[0]:
             bits |= int(StatusBits.TIME_GAP)

@@ -282,7 +282,8 @@ CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/network.py
         "fsae_wheelload/features.py", "fsae_wheelload/window.py", "fsae_wheelload/onnx_model.py",
         "fsae_wheelload/timebase.py", "fsae_wheelload/backend.py", "fsae_wheelload/sensor_set.py",
         "fsae_wheelload/history.py",
-        "tools/bench/accuracy_methods.py", "tools/bench/accuracy_runs.py")
+        "tools/bench/accuracy_methods.py", "tools/bench/accuracy_runs.py",
+        *(f"models/{v}/physics_band.json" for v in ("fs_car", "compact", "sedan", "sports_car", "suv", "van")))
 
 
 @functools.lru_cache(maxsize=1)
@@ -356,7 +357,7 @@ def run_info(method: str, seed: int, fold: str, env: Env) -> dict:
 
 def physics_band(fd: FoldTest) -> tuple[np.ndarray, np.ndarray]:
     """Physics-only Fz and its band: each test vehicle's calibrated band (physics_band.json, fitted on
-    val) where the runtime has one (PhysicsBackend.for_vehicle), else PhysicsBackend's defaults."""
+    val, one band per sensor set, picked per row by the presence mask) where the runtime has one (PhysicsBackend.for_vehicle), else PhysicsBackend's defaults."""
     ms, ss = [], []
     for i, v in enumerate(fd.vehicles):
         sel = fd.te_vehicle == i
@@ -365,7 +366,8 @@ def physics_band(fd: FoldTest) -> tuple[np.ndarray, np.ndarray]:
         be = (PhysicsBackend.for_vehicle(fd.loaders[v].vehicle.path) if hasattr(PhysicsBackend, "for_vehicle")
               else PhysicsBackend())
         te = {k: a[sel] for k, a in fd.te.items()}
-        out = be.predict(ModelInputs(te["features"], te["dpc_now"], te["dpc_prev"], te["fz_phys"], te["valid"]))
+        out = be.predict(ModelInputs(te["features"], te["dpc_now"], te["dpc_prev"], te["fz_phys"], te["valid"],
+                                     te["mask"]))  # the mask picks the band with or without upright accelerometers
         ms.append(out.mean), ss.append(out.sigma)
     return np.concatenate(ms), np.concatenate(ss)
 

@@ -7,7 +7,8 @@ Per vehicle the val logs go through the runtime's path (read_log -> decode_bulk 
 windows_from_streams -> physics-only `Estimator`), rows where all four corners are
 physics estimates and the transducer truth exists. Twice: as the logs decode (with the
 upright accelerometers the simulator fits) and without them (the default FS sensor set,
-issue 9); the fit pools both, so the band suits either.
+issue 9); each sensor set gets its own band (`PhysicsBackend` picks it per row from the
+presence mask), since the physics knows the wheel's bounce only with the upright channel.
 
 The fit: for a given rel, the floor that gives exactly 95 % val coverage is the 95 %
 quantile of |e| / 1.96 - rel |Fz| (coverage is monotone in the floor); among those
@@ -27,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from fsae_wheelload.backend import BAND_FILE, PhysicsBackend
+from fsae_wheelload.backend import BAND_FILE, UPRIGHT_KEY, PhysicsBackend
 from fsae_wheelload.canio.decode import decode_bulk, read_log
 from fsae_wheelload.estimator import Estimator, build_estimator
 from fsae_wheelload.metrics import Z95
@@ -103,10 +104,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--write", action="store_true", help=f"write models/<vehicle>/{BAND_FILE}")
     a = ap.parse_args(argv)
     names = VEHICLES if a.vehicles == "all" else tuple(a.vehicles.split(","))
-    old = PhysicsBackend(40.0, 0.06)
-    print(f"physics-only band sigma = floor + rel |Fz|, fitted on val (upright + no-upright rows pooled); "
-          f"damper rate SG K={RATE_SAMPLES} order {RATE_ORDER}")
-    print(f"{'vehicle':<11}{'band':<20}{'split':<6}{'sensors':<12}{'RMSE':>7}{'cov95':>7}{'mean sigma':>11}"
+    old = PhysicsBackend(40.0, 0.06, upright_floor_n=None, upright_rel=None)
+    print(f"physics-only band sigma = floor + rel |Fz|, fitted on val for each sensor set (rows without and with "
+          f"upright accelerometers); damper rate SG K={RATE_SAMPLES} order {RATE_ORDER}")
+    print(f"{'vehicle':<11}{'band':<30}{'split':<6}{'sensors':<12}{'RMSE':>7}{'cov95':>7}{'mean sigma':>11}"
           f"{'NLL':>7}")
     for name in names:
         t0 = time.perf_counter()
@@ -117,26 +118,33 @@ def main(argv: list[str] | None = None) -> int:
         if not val:
             print(f"{name:<11}no val segments with truth under {a.data}")
             continue
-        fz = np.concatenate([v[0] for v in val.values()])
-        tr = np.concatenate([v[1] for v in val.values()])
-        floor, rel = fit(fz, tr)
-        for label, (fl, rl) in ((f"{floor:.1f} N + {100 * rel:.2f} %", (floor, rel)),
-                                (f"before {old.sigma_floor_n:.0f} N + {100 * old.sigma_rel:.0f} %",
-                                 (old.sigma_floor_n, old.sigma_rel))):
+        bands = {k: fit(*val[k]) for k in ("no_upright", "upright")}
+        fitted = f"{bands['no_upright'][0]:.1f}+{100 * bands['no_upright'][1]:.2f}% / " \
+                 f"{bands['upright'][0]:.1f}+{100 * bands['upright'][1]:.2f}%"
+        for label, get in ((fitted, bands.__getitem__),
+                           (f"before {old.sigma_floor_n:.0f} N + {100 * old.sigma_rel:.0f} %",
+                            lambda k: (old.sigma_floor_n, old.sigma_rel))):
             for split, d in (("val", val), ("test", test)):
                 for sensors, (f, t) in d.items():
-                    sc = score(f, t, fl, rl)
-                    print(f"{name:<11}{label:<20}{split:<6}{sensors:<12}{sc['rmse_n']:>7.1f}{sc['coverage_95']:>7.3f}"
+                    sc = score(f, t, *get(sensors))
+                    print(f"{name:<11}{label:<30}{split:<6}{sensors:<12}{sc['rmse_n']:>7.1f}{sc['coverage_95']:>7.3f}"
                           f"{sc['mean_sigma_n']:>11.1f}{sc['nll']:>7.2f}")
         if a.write:
             p = toml.parent / BAND_FILE
-            sc = score(fz, tr, floor, rel)
+            entry = {}
+            for k in ("no_upright", "upright"):
+                fl, rl = bands[k]
+                sc = score(*val[k], fl, rl)
+                entry[k] = {"sigma_floor_n": fl, "sigma_rel": rl, "val_coverage_95": round(sc["coverage_95"], 4),
+                            "val_mean_sigma_n": round(sc["mean_sigma_n"], 2), "val_values": int(val[k][0].size)}
+            no_up = entry["no_upright"]
             p.write_text(json.dumps({
-                "sigma_floor_n": floor, "sigma_rel": rel,
+                **no_up,
+                UPRIGHT_KEY: entry["upright"],
                 "fitted_by": "python -m tools.bench.fit_physics_band --write",
-                "fitted_on": f"{name} val split of {a.data}, upright and no-upright rows pooled ({fz.size} values)",
+                "fitted_on": f"{name} val split of {a.data}: the top-level band on the rows without upright "
+                             f"accelerometers, '{UPRIGHT_KEY}' on the same rows with them",
                 "rate_filter": f"Savitzky-Golay K={RATE_SAMPLES} order {RATE_ORDER} (fsae_wheelload/timebase.py)",
-                "val_coverage_95": round(sc["coverage_95"], 4), "val_mean_sigma_n": round(sc["mean_sigma_n"], 2),
             }, indent=2) + "\n")
             print(f"{name:<11}wrote {p} ({time.perf_counter() - t0:.0f} s)")
     return 0
