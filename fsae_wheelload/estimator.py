@@ -370,10 +370,11 @@ class Estimator:
                 return None
         finally:
             g.lock.release()
-        floor, rel = self.physics.sigma_floor_n, self.physics.sigma_rel
-        if self.physics.upright_floor_n is not None and g.mask[0, _UPRIGHT_GROUP] > 0.5 \
+        pb = self.physics
+        floor, rel = pb.sigma_floor_n, pb.sigma_rel
+        if pb.upright_floor_n is not None and pb.upright_rel is not None and g.mask[0, _UPRIGHT_GROUP] > 0.5 \
                 and math.isfinite(sum(b[16:20].tolist())):  # the graph used the upright accelerometers
-            floor, rel = self.physics.upright_floor_n, self.physics.upright_rel or 0.0
+            floor, rel = pb.upright_floor_n, pb.upright_rel
         bits = (0 if status is None else int(status.bitmask)) | int(StatusBits.MODEL)
         if w.time_gap is not None and w.time_gap[0]:
             bits |= int(StatusBits.TIME_GAP)
