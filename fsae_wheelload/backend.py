@@ -33,7 +33,7 @@ class Backend(Protocol):
 BAND_FILE = "physics_band.json"  # beside the vehicle file (not in it: its hash stamps tables and models)
 
 
-_UPRIGHT_GROUP = MASK_GROUPS.index("upright_accel")  # presence-mask column of the upright accelerometers
+UPRIGHT_GROUP = MASK_GROUPS.index("upright_accel")  # presence-mask column of the upright accelerometers
 
 
 @dataclass
@@ -56,19 +56,25 @@ class PhysicsBackend:
     upright_floor_n: float | None = 44.81  # FS car with them
     upright_rel: float | None = 0.0125
 
+    def pair(self, upright: bool) -> tuple[float, float]:
+        """(floor, rel) of the band for a row with (True) or without the upright accelerometers."""
+        if upright and self.upright_floor_n is not None and self.upright_rel is not None:
+            return self.upright_floor_n, self.upright_rel
+        return self.sigma_floor_n, self.sigma_rel
+
     def band(self, fz: np.ndarray, upright: np.ndarray | bool = False) -> np.ndarray:
         """sigma for physics Fz (N, 4); ``upright``: (N,) or scalar, the upright accelerometers were used."""
-        floor, rel = self.sigma_floor_n, self.sigma_rel
-        if self.upright_floor_n is not None and self.upright_rel is not None and np.any(upright):
+        floor, rel = self.pair(False)
+        if np.any(upright) and self.pair(True) != (floor, rel):
             u = np.asarray(upright, bool)
             u = u[:, None] if u.ndim == 1 else u
-            floor = np.where(u, self.upright_floor_n, floor)
-            rel = np.where(u, self.upright_rel, rel)
+            uf, ur = self.pair(True)
+            floor, rel = np.where(u, uf, floor), np.where(u, ur, rel)
         return floor + rel * np.abs(fz)
 
     def predict(self, inputs: ModelInputs) -> BackendOutput:
         fz = inputs.fz_phys
-        up = False if inputs.mask is None else inputs.mask[:, _UPRIGHT_GROUP] > 0.5
+        up = False if inputs.mask is None else inputs.mask[:, UPRIGHT_GROUP] > 0.5
         return BackendOutput(fz, self.band(fz, up))
 
     @classmethod

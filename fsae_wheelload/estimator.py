@@ -73,7 +73,7 @@ from typing import Any
 import numpy as np
 
 from . import sensor_set as S
-from .backend import Backend, BackendOutput, PhysicsBackend
+from .backend import UPRIGHT_GROUP, Backend, BackendOutput, PhysicsBackend
 from .canio.signals import ChannelMap
 from .canio.validity import StatusBits, ValidityStatus
 from .features import N_FEATURES, ModelInputs, model_inputs, physics_details
@@ -92,7 +92,6 @@ log = logging.getLogger(__name__)
 
 _MODE_MODEL = int(EstimatorMode.MODEL)
 _MODE_PHYS = int(EstimatorMode.PHYSICS_FALLBACK)
-_UPRIGHT_GROUP = S.MASK_GROUPS.index("upright_accel")  # presence-mask column: the physics band with them
 _MODE_DEG = int(EstimatorMode.DEGRADED)
 _MODE_NONE = int(EstimatorMode.NO_OUTPUT)
 # Channels the rule's "usable" test reads: a tracker-invalid one sends the row down the reference path.
@@ -370,11 +369,8 @@ class Estimator:
                 return None
         finally:
             g.lock.release()
-        pb = self.physics
-        floor, rel = pb.sigma_floor_n, pb.sigma_rel
-        if pb.upright_floor_n is not None and pb.upright_rel is not None and g.mask[0, _UPRIGHT_GROUP] > 0.5 \
-                and math.isfinite(sum(b[16:20].tolist())):  # the graph used the upright accelerometers
-            floor, rel = pb.upright_floor_n, pb.upright_rel
+        # the band of the graph's sensor set: upright accelerometers present and finite, or not
+        floor, rel = self.physics.pair(g.mask[0, UPRIGHT_GROUP] > 0.5 and math.isfinite(sum(b[16:20].tolist())))
         bits = (0 if status is None else int(status.bitmask)) | int(StatusBits.MODEL)
         if w.time_gap is not None and w.time_gap[0]:
             bits |= int(StatusBits.TIME_GAP)
