@@ -158,7 +158,8 @@ def test_export_parity_torch_vs_ort(onnx_file):
 
 @pytest.mark.parametrize("kw", [{}, {"dpc": False}, {"bayes": False}, {"dropout": "standard"}, {"dropout": "none"},
                                 {"aleatoric": False}, {"residual": False}, {"feature_mask": tuple(i % 5 != 2 for i in range(F))},
-                                {"linear_skip": True}])
+                                {"linear_skip": True}, {"mlp_bound": 1.5},
+                                {"linear_skip": True, "mlp_bound": 2.0}])
 def test_lean_head_equals_predictive_head(kw):
     """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
     reference head's maths: every output, every model variant the bench trains, rows far outside the
@@ -181,6 +182,9 @@ def test_lean_head_equals_predictive_head(kw):
     z[:12] *= 6.0  # these rows reach past the envelope by various amounts
     hist = np.array(n.feat_mean) + np.array(n.feat_std) * z
     hist[3, 1, 7] += 60.0  # far outside the envelope
+    hist[4, 0, 2] += 10.0 * n.feat_std[2]  # past d1, short of d2: toward the linear part
+    hist[13] = np.array(n.feat_mean) + np.array(n.feat_std) * 0.1 * z[13]
+    hist[13, 0, 5] = n.feat_mean[5] + n.feat_std[5] * (n.env_hi[5] + 1.5)  # d = 1.5: a partial blend
     inp["history"] = hist
     t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
     noise = t(rng.normal(size=(k, b, net.n_noise)))
@@ -191,14 +195,18 @@ def test_lean_head_equals_predictive_head(kw):
         ref = PredictiveHead(net).eval()(*args)
         got = LeanHead(net).eval()(*args)
         mean_pass = [h.eval()(*args[:5], None, None) for h in (PredictiveHead(net), LeanHead(net))]
+    tol = 3e-5  # float32: the folded first layer subtracts mu istd W summed over 9 lags (c0 = b0 - keep M)
     for a, g in zip(*mean_pass):  # no noise: the mean pass
-        assert float((a - g).abs().max()) <= 1e-5 * (float(a.abs().max()) + 1.0)
+        assert float((a - g).abs().max()) <= tol * (float(a.abs().max()) + 1.0)
     w = ref[4]
     assert float(w.max()) == 1.0 and bool(((w > 0) & (w < 1)).any()) and float((w == 0).float().mean()) > 0.1
+    if net.blends_to_linear():  # the target's fade to physics-only is exercised at both ends and between
+        w2 = net.linear_weight(ref[3])
+        assert float(w2.max()) == 1.0 and bool(((w2 > 0) & (w2 < 1)).any()) and bool(((w2 < 1) & (w == 1)).any())
     for name, a, g in zip(("mean", "sigma", "samples", "envelope", "blend"), ref, got):
         assert a.shape == g.shape, name
         scale = float(a.abs().max()) + 1.0
-        assert float((a - g).abs().max()) <= 1e-5 * scale, (name, float((a - g).abs().max()))
+        assert float((a - g).abs().max()) <= tol * scale, (name, float((a - g).abs().max()))
 
 
 def _rebuilt(net: DamperBPINN, norm: Normalisation) -> DamperBPINN:

@@ -8,6 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from fsae_wheelload import features as feat
+from fsae_wheelload.history import DEFAULT_LAGS
 from fsae_wheelload.window import DPC_DIM
 from tools.train.train import TrainConfig, default_config, fit, predict
 
@@ -21,9 +22,33 @@ def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:
     truth = phys + 60 * np.tanh(f[:, 4:8]) + 40 * (now[:, 1:5] - prev[:, 1:5]) * 10 + rng.normal(0, 5, (n, 4))
     lab = rng.random(n) < labelled
     mask = np.zeros((n, 2), np.float32)
-    return {"features": f, "history": f[:, None, :].repeat(5, 1).astype(np.float32), "mask": mask,
+    return {"features": f, "history": f[:, None, :].repeat(len(DEFAULT_LAGS), 1).astype(np.float32), "mask": mask,
             "dpc_now": now, "dpc_prev": prev, "fz_phys": phys, "fz_basic": phys, "f_vert": truth.sum(1) + rng.normal(0, 30, n),
                 "fz_true": np.where(lab[:, None], truth, np.nan), "labelled": lab, "seg": np.arange(n) // 200}
+
+
+def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
+    """A residual linear in the features: the skip alone (fitted by ridge before the MLP) reaches the
+    noise floor on val, and with skip_fit='ridge' training leaves it exactly as fitted."""
+    from tools.train.ridge_skip import fit_skip_ridge
+    from tools.train.network import DamperBPINN
+    from tools.train.train import fit_normalisation, to_tensors
+
+    def linear(n, seed):
+        d = synthetic(n, seed)
+        f = d["features"]
+        d["fz_true"] = d["fz_phys"] + 50.0 * f[:, 4:8] - 30.0 * f[:, 8:9] + np.random.default_rng(seed).normal(0, 5, (n, 4))
+        return d
+    tr, va = linear(4000, 0), linear(1000, 1)
+    cfg = default_config(hidden=(16,), dpc_hidden=8)
+    assert cfg.linear_skip and cfg.mlp_bound > 0  # the defaults
+    net = DamperBPINN(cfg, fit_normalisation(tr, "linkage", 5.0))
+    info = fit_skip_ridge(net, to_tensors(tr, "linkage"), to_tensors(va, "linkage"))
+    assert info["val_rmse_skip"] < 6.0 < 40.0 < info["val_rmse_linkage"]
+    assert not net.skip.weight.requires_grad
+    net2, hist = fit(cfg, tr, va, TrainConfig(max_steps=200, eval_every=100, batch=256), progress=False)
+    assert hist["skip"]["frozen"] and abs(hist["skip"]["val_rmse_skip"] - info["val_rmse_skip"]) < 1e-6
+    assert torch.equal(net2.skip.weight, net.skip.weight) and torch.equal(net2.skip.bias, net.skip.bias)
 
 
 def test_tiny_training_reduces_loss():

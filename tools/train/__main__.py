@@ -72,8 +72,15 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--threads", type=positive_int, default=2)
     p.add_argument("--hidden", default="64,64")
     p.add_argument("--noise-sigma", type=float, default=1.0)
-    p.add_argument("--linear-skip", action="store_true",
-                   help="a linear path from the input to the residual beside the MLP (ModelConfig.linear_skip)")
+    p.add_argument("--linear-skip", action=argparse.BooleanOptionalAction, default=None,
+                   help="a linear path from the input to the residual beside the MLP, the blend target outside the "
+                        "envelope (ModelConfig.linear_skip; default: on)")
+    p.add_argument("--mlp-bound", type=float, default=None,
+                   help="soft bound B of the MLP's residual, B tanh(o / B), in residual-scale units (0 = off; "
+                        "default: default_config's)")
+    p.add_argument("--skip-fit", choices=("ridge", "ridge_tuned", "sgd"), default=TrainConfig.skip_fit,
+                   help="how --linear-skip is fitted: ridge in closed form before the MLP, frozen (ridge) or "
+                        "trained on from there (ridge_tuned), or from zero with the MLP (sgd)")
     p.add_argument("--n-samples", type=positive_int, default=32)
     p.add_argument("--all-vehicles", action="store_true", help="also train on segments of other vehicles")
     p.add_argument("--cache", default=None, help="decoded-segment cache (default: train_cache/ beside --out)")
@@ -131,12 +138,21 @@ def main(argv: list[str] | None = None) -> int:
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
-    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, linear_skip=args.linear_skip)
+    extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip)) if v is not None}
+    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, **extra)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
                      physics_weight=args.physics_weight, physics_sigma=args.physics_sigma,
-                     channel_dropout=args.channel_dropout)
+                     channel_dropout=args.channel_dropout, skip_fit=args.skip_fit)
     net, hist = fit(cfg, tr, va, tc, progress=not args.no_progress, checkpoint=args.checkpoint)
+    cal = hist.get("calibration") or {}
+    if cal:
+        print(f"calibrated on val: coverage {cal['val_coverage']:.3f}, RMSE {cal['val_rmse_blended']:.1f} N "
+              f"as exported (physics-only {cal['val_rmse_physics']:.1f} N)", flush=True)
+    if hist.get("skip"):
+        k = hist["skip"]
+        print(f"linear skip by ridge (lambda {k['lambda']:.0e}, {'frozen' if k['frozen'] else 'trained on'}): "
+              f"val RMSE linkage + skip {k['val_rmse_skip']:.1f} N (linkage {k['val_rmse_linkage']:.1f} N)", flush=True)
     dhash = D.data_hash(segs)
     export_onnx(net, args.out, n_samples=args.n_samples, vehicle_hash=vehicle.file_hash, lut_hash=lut_hash(lut),
                 training_data_hash=dhash, extra={"version": f"damper_b_pinn-{dhash}-s{args.seed}",
@@ -251,6 +267,14 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "most of the load variance and all of its geometry; the network only has to learn what a quasi-static "
         "model leaves out (unsprung inertia without upright accelerometers, tyre-force share errors, damper "
         "hysteresis/friction)."),
+        *([("* Linear skip: r = x W_s + b_s + MLP, with W_s, b_s the ridge solution on the first layer's input "
+            "(normalised history window + mask) for the training residual, fitted in closed form before the MLP "
+            f"(penalty {(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val; "
+            f"{'frozen' if tc.skip_fit == 'ridge' else 'trained on'}; val RMSE of linkage + skip alone "
+            f"{(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). The MLP learns what it leaves.")]
+          if cfg.linear_skip and tc.skip_fit != "sgd" else []),
+        *([(f"* MLP bound: its residual is B tanh(o / B), B = {cfg.mlp_bound:g} s (chosen on val): rows unlike any "
+            "in training cannot make it put out kN.")] if cfg.mlp_bound > 0 else []),
         ("* Physics residual at collocation points (all training rows, unlabelled segments included): "
         "(Fz_i - Fz_linkage_i)/sigma_link_i per corner and the whole-car vertical balance "
         "(sum Fz - (m a_z + downforce))/sigma_vert, Gaussian NLL x physics weight "
@@ -274,10 +298,14 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "## Training envelope and calibration", "",
         ("* Envelope (train rows only): per feature the [min, max] of the normalised training values; the distance "
          "d of a row is the largest excess beyond that range, in training standard deviations, over the history "
-         "window and the features the row uses. The graph blends toward physics with weight "
+         "window and the features the row uses. The graph blends toward a target t with weight "
          f"w = clip((d - {net_norm.env_d0}) / ({net_norm.env_d1} - {net_norm.env_d0}), 0, 1): mean = (1 - w) model + "
-         "w physics, variance = the mixture's, sigma never below the model's and widened by "
-         f"(1 + {net_norm.env_widen} w); StaleInputs bit 12 (ENVELOPE) is set where w > 0."),
+         "w t, variance = the mixture's (physics band for t), sigma never below the model's and widened by "
+         f"(1 + {net_norm.env_widen} w); StaleInputs bit 12 (ENVELOPE) is set where w > 0. "
+         + (f"t is the model's linear part (physics + the ridge skip), which extrapolates as the linear dynamics it "
+            f"fits do, faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - "
+            f"{net_norm.env_d1}), 0, 1) far outside (a car unlike the training cars)."
+            if cfg.linear_skip and cfg.residual else "t is physics-only.")),
         ("* Sigma calibration: split conformal on the val split, per corner: the factor that makes "
          "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
          f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "

@@ -80,11 +80,13 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
             "lo": n.env_lo, "hi": n.env_hi,
             "distance": "max over the history window and the row's present features of the excess beyond [lo, hi]",
             "blend": f"w = clip((d - {n.env_d0}) / ({n.env_d1} - {n.env_d0}), 0, 1); ENVELOPE bit where w > 0",
-            "d0": n.env_d0, "d1": n.env_d1, "widen": n.env_widen}),
+            "target": ("linear part: fz_phys + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1)"
+                       if net.blends_to_linear() else "physics-only: fz_phys"),
+            "d0": n.env_d0, "d1": n.env_d1, "d2": n.env_d2, "widen": n.env_widen}),
         "calibration": json.dumps({"cal_model": n.cal_model, "cal_phys": n.cal_phys, "phys_floor_n": n.phys_floor,
                                    "phys_rel": n.phys_rel, "method": "split conformal on the val split, per corner"}),
         "outputs": "fz_mean (B,4) N; fz_sigma (B,4) N = calibrated sqrt(epistemic var of samples + aleatoric), "
-                   "blended toward physics outside the envelope; fz_samples (K,B,4) N; envelope (B,) train stds; "
+                   "blended toward the envelope's target outside it; fz_samples (K,B,4) N; envelope (B,) train stds; "
                    "blend (B,) physics weight",
     }
     meta.update({k: str(v) for k, v in (extra or {}).items()})

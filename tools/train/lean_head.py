@@ -16,9 +16,11 @@ all exactly (up to float32 rounding), at export:
   the exponent: cal^2 (exp(lv) s^2 + sd^2) = exp(lv + ln(cal^2 s^2)) + cal^2 sd^2;
 * the envelope: relu(z - hi) + relu(lo - z) = relu(|z - mid| - half) for lo <= hi, in raw units
   (|h - c| istd - half), divided by (d1 - d0) so the blend weight is one Clip;
-* the linear skip (``ModelConfig.linear_skip``) folded like the first layer;
+* the linear skip (``ModelConfig.linear_skip``) folded like the first layer, and the MLP bound's 1 / B
+  into the output layer's residual columns: B tanh(o / B) = B tanh(o');
 * the blend: mean - fz_phys = s mean(r) (residual model), and
-  max(sqrt(var), sigma_m) = sqrt(sigma_m^2 + w relu(sp^2 - sigma_m^2 + (1 - w)(mean - fz_phys)^2)).
+  max(sqrt(var), sigma_m) = sqrt(sigma_m^2 + w relu(sp^2 - sigma_m^2 + (1 - w)(mean - t)^2)), with the
+  target t - fz_phys = s (1 - w2) r_lin (0 without the linear skip).
 """
 
 from __future__ import annotations
@@ -118,15 +120,20 @@ class LeanHead(nn.Module):
         off = torch.zeros(net.n_out, dtype=torch.float64)
         if cfg.aleatoric:
             off[N_CORNERS:] = 0.8
+        # the MLP bound B tanh(o / B): 1 / B folded into the residual columns (mean and variance)
+        self.mlp_bound = float(cfg.mlp_bound)
+        col = torch.ones(net.n_out, dtype=torch.float64)
+        if self.mlp_bound > 0:
+            col[:N_CORNERS] = 1.0 / self.mlp_bound
         if cfg.bayes:
             sw, sb = (d(x) for x in net.out.sigmas())
-            reg("out_w", d(net.out.w_mu))
-            reg("out_b", d(net.out.b_mu) + off)
-            reg("out_vw", sw * sw)
-            reg("out_vb", sb * sb + 1e-12)
+            reg("out_w", d(net.out.w_mu) * col)
+            reg("out_b", (d(net.out.b_mu) + off) * col)
+            reg("out_vw", sw * sw * col * col)
+            reg("out_vb", sb * sb * col * col + 1e-12)
         else:
-            reg("out_w", d(net.out.weight).T)
-            reg("out_b", d(net.out.bias) + off)
+            reg("out_w", d(net.out.weight).T * col)
+            reg("out_b", (d(net.out.bias) + off) * col)
         # -- MC statistics: sigma_m^2 = (cal s)^2 var(r) + mean(exp(lv' + ln(cal^2 s^2))) + cal^2 sd^2
         s, cal = d(net.res_scale), d(net.cal_model)
         self.aleatoric = cfg.aleatoric
@@ -156,6 +163,10 @@ class LeanHead(nn.Module):
         reg("sp_rel", cp * float(n.phys_rel))
         reg("sp_floor", cp * float(n.phys_floor))
         self.widen = float(n.env_widen)
+        # blend target: the linear part, faded to physics by w2 = clip((d - d1) / (d2 - d1)) = clip(m k2 - c2)
+        self.to_linear = net.blends_to_linear()
+        span2 = max(float(n.env_d2) - float(n.env_d1), 1e-6)
+        self.lin_k2, self.lin_c2 = span / span2, float(n.env_d1) / span2
         self._mult = net._mult
         self.dropout = cfg.dropout
 
@@ -203,8 +214,11 @@ class LeanHead(nn.Module):
         if self.bayes and wnoise is not None:
             o = o + torch.sqrt((h * h) @ self.out_vw + self.out_vb) * wnoise
         r = o[..., :N_CORNERS]
+        if self.mlp_bound > 0:
+            r = torch.tanh(r) * self.mlp_bound
         if self.skip:
-            r = r + torch.addmm(self.skip_b, x, self.skip_w)
+            r_lin = torch.addmm(self.skip_b, x, self.skip_w)
+            r = r + r_lin
         m_r = r.mean(0)
         dr = r - m_r
         sig2 = (dr * dr).mean(0) * self.var_r_scale + self.ale_floor
@@ -215,7 +229,14 @@ class LeanHead(nn.Module):
         wc = w.unsqueeze(-1)
         omw = 1.0 - wc
         sm = self.res_scale * m_r
-        if self.residual:
+        if self.residual and self.to_linear:  # toward fz_phys + (1 - w2) s r_lin
+            w2 = torch.clamp(m * self.lin_k2 - self.lin_c2, 0.0, 1.0).unsqueeze(-1)
+            tl = self.res_scale * ((1.0 - w2) * r_lin)
+            diff = sm - tl
+            wt = wc * tl
+            mean_b = fz_phys + omw * sm + wt
+            samples_b = fz_phys + omw * (self.res_scale * r) + wt
+        elif self.residual:
             diff = sm
             mean_b = fz_phys + omw * sm
             samples_b = fz_phys + omw * (self.res_scale * r)

@@ -28,7 +28,9 @@ q(w) = prod N(mu, softplus(rho)^2), prior p(w) = prod N(0, prior_sigma^2); the K
 Output: per corner a residual r and an aleatoric log-variance, both in units of the
 per-corner residual scale s: Fz = fz_phys + s * r (the linkage statics carries the bulk of
 the load and its geometry; the network learns what the quasi-static model leaves out:
-unsprung inertia, tyre-force share errors, damper hysteresis).
+unsprung inertia, tyre-force share errors, damper hysteresis). With the linear skip (the default,
+fitted by ridge before the MLP: `ridge_skip`), r = x W_s + b_s + B tanh(o / B): the linear part
+carries what is linear in the history window, the MLP (bounded by B) the rest.
 """
 
 from __future__ import annotations
@@ -40,6 +42,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fsae_wheelload.history import DEFAULT_LAGS
+
 N_CORNERS = 4
 
 
@@ -47,7 +51,7 @@ N_CORNERS = 4
 class ModelConfig:
     n_features: int
     dpc_dim: int
-    lags: tuple[int, ...] = (0, 5, 10, 25, 50)  # history lags in samples (fsae_wheelload.history)
+    lags: tuple[int, ...] = DEFAULT_LAGS  # history lags in samples (fsae_wheelload.history)
     group_features: tuple[tuple[int, ...], ...] = ()  # feature columns of each presence-mask group
     hidden: tuple[int, ...] = (64, 64)
     dpc_hidden: int = 32
@@ -67,6 +71,10 @@ class ModelConfig:
     # Extrapolates linearly where the SiLU trunk saturates (a ridge on the physics residual does well on
     # the aggressive segments); deterministic, so the MC spread stays the Bayesian layer's and NS-Dropout's.
     linear_skip: bool = False
+    # Soft bound on the MLP's share of the residual, r_mlp = B tanh(o / B) (residual-scale units; 0 = off):
+    # in the training range |o| stays well below B (docs/model.md), but on rows unlike any in training
+    # the SiLU trunk can put out tens of s, i.e. kN; the bound keeps that error finite (chosen on val).
+    mlp_bound: float = 0.0
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -91,6 +99,10 @@ class Normalisation:
     env_hi: list[float] = field(default_factory=list)
     env_d0: float = 0.5
     env_d1: float = 3.0
+    # With the linear skip the blend target is the linear part, Fz_linkage + s x W_s (it extrapolates as
+    # the linear dynamics it fits do), itself faded to physics-only between env_d1 and env_d2 (a new car:
+    # everything far outside): target = Fz_linkage + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1).
+    env_d2: float = 20.0
     # Calibration on val (conformal): sigma_model *= cal_model, physics band (floor + rel |Fz|) *= cal_phys;
     # at full blend sigma is widened by (1 + env_widen).
     cal_model: list[float] = field(default_factory=lambda: [1.0] * N_CORNERS)
@@ -244,13 +256,27 @@ class DamperBPINN(nn.Module):
 
     def envelope(self, history: torch.Tensor, mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(d, w), each (B,): distance beyond the training range (train stds, max over the history
-        window and the features the row uses) and the blend weight toward physics."""
+        window and the features the row uses) and the blend weight toward the blend target."""
         z, keep = self.normalised(history, mask)
         ex = F.relu(z - self.env_hi) + F.relu(self.env_lo - z)
         d = (ex * (keep * self.feat_used).unsqueeze(1)).amax(dim=(1, 2))
         n = self.norm
         w = torch.clamp((d - n.env_d0) / max(n.env_d1 - n.env_d0, 1e-6), 0.0, 1.0)
         return d, w
+
+    def linear_weight(self, d: torch.Tensor) -> torch.Tensor:
+        """w2 (B,): how far the blend target has faded from the linear part to physics-only."""
+        n = self.norm
+        return torch.clamp((d - n.env_d1) / max(n.env_d2 - n.env_d1, 1e-6), 0.0, 1.0)
+
+    def blends_to_linear(self) -> bool:
+        """The blend target is Fz_linkage + the linear skip (residual model with a skip), else physics."""
+        return self.skip is not None and self.cfg.residual
+
+    def linear_residual(self, history: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """(B, 4) the linear skip's residual x W_s + b_s (residual-scale units)."""
+        z, _ = self.normalised(history, mask)
+        return self.skip(torch.cat([z.reshape(z.shape[0], -1), mask], -1))
 
     def forward(self, history: torch.Tensor, dpc_now: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor,
                 noise: torch.Tensor | None = None, wnoise: torch.Tensor | None = None
@@ -289,6 +315,9 @@ class DamperBPINN(nn.Module):
         else:
             o = self.out(h)
         r = o[..., :N_CORNERS]
+        if self.cfg.mlp_bound > 0:
+            b = self.cfg.mlp_bound
+            r = b * torch.tanh(r / b)
         if self.skip is not None:
             r = r + self.skip(x)
         if self.cfg.aleatoric:
@@ -314,10 +343,12 @@ class PredictiveHead(nn.Module):
     """The exported graph: K MC samples on the batch axis -> mean, sigma, samples (N), envelope.
 
     sigma_model = cal_model * sqrt(var of samples (epistemic) + mean aleatoric variance); outside the
-    training envelope (blend weight w > 0) the estimate is the mixture of the model and the physics:
-    mean = (1 - w) mean_model + w fz_phys, var = (1 - w) sigma_model^2 + w sigma_phys^2
-    + w (1 - w) (mean_model - fz_phys)^2, sigma = max(sqrt(var), sigma_model) (1 + env_widen w), sigma_phys =
-    cal_phys (phys_floor + phys_rel |fz_phys|). `envelope=False` gives the raw model (training)."""
+    training envelope (blend weight w > 0) the estimate is the mixture of the model and a target t:
+    mean = (1 - w) mean_model + w t, var = (1 - w) sigma_model^2 + w sigma_phys^2
+    + w (1 - w) (mean_model - t)^2, sigma = max(sqrt(var), sigma_model) (1 + env_widen w), sigma_phys =
+    cal_phys (phys_floor + phys_rel |fz_phys|). t = fz_phys, or with the linear skip its linear part
+    fz_phys + (1 - w2) s x W_s, faded to physics-only by w2 (`DamperBPINN.linear_weight`) far outside.
+    `envelope=False` gives the raw model (training)."""
 
     def __init__(self, net: DamperBPINN, envelope: bool = True):
         super().__init__()
@@ -338,8 +369,12 @@ class PredictiveHead(nn.Module):
         n = net.norm
         wc = w.unsqueeze(-1)
         sp = net.cal_phys * (n.phys_floor + n.phys_rel * torch.abs(fz_phys))
-        mean_b = (1 - wc) * mean + wc * fz_phys
-        var = (1 - wc) * sig * sig + wc * sp * sp + wc * (1 - wc) * (mean - fz_phys) ** 2
+        target = fz_phys
+        if net.blends_to_linear():
+            w2 = net.linear_weight(d).unsqueeze(-1)
+            target = fz_phys + (1 - w2) * net.res_scale * net.linear_residual(history, mask)
+        mean_b = (1 - wc) * mean + wc * target
+        var = (1 - wc) * sig * sig + wc * sp * sp + wc * (1 - wc) * (mean - target) ** 2
         sigma = torch.maximum(torch.sqrt(var), sig) * (1 + n.env_widen * wc)  # never narrower than the model
-        samples_b = (1 - wc.unsqueeze(0)) * samples + wc.unsqueeze(0) * fz_phys.unsqueeze(0)
+        samples_b = (1 - wc.unsqueeze(0)) * samples + wc.unsqueeze(0) * target.unsqueeze(0)
         return mean_b, sigma, samples_b, d, w

@@ -48,6 +48,7 @@ from fsae_wheelload.fused import (
     fused_path,
     physics_fused_path,
 )
+from fsae_wheelload.history import DEFAULT_LAGS
 from fsae_wheelload.onnx_model import NOISE_INPUT, WNOISE_INPUT
 from fsae_wheelload.physics import forces
 from fsae_wheelload.physics.equilibrium import INFLUENCE_FIELDS, LinkageModel
@@ -359,7 +360,7 @@ class PhysicsGraph(nn.Module):
         return num / torch.where(torch.abs(den) < 1e-3, self.den_min, den)
 
 
-def export_physics(model: LinkageModel, lags: tuple[int, ...] = (0, 5, 10, 25, 50)) -> onnx.ModelProto:
+def export_physics(model: LinkageModel, lags: tuple[int, ...] = DEFAULT_LAGS) -> onnx.ModelProto:
     """The physics graph alone as an ONNX model (PHYSICS_GRAPH_INPUTS -> PHYSICS_GRAPH_OUTPUTS), for a
     network with history ``lags`` (``lag_idx`` holds len(lags) columns)."""
     g = PhysicsGraph(model, lags).eval()

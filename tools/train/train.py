@@ -18,6 +18,7 @@ from fsae_wheelload.window import DPC_DIM
 
 from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
 from .network import DamperBPINN, ModelConfig, Normalisation, PredictiveHead
+from .ridge_skip import fit_skip_ridge
 
 PHYSICS_FEATURES = tuple(i for i, n in enumerate(feat.FEATURE_NAMES)
                          if n.startswith(("fz_phys", "f_axis", "g_axis", "wheel_travel")))
@@ -47,6 +48,7 @@ class TrainConfig:
     seed: int = 0
     base: str = "linkage"  # residual base & physics target: "linkage" | "basic"
     channel_dropout: float = 0.5  # per-row probability of dropping each optional channel group
+    skip_fit: str = "ridge"  # with ModelConfig.linear_skip: "ridge" (closed form, frozen), "ridge_tuned", "sgd" (zero start)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -232,7 +234,14 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
                          "stack them with the model's lags")
     va_lab = {k: (v[va["labelled"]] if isinstance(v, np.ndarray) and v.shape[:1] == va["labelled"].shape else v)
               for k, v in va.items()}
-    params = list(net.parameters()) + ([p for p in phys.parameters() if p.requires_grad] if phys else [])
+    skip_info = None
+    if net.skip is not None and tc.skip_fit != "sgd":
+        if tc.skip_fit not in ("ridge", "ridge_tuned"):
+            raise ValueError(f"skip_fit: expected 'ridge', 'ridge_tuned' or 'sgd', got {tc.skip_fit!r}")
+        skip_info = fit_skip_ridge(net, t, to_tensors(va_lab, tc.base, tuple(cfg.lags)),
+                                   freeze=tc.skip_fit == "ridge")
+    params = [p for p in net.parameters() if p.requires_grad] + (
+        [p for p in phys.parameters() if p.requires_grad] if phys else [])
     opt = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
     gen = torch.Generator().manual_seed(tc.seed)
     best, ref, best_state, bad, since_lr = math.inf, math.inf, None, 0, 0
@@ -297,7 +306,8 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
         net.load_state_dict(best_state)
     sl, sv = phys.values() if phys else (None, None)
     hist.update(best_val_rmse=best, steps=step, stopped=stopped, seconds=time.time() - t0,
-                sigma_link=sl, sigma_vert=sv, physics_sigma=tc.physics_sigma, physics_weight=tc.physics_weight)
+                sigma_link=sl, sigma_vert=sv, physics_sigma=tc.physics_sigma, physics_weight=tc.physics_weight,
+                skip=skip_info)
     net.eval()
     if calibrate_on_val and va_lab["labelled"].any():
         hist["calibration"] = calibrate(net, va_lab, tc.base, seed=tc.seed)
@@ -341,6 +351,8 @@ def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32)
 def default_config(**kw) -> ModelConfig:
     """The Damper-B-PINN's configuration for this runtime's features (history lags, mask groups)."""
     kw.setdefault("lags", DEFAULT_LAGS)
+    kw.setdefault("linear_skip", True)  # fitted by ridge before the MLP (TrainConfig.skip_fit)
+    kw.setdefault("mlp_bound", 2.0)  # chosen on val (docs/model.md)
     return ModelConfig(n_features=feat.N_FEATURES, dpc_dim=DPC_DIM, group_features=feat.GROUP_FEATURES, **kw)
 
 
