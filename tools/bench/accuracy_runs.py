@@ -279,6 +279,7 @@ def run_path(env: Env, method: str, seed: int, fold: Fold) -> Path:
 
 
 CODE = ("tools/train/train.py", "tools/train/losses.py", "tools/train/network.py", "tools/train/data.py",
+        "tools/train/ridge_skip.py", "tools/train/lean_head.py", "tools/train/export.py",
         "fsae_wheelload/features.py", "fsae_wheelload/window.py", "fsae_wheelload/onnx_model.py",
         "fsae_wheelload/timebase.py", "fsae_wheelload/backend.py", "fsae_wheelload/sensor_set.py",
         "fsae_wheelload/history.py",
