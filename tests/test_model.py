@@ -184,7 +184,7 @@ def test_lean_head_equals_predictive_head(kw):
     hist[3, 1, 7] += 60.0  # far outside the envelope
     hist[4, 0, 2] += 10.0 * n.feat_std[2]  # past d1, short of d2: toward the linear part
     hist[13] = np.array(n.feat_mean) + np.array(n.feat_std) * 0.1 * z[13]
-    hist[13, 0, 5] = n.feat_mean[5] + n.feat_std[5] * (n.env_hi[5] + 1.5)  # d = 1.5: a partial blend
+    hist[13, 0, 5] = n.feat_mean[5] + n.feat_std[5] * (n.env_hi[5] + 0.5 * (n.env_d0 + n.env_d1))  # a partial blend
     inp["history"] = hist
     t = lambda a: torch.as_tensor(np.asarray(a, np.float32))
     noise = t(rng.normal(size=(k, b, net.n_noise)))

@@ -97,8 +97,10 @@ class Normalisation:
     # window and the present features of the distance beyond [env_lo, env_hi] in train stds.
     env_lo: list[float] = field(default_factory=list)
     env_hi: list[float] = field(default_factory=list)
-    env_d0: float = 0.5
-    env_d1: float = 3.0
+    # 0 / 1 since the target is the linear part (2026-12-25, docs/model.md): past the training range the
+    # MLP fades out over one train std (was 0.5 / 3 toward physics-only)
+    env_d0: float = 0.0
+    env_d1: float = 1.0
     # With the linear skip the blend target is the linear part, Fz_linkage + s x W_s (it extrapolates as
     # the linear dynamics it fits do), itself faded to physics-only between env_d1 and env_d2 (a new car:
     # everything far outside): target = Fz_linkage + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1).
