@@ -1,0 +1,146 @@
+"""FS models on fresh segments that no training saw, and the envelope thresholds on val / fresh / demo.
+
+    python -m tools.bench.fresh_check --models models/fs_car/damper_b_pinn.pt [OTHER.pt ...]
+        [--pot-noise-mm 0.02 0.15] [--envelope]
+
+Fresh segments: the FS car, every scenario but standstill x both styles, 30 s each, seeds 95000 + 10 i + j
+(the dataset uses 10000-19999 for the FS car), written once under --fresh (default data/fresh) per pot
+noise level; 0.02 mm is the dataset's own damper-pot noise, larger values ask how a model trained on it
+fares on a noisier logger. Each model is the checkpoint (.pt) beside an exported ONNX file, run by the
+torch reference of the exported graph (`tools.train.train.predict`, 32 MC samples, calibrated, blended).
+--envelope sweeps the envelope's (d0, d1) on the first model over val, the fresh segments and the demo
+log (docs/model.md "History, linear skip and MLP bound" holds the table).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from tools.bench.machine import load_line, machine_line
+
+VEHICLE = "models/fs_car/vehicle.toml"
+SCENARIOS = ("skidpad", "acceleration", "autocross", "endurance", "slalom", "double_lane_change", "step_steer",
+             "sine_with_dwell", "braking_in_turn", "rough_road")
+STYLES = ("smooth", "aggressive")
+ENVELOPES = ((0.5, 3.0), (0.25, 2.0), (0.0, 2.0), (0.0, 1.0))
+
+
+def fresh_segments(root: Path, pot_noise_mm: float) -> Path:
+    """Write (once) the fresh FS segments with this damper-pot noise; returns their folder."""
+    from tools.sim import generate as gen
+    from tools.sim.sensors import SensorConfig, _default_noise
+
+    out = root / f"pot_{pot_noise_mm:g}mm"
+    for i, sc in enumerate(SCENARIOS):
+        for j, st in enumerate(STYLES):
+            d = out / f"{sc}_{st}"
+            if (d / "manifest.json").is_file():
+                continue
+            seg = gen.Segment(VEHICLE, sc, st, 95000 + 10 * i + j, 30.0)
+            sim, truth = gen.simulate([seg], 1000.0)
+            ch = _default_noise()
+            for c in ("fl", "fr", "rl", "rr"):
+                ch[f"damper_{c}"] = replace(ch[f"damper_{c}"], noise=pot_noise_mm * 1e-3)
+            gen.write_segment(d, seg, sim, truth[0], "blf", sensors=SensorConfig(channels=ch), include_wft=True)
+    return out
+
+
+def load_net(path: Path, d0: float | None = None, d1: float | None = None):
+    """The DamperBPINN of a training checkpoint (optionally with other envelope thresholds)."""
+    import torch
+
+    from tools.train.network import DamperBPINN, ModelConfig, Normalisation
+
+    ck = torch.load(path, weights_only=False)
+    cfg = ModelConfig(**{k: (tuple(tuple(x) for x in v) if k == "group_features" else
+                             tuple(v) if isinstance(v, list) else v) for k, v in ck["cfg"].items()})
+    norm = Normalisation(**ck["norm"])
+    if d0 is not None:
+        norm.env_d0, norm.env_d1 = d0, d1
+    net = DamperBPINN(cfg, norm)
+    net.load_state_dict(ck["state"])
+    return net.eval()
+
+
+def stacks(sets: dict[str, list], lags) -> dict[str, dict]:
+    from fsae_wheelload import sensor_set as S
+    from fsae_wheelload.physics.vehicle import load_vehicle
+    from tools.train import data as D
+
+    ss = S.from_vehicle(load_vehicle(VEHICLE))
+    out = {}
+    for name, segs in sets.items():
+        d = D.stack([s for s in segs if s.has_truth], labelled_only=False, lags=lags, sensor_set=ss)
+        ok = np.isfinite(d["fz_true"]).all(1)
+        out[name] = {k: (v[ok] if isinstance(v, np.ndarray) and v.shape[:1] == ok.shape else v) for k, v in d.items()}
+    return out
+
+
+def scores(net, d: dict) -> tuple[float, float, float, int, int]:
+    """(RMSE, physics RMSE, 95 % coverage, segments worse than physics, segments)."""
+    from tools.train.train import predict
+
+    m, s = predict(net, d, "linkage", k=32)
+    y, p, seg = d["fz_true"], d["fz_phys"], d["seg"]
+    rm = lambda a, k=slice(None): float(np.sqrt(np.mean((a[k] - y[k]) ** 2)))
+    ids = np.unique(seg)
+    worse = sum(rm(m, seg == i) > rm(p, seg == i) for i in ids)
+    return rm(m), rm(p), float(np.mean(np.abs(m - y) <= 1.959964 * s)), int(worse), len(ids)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--models", nargs="+", type=Path, default=[Path("models/fs_car/damper_b_pinn.pt")],
+                    help="training checkpoints (.pt, written beside the ONNX by tools.train)")
+    ap.add_argument("--pot-noise-mm", nargs="+", type=float, default=[0.02])
+    ap.add_argument("--fresh", type=Path, default=Path("data/fresh"))
+    ap.add_argument("--data", default="data/sim", help="the dataset (val split, for --envelope)")
+    ap.add_argument("--cache", default="data/train_cache", help="decoded-segment cache")
+    ap.add_argument("--envelope", action="store_true", help="sweep (d0, d1) on the first model")
+    a = ap.parse_args(argv)
+    from fsae_wheelload import sensor_set as S
+    from fsae_wheelload.physics.vehicle import load_vehicle
+    from tools.train import data as D
+    from tools.train.__main__ import lut_for
+
+    for m in a.models:
+        if not m.is_file():
+            raise SystemExit(f"{m}: checkpoint not found (tools.train writes <model>.pt beside --out)")
+    print(f"{machine_line()}; {load_line()}")
+    veh = load_vehicle(VEHICLE)
+    loader = D.Loader(veh, lut_for(veh, None), a.cache, sensor_set=S.from_vehicle(veh))
+    lags = load_net(a.models[0]).cfg.lags
+
+    def segs_of(path, split="test"):
+        sg = D.discover(path, D.SplitRules.from_args(**{split: ["*"]}))
+        for s in sg:
+            loader.load(s)
+        return sg
+    print("| model | pot noise | RMSE | physics-only | coverage | segments worse than physics |")
+    print("|---|---|---|---|---|---|")
+    for noise in a.pot_noise_mm:
+        fresh = segs_of(fresh_segments(a.fresh, noise))
+        for m in a.models:
+            net = load_net(m)  # each model with its own history lags
+            r, p, c, w, n = scores(net, stacks({"fresh": fresh}, net.cfg.lags)["fresh"])
+            print(f"| {m} | {noise:g} mm | {r:.1f} N | {p:.1f} N | {c:.3f} | {w} of {n} |", flush=True)
+    if a.envelope:
+        segs = [s for s in D.select(D.discover(a.data), "fs_car") if s.split == "val"]
+        for s in segs:
+            loader.load(s)
+        sets = stacks({"val": segs, "fresh": segs_of(fresh_segments(a.fresh, a.pot_noise_mm[0])),
+                       "demo": segs_of("models/fs_car/demo")}, lags)
+        print("\n| d0, d1 | val | fresh | demo log |\n|---|---|---|---|")
+        for d0, d1 in ENVELOPES:
+            net = load_net(a.models[0], d0, d1)
+            cells = [f"{scores(net, d)[0]:.1f} N" for d in sets.values()]
+            print(f"| {d0:g}, {d1:g} | " + " | ".join(cells) + " |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
