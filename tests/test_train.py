@@ -30,8 +30,8 @@ def synthetic(n: int, seed: int, labelled: float = 1.0) -> dict:
 def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
     """A residual linear in the features: the skip alone (fitted by ridge before the MLP) reaches the
     noise floor on val, and with skip_fit='ridge' training leaves it exactly as fitted."""
-    from tools.train.ridge_skip import fit_skip_ridge
     from tools.train.network import DamperBPINN
+    from tools.train.ridge_skip import fit_skip_ridge
     from tools.train.train import fit_normalisation, to_tensors
 
     def linear(n, seed):
