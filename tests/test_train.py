@@ -44,7 +44,7 @@ def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
     assert cfg.linear_skip and cfg.mlp_bound > 0  # the defaults
     net = DamperBPINN(cfg, fit_normalisation(tr, "linkage", 5.0))
     info = fit_skip_ridge(net, to_tensors(tr, "linkage"), to_tensors(va, "linkage"))
-    assert info["val_rmse_skip"] < 6.0 < 40.0 < info["val_rmse_linkage"]
+    assert info["val_rmse_skip"] < 6.0 and info["val_rmse_linkage"] > 40.0
     assert not net.skip.weight.requires_grad
     net2, hist = fit(cfg, tr, va, TrainConfig(max_steps=200, eval_every=100, batch=256), progress=False)
     assert hist["skip"]["frozen"] and abs(hist["skip"]["val_rmse_skip"] - info["val_rmse_skip"]) < 1e-6
