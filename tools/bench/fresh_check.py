@@ -6,8 +6,8 @@
 Fresh segments: the FS car, every scenario but standstill x both styles, 30 s each, seeds 95000 + 10 i + j
 (the dataset uses 10000-19999 for the FS car), written once under --fresh (default data/fresh) per pot
 noise level; 0.02 mm is the dataset's own damper-pot noise, larger values ask how a model trained on it
-fares on a noisier logger. Each model is the checkpoint (.pt) beside an exported ONNX file, run by the
-torch reference of the exported graph (`tools.train.train.predict`, 32 MC samples, calibrated, blended).
+fares on a noisier logger. Each model is the checkpoint (.pt) beside an exported ONNX file (whose metadata gives the sigma
+calibration), run by the torch reference of the exported graph (`tools.train.train.predict`, 32 MC samples, calibrated, blended).
 --envelope sweeps the envelope's (d0, d1) on the first model over val, the fresh segments and the demo
 log (docs/model.md "History, linear skip and MLP bound" holds the table).
 """
@@ -50,10 +50,16 @@ def fresh_segments(root: Path, pot_noise_mm: float) -> Path:
 
 
 def load_net(path: Path, d0: float | None = None, d1: float | None = None):
-    """The DamperBPINN of a training checkpoint (optionally with other envelope thresholds)."""
+    """The DamperBPINN of a training checkpoint with the sigma calibration of the ONNX file beside it
+    (the checkpoint is saved at the best val step, before `calibrate`), optionally with other
+    envelope thresholds."""
+    import json
+
     import torch
 
+    from fsae_wheelload.onnx_model import read_metadata
     from tools.train.network import DamperBPINN, ModelConfig, Normalisation
+    from tools.train.train import set_calibration
 
     ck = torch.load(path, weights_only=False)
     cfg = ModelConfig(**{k: (tuple(tuple(x) for x in v) if k == "group_features" else
@@ -63,6 +69,11 @@ def load_net(path: Path, d0: float | None = None, d1: float | None = None):
         norm.env_d0, norm.env_d1 = d0, d1
     net = DamperBPINN(cfg, norm)
     net.load_state_dict(ck["state"])
+    onnx = Path(path).with_suffix(".onnx")
+    if not onnx.is_file():
+        raise SystemExit(f"{path}: no {onnx.name} beside it, whose metadata holds the sigma calibration")
+    cal = json.loads(read_metadata(onnx)["calibration"])
+    set_calibration(net, cal["cal_model"], cal["cal_phys"])
     return net.eval()
 
 
