@@ -21,9 +21,7 @@ import numpy as np
 
 __all__ = ["DEFAULT_LAGS", "History", "lag_rows", "lagged", "run_starts"]
 
-# samples at 500 Hz: every ~7 ms over the first 50 ms (a 10-15 Hz wheel hop has a 67-100 ms period), then
-# 100 ms; chosen on val (docs/model.md "History, linear skip and MLP bound")
-DEFAULT_LAGS: tuple[int, ...] = (0, 4, 7, 11, 14, 18, 21, 25, 50)
+DEFAULT_LAGS: tuple[int, ...] = (0, 5, 10, 25, 50)  # samples; 50 = 100 ms at 500 Hz
 
 
 def _check(lags: Sequence[int]) -> np.ndarray:

@@ -40,8 +40,7 @@ def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
         d["fz_true"] = d["fz_phys"] + 50.0 * f[:, 4:8] - 30.0 * f[:, 8:9] + np.random.default_rng(seed).normal(0, 5, (n, 4))
         return d
     tr, va = linear(4000, 0), linear(1000, 1)
-    cfg = default_config(hidden=(16,), dpc_hidden=8)
-    assert cfg.linear_skip and cfg.mlp_bound > 0  # the defaults
+    cfg = default_config(hidden=(16,), dpc_hidden=8, linear_skip=True, mlp_bound=2.0)
     net = DamperBPINN(cfg, fit_normalisation(tr, "linkage", 5.0))
     info = fit_skip_ridge(net, to_tensors(tr, "linkage"), to_tensors(va, "linkage"))
     assert info["val_rmse_skip"] < 6.0 and info["val_rmse_linkage"] > 40.0

@@ -58,7 +58,7 @@ from .accuracy_runs import (
 
 SEEDS = (0, 1, 2)
 SENSORS = ("no_upright", "upright")  # the default FS logger has no upright accelerometers
-ABLATIONS = ("no_bayes", "no_dpc", "no_skip", "std_dropout", "basic_phys", "frac10")
+ABLATIONS = ("no_bayes", "no_dpc", "std_dropout", "basic_phys", "frac10")
 MAIN = ("basic", "physics", "math", "ridge", "ridge_res", "mlp", "lstm", "det", "ensemble", "ours")
 LOVO = ("physics", "ridge_res", "ours")  # methods that need no labels of the test car
 QUICK = Budget(max_steps=300, eval_every=50, patience=3, train_stride=8, val_stride=16, test_segments=2, ensemble=2)
@@ -66,7 +66,7 @@ QUICK = Budget(max_steps=300, eval_every=50, patience=3, train_stride=8, val_str
 # Damper-B-PINN ~6 ms/step, det. PINN/MLP ~2.5-3 ms, LSTM ~15 ms; fold loading ~10 s), used for the
 # estimate until cached runs give measured figures; pooled folds cost ~1.3x (more val rows).
 COST_S = {"basic": 10, "physics": 10, "math": 10, "ridge": 8, "ridge_res": 8, "mlp": 20, "lstm": 75, "det": 20,
-          "ensemble": 2, "ours": 40, "no_bayes": 35, "no_dpc": 30, "no_skip": 40, "std_dropout": 40, "basic_phys": 40,
+          "ensemble": 2, "ours": 40, "no_bayes": 35, "no_dpc": 30, "std_dropout": 40, "basic_phys": 40,
           "frac10": 35}
 
 

@@ -253,8 +253,7 @@ def _fit_predict(fd, seed, env, cfg, tc, tr=None, va=None, note=""):
                   "note": (note + "; " if note else "") + f"torch, {env.budget.mc_samples} MC samples"}
 
 
-# The baselines are the paper's: no linear skip and no MLP bound (those are ours; the ``no_skip``
-# ablation shows what they give). They share the runtime's history lags.
+# The baselines are the paper's: no linear skip and no MLP bound (options of ours, off by default).
 PAPER_BASE = {"linear_skip": False, "mlp_bound": 0.0}
 
 
@@ -467,7 +466,6 @@ METHODS: dict[str, Method] = {m.key: m for m in (
     Method("ours", "**Damper-B-PINN**", "ours", run_ours, lovo=True),
     Method("no_bayes", "w/o Bayesian", "ablation", _ablation(bayes=False)),
     Method("no_dpc", "w/o DPC", "ablation", _ablation(dpc=False)),
-    Method("no_skip", "w/o ridge skip and MLP bound (blend to physics)", "ablation", _ablation(**PAPER_BASE)),
     Method("std_dropout", "w/o NS-Dropout (standard dropout p=0.1)", "ablation", _ablation(dropout="standard")),
     Method("basic_phys", "Basic-model physics, no linkage features", "ablation", run_basic_phys),
     Method("frac10", "Damper-B-PINN, 10 % labelled (train and val)", "ablation", run_frac),

@@ -74,7 +74,7 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--noise-sigma", type=float, default=1.0)
     p.add_argument("--linear-skip", action=argparse.BooleanOptionalAction, default=None,
                    help="a linear path from the input to the residual beside the MLP, the blend target outside the "
-                        "envelope (ModelConfig.linear_skip; default: on)")
+                        "envelope (ModelConfig.linear_skip; default: off, docs/model.md)")
     p.add_argument("--mlp-bound", type=float, default=None,
                    help="soft bound B of the MLP's residual, B tanh(o / B), in residual-scale units (0 = off; "
                         "default: default_config's)")

@@ -28,9 +28,9 @@ q(w) = prod N(mu, softplus(rho)^2), prior p(w) = prod N(0, prior_sigma^2); the K
 Output: per corner a residual r and an aleatoric log-variance, both in units of the
 per-corner residual scale s: Fz = fz_phys + s * r (the linkage statics carries the bulk of
 the load and its geometry; the network learns what the quasi-static model leaves out:
-unsprung inertia, tyre-force share errors, damper hysteresis). With the linear skip (the default,
-fitted by ridge before the MLP: `ridge_skip`), r = x W_s + b_s + B tanh(o / B): the linear part
-carries what is linear in the history window, the MLP (bounded by B) the rest.
+unsprung inertia, tyre-force share errors, damper hysteresis). With the linear skip (an option, off
+by default: docs/model.md "Ridge skip and MLP bound (tried, not shipped)"; fitted by ridge before the
+MLP: `ridge_skip`), r = x W_s + b_s + B tanh(o / B).
 """
 
 from __future__ import annotations
@@ -97,10 +97,8 @@ class Normalisation:
     # window and the present features of the distance beyond [env_lo, env_hi] in train stds.
     env_lo: list[float] = field(default_factory=list)
     env_hi: list[float] = field(default_factory=list)
-    # 0 / 1 since the target is the linear part (2026-12-25, docs/model.md): past the training range the
-    # MLP fades out over one train std (was 0.5 / 3 toward physics-only)
-    env_d0: float = 0.0
-    env_d1: float = 1.0
+    env_d0: float = 0.5
+    env_d1: float = 3.0
     # With the linear skip the blend target is the linear part, Fz_linkage + s x W_s (it extrapolates as
     # the linear dynamics it fits do), itself faded to physics-only between env_d1 and env_d2 (a new car:
     # everything far outside): target = Fz_linkage + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1).

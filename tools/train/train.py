@@ -351,8 +351,6 @@ def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32)
 def default_config(**kw) -> ModelConfig:
     """The Damper-B-PINN's configuration for this runtime's features (history lags, mask groups)."""
     kw.setdefault("lags", DEFAULT_LAGS)
-    kw.setdefault("linear_skip", True)  # fitted by ridge before the MLP (TrainConfig.skip_fit)
-    kw.setdefault("mlp_bound", 2.0)  # chosen on val (docs/model.md)
     return ModelConfig(n_features=feat.N_FEATURES, dpc_dim=DPC_DIM, group_features=feat.GROUP_FEATURES, **kw)
 
 
