@@ -54,7 +54,11 @@ def test_demo_cli_serves_the_shipped_model(tmp_path, capsys):
     warmup = max(json.loads(read_metadata(REPO / "models" / "fs_car" / "damper_b_pinn.onnx")["history_lags"])) + 2
     modes = d["service"]["mode_counts"]
     assert d["estimates_received"] > 0 and modes["MODEL"] > 0
-    assert sum(modes.values()) - modes["MODEL"] <= warmup, modes
+    # A channel whose frames the feeder thread delivers late on a busy box is stale for a trigger or two, and
+    # DEGRADED (or a held row) is the right answer then: seen as 1-4 such rows beyond the warm-up under load
+    # (a fresh clone's first run, three jobs on 2 cores). More than 1 % of the triggers would be a fault.
+    n = sum(modes.values())
+    assert n - modes["MODEL"] <= warmup + max(3, n // 100), modes
     # the live answers come from the fused per-trigger graph (issue 10 item 1), the warm-up aside
     assert d["fused"] is not None and d["fused_rows"] >= d["service"]["estimates"] - warmup, d
     assert d["plot"] == str(tmp_path / "d.png") and (tmp_path / "d.png").is_file()
