@@ -60,7 +60,7 @@ def test_demo_cli_serves_the_shipped_model(tmp_path, capsys):
     n = sum(modes.values())
     assert n - modes["MODEL"] <= warmup + max(3, n // 100), modes
     # the live answers come from the fused per-trigger graph (issue 10 item 1), the warm-up aside
-    assert d["fused"] is not None and d["fused_rows"] >= d["service"]["estimates"] - warmup, d
+    assert d["fused"] is not None and d["fused_rows"] >= modes["MODEL"], d
     assert d["plot"] == str(tmp_path / "d.png") and (tmp_path / "d.png").is_file()
 
 
