@@ -707,18 +707,24 @@ class SelfCalibration:
 
 
 def estimate_calibrated(estimator: Any, cal: SelfCalibration | None, win: SensorWindow, validity: Any = None,
-                        batch: int | None = None) -> tuple[Any, CalRows | None]:
-    """The one call site for live and replay: correct x_d, estimate, drift check, bits 13/14.
+                        batch: int | None = None, noise: Any = None) -> tuple[Any, CalRows | None]:
+    """The one call site for live and replay: correct x_d, estimate, drift check, bits 13/14; with
+    ``noise`` (a `pot_noise.PotNoiseWatch`) sigma widened where the pots are noisier than calibrated (bit 12).
 
     ``batch`` None: `Estimator.estimate` (live, one row); else `estimate_batched` (replay)."""
+    sx = noise.process(win) if noise is not None else None
     if cal is None or not cal.cfg.enabled:
         res = estimator.estimate(win, validity) if batch is None else estimator.estimate_batched(win, validity, batch)
+        if sx is not None:
+            noise.widen(res, win, sx)
         return res, None
     rows = cal.process(win)
     cwin = apply_offsets(win, rows.offsets) if rows.active.any() else win
     res = estimator.estimate(cwin, validity) if batch is None else estimator.estimate_batched(cwin, validity, batch)
     cal.drift(win, res.physics_fz, rows)
     res.stale_bits = res.stale_bits | rows.bits()
+    if sx is not None:
+        noise.widen(res, win, sx)
     cal.last = rows
     return res, rows
 

@@ -13,7 +13,7 @@ import json
 import math
 import os
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -27,6 +27,8 @@ from .canio.validity import ValidityConfig, ValidityTracker
 from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import ErrorSums
 from .mode import EstimatorMode
+from .pot_noise import PotNoiseWatch, watch_for
+from .timebase import RATE_ORDER, RATE_SAMPLES
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
 __all__ = ["INPUT_COLUMNS", "ReplayResult", "ReplayTotals", "metrics", "replay_arrays", "replay_logs", "row_validity",
@@ -106,14 +108,19 @@ def row_validity(decoded: dict[str, DecodedMessage], t: np.ndarray, tracker: Val
 
 def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: str = "log",
                   batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None,
-                  counters: DecodeCounters | None = None, selfcal: SelfCalibration | None = None
+                  counters: DecodeCounters | None = None, selfcal: SelfCalibration | None = None,
+                  noise: PotNoiseWatch | None = None, perturb: Callable[[dict], None] | None = None
                   ) -> tuple[SensorWindow, EstimateResult]:
     """One log's `LogArrays` -> (windows, estimates); ``selfcal``: damper zeros self-calibrated
-    (its rows in ``selfcal.last``)."""
+    (its rows in ``selfcal.last``); ``noise``: sigma widened where the pots are noisier than
+    calibrated; ``perturb``: applied to the decoded streams before the windows (benchmarks inject
+    sensor noise with it)."""
     db = db if db is not None else load_database()
     decoded = decode_bulk(arrays.t, arrays.ids, arrays.data, arrays.dlc, flags=arrays.flags, db=db,
                           channel_map=estimator.channel_map, counters=counters)
     require_messages(decoded, needed_messages(estimator), source=source)
+    if perturb is not None:
+        perturb(decoded)
     trigger = estimator.channel_map["damper_fl"].message
     win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger))
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
@@ -121,13 +128,13 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
         if getattr(arrays, "flags", None) is not None else None
     val = row_validity(decoded, win.t, tracker, estimator, db, win.clock_lag, bus_errors=errs)
     estimator.reset()  # a new log is a new run: the model's history starts afresh
-    return win, estimate_calibrated(estimator, selfcal, win, val, batch)[0]
+    return win, estimate_calibrated(estimator, selfcal, win, val, batch, noise=noise)[0]
 
 
 def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *, db: Any = None,
                 batch: int = DEFAULT_BATCH, validity_config: ValidityConfig | None = None,
-                selfcal: SelfCalConfig | None = None, selfcal_state: str | os.PathLike[str] | None = None
-                ) -> ReplayResult:
+                selfcal: SelfCalConfig | None = None, selfcal_state: str | os.PathLike[str] | None = None,
+                pot_noise: bool = True) -> ReplayResult:
     """Every log through the estimator; raises LogReadError / MissingMessagesError naming the file.
 
     Each log is one run for the self-calibration (``selfcal``, default on; ``enabled=False``
@@ -137,18 +144,22 @@ def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *
     cal = SelfCalibration(estimator.linkage, cal_cfg, selfcal_state) if cal_cfg.enabled else None
     if cal is not None:
         cal.state_path = None  # replay reads a saved state, never writes one
-    return ReplayResult.concat([_replay_one(p, estimator, db, batch, validity_config, cal) for p in paths])
+    trigger = estimator.channel_map["damper_fl"].message
+    noise = watch_for(estimator, trigger_timebase(db, trigger).period_s, RATE_SAMPLES, RATE_ORDER) \
+        if pot_noise else None
+    return ReplayResult.concat([_replay_one(p, estimator, db, batch, validity_config, cal, noise) for p in paths])
 
 
 def _replay_one(path: str | os.PathLike[str], estimator: Estimator, db: Any, batch: int,
-                validity_config: ValidityConfig | None, cal: SelfCalibration | None) -> ReplayResult:
+                validity_config: ValidityConfig | None, cal: SelfCalibration | None,
+                noise: PotNoiseWatch | None = None) -> ReplayResult:
     """One log as its own run (segment 0): the model's history and the self-calibration start afresh."""
     arr = read_log(path)
     counters = DecodeCounters()
     if cal is not None:
         cal.reset()
     win, est = replay_arrays(arr, estimator, db=db, source=str(path), batch=batch,
-                             validity_config=validity_config, counters=counters, selfcal=cal)
+                             validity_config=validity_config, counters=counters, selfcal=cal, noise=noise)
     cal_rows, cal_events = None, []
     if cal is not None and cal.last is not None:
         cal_rows = cal.last

@@ -76,6 +76,7 @@ class ReplayConfig:
     batch: int = DEFAULT_BATCH
     selfcal: bool = True
     selfcal_state: str | None = None
+    pot_noise: bool = True  # widen sigma where the pots are noisier than calibrated (pot_noise.json)
 
     def build_estimator(self) -> Any:
         from .estimator import build_estimator
@@ -88,7 +89,8 @@ class ReplayConfig:
         from .calibration import SelfCalConfig
 
         return replay_logs([log], self.build_estimator(), batch=self.batch,
-                           selfcal=SelfCalConfig(enabled=self.selfcal), selfcal_state=self.selfcal_state)
+                           selfcal=SelfCalConfig(enabled=self.selfcal), selfcal_state=self.selfcal_state,
+                           pot_noise=self.pot_noise)
 
 
 # --------------------------------------------------------------------------- inputs

@@ -51,6 +51,7 @@ from typing import Any
 import can
 
 from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, offsets_frames
+from .pot_noise import PotNoiseError, watch_for
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, FrameDecoder
 from .canio.encode import OutputEncoder
@@ -106,6 +107,7 @@ class ServiceConfig:
     # offsets survive a restart (opt-in; None: every run starts uncalibrated).
     selfcal: SelfCalConfig = field(default_factory=SelfCalConfig)
     selfcal_state_path: str | None = None
+    pot_noise: bool = True  # watch the damper-pot noise (pot_noise.json beside the vehicle file), widen sigma
 
 
 @dataclass
@@ -203,6 +205,13 @@ class EstimatorService:
         self.encoder = OutputEncoder(self.db)
         sc = self.config
         self.selfcal = SelfCalibration(estimator.linkage, sc.selfcal, sc.selfcal_state_path) if sc.selfcal.enabled else None
+        self.pot_noise = None  # pot_noise.PotNoiseWatch: sigma widened where the pots are noisier than calibrated
+        if sc.pot_noise:
+            try:
+                a = self.assembler
+                self.pot_noise = watch_for(estimator, a.timebase.period_s, a.k, a.order)
+            except PotNoiseError as e:  # a broken file must not stop the service: run without the watch
+                log.warning("%s; running without the pot-noise watch", e)
         self.bus_factory = bus_factory
         self.bus: can.BusABC | None = None
         self.notifier: can.Notifier | None = None
@@ -335,7 +344,10 @@ class EstimatorService:
                 if late > self.config.deadline_s:
                     st.dropped += 1
                     # keep x_{t-1} and the model's history in step with the samples; the estimate is skipped
-                    self.estimator.skip(self.assembler.window())
+                    skip_win = self.assembler.window()
+                    self.estimator.skip(skip_win)
+                    if self.pot_noise is not None:
+                        self.pot_noise.process(skip_win)  # the noise window stays in step with the samples
                     bits = int(self.tracker.status(ts, self.assembler.clock_lag).bitmask) | (self._last_bits & ~self._tracker_bits)
                     self.rlog("late", f"service behind: trigger {late * 1e3:.1f} ms late, "
                               f"estimate skipped, status sent (dropped so far: {st.dropped})")
@@ -376,7 +388,7 @@ class EstimatorService:
     def _estimate_and_send(self, win: SensorWindow, status: ValidityStatus, ts: float) -> list[can.Message]:
         st = self.stats
         t0 = time.perf_counter()
-        res, cal = estimate_calibrated(self.estimator, self.selfcal, win, status)
+        res, cal = estimate_calibrated(self.estimator, self.selfcal, win, status, noise=self.pot_noise)
         us = int((time.perf_counter() - t0) * 1e6)
         st.inference_us_last = us
         st.inference_us_max = max(st.inference_us_max, us)

@@ -66,7 +66,8 @@ class StatusBits(IntFlag):
     STUCK = 1 << 9
     MODEL = 1 << 10
     BUS_ERROR = 1 << 11
-    ENVELOPE = 1 << 12  # model input outside the model's training envelope (estimate blended toward physics)
+    ENVELOPE = 1 << 12  # input outside what the estimate was trained/calibrated on: model features (blended toward
+    # physics) or damper-pot noise above the calibrated level (pot_noise.py: sigma widened)
     CAL_DRIFT = 1 << 13  # sum Fz disagrees with m (g + a_z) + downforce beyond its sigma, sustained
     CAL_ACTIVE = 1 << 14  # damper zero offsets from a standstill self-calibration applied
     TIME_GAP = 1 << 15  # a real gap (samples missing) in the Dampers stream in the last ~1 s (timebase.py)

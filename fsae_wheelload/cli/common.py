@@ -120,6 +120,8 @@ def add_estimator_args(p: argparse.ArgumentParser, vehicle_required: bool = True
 def add_selfcal_args(p: argparse.ArgumentParser, state_help: str) -> None:
     p.add_argument("--no-selfcal", action="store_true", help="no damper-zero self-calibration at standstill")
     p.add_argument("--selfcal-state", type=Path, help=state_help)
+    p.add_argument("--no-pot-noise", action="store_true",
+                   help="do not widen sigma where the damper pots are noisier than calibrated (pot_noise.json)")
 
 
 def selfcal_config(a: argparse.Namespace):

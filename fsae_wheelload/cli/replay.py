@@ -60,7 +60,8 @@ def do_replay(a: argparse.Namespace) -> int:
         check_output_path(plot_path(a.plot), "--plot")
     est = build_estimator_from_args(a, strict_model=True)
     t0 = time.perf_counter()
-    r = replay_logs(a.logs, est, batch=a.batch, selfcal=selfcal_config(a), selfcal_state=a.selfcal_state)
+    r = replay_logs(a.logs, est, batch=a.batch, selfcal=selfcal_config(a), selfcal_state=a.selfcal_state,
+                    pot_noise=not a.no_pot_noise)
     out = write_csv(r, a.out)
     m = metrics(r)
     m["wall_s"] = round(time.perf_counter() - t0, 3)
@@ -107,7 +108,7 @@ def do_season(a: argparse.Namespace) -> int:
     ab = (lambda p: None if p is None else os.path.abspath(p))
     config = ReplayConfig(vehicle=ab(a.vehicle), model=ab(a.model), physics_only=a.physics_only, lut=ab(a.lut),
                           channels=ab(a.channels), batch=a.batch, selfcal=not a.no_selfcal,
-                          selfcal_state=ab(a.selfcal_state))
+                          selfcal_state=ab(a.selfcal_state), pot_noise=not a.no_pot_noise)
     del est
     print(f"replay: {len(logs)} log(s) on {engine.describe()} -> {a.out}", file=sys.stderr)
     res = replay_season(logs, a.out, config, engine, car=car, model_path=model_path)

@@ -61,7 +61,7 @@ def do_run(a: argparse.Namespace) -> int:
               f"physics per-trigger graph not used ({est.phys_graph_reason}): the numpy reference path",
               file=sys.stderr)
     cfg = ServiceConfig(rate_hz=a.rate, deadline_s=a.deadline_ms / 1e3, busy_poll=a.busy_poll,
-                        selfcal=selfcal_config(a),
+                        selfcal=selfcal_config(a), pot_noise=not a.no_pot_noise,
                         selfcal_state_path=str(a.selfcal_state) if a.selfcal_state else None)
     svc = EstimatorService(est, make_bus_factory(a.interface, a.channel, a.bitrate), config=cfg)
 

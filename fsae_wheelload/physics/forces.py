@@ -361,6 +361,13 @@ class AxisForceModel:
         d = np.maximum(x_d - self.gap, 0.0)
         return np.maximum(self.preload + self.rate * x_d, 0.0), damper, d * (self.bs_rate + self.bs_rate3 * d * d)
 
+    def damper_slope(self, v: np.ndarray) -> np.ndarray:
+        """dF_damper/dv (N,4) [N s/m] at v: the slope of the segment v lies on (what turns rate noise into force)."""
+        s = np.abs(v)[..., None]
+        kb = ((s >= self.bump_knot) * self.bump_dk).sum(-1)
+        kr = ((s >= self.reb_knot) * self.reb_dk).sum(-1)
+        return np.where(v >= 0.0, kb, kr)
+
     def __call__(self, x_d: np.ndarray, v: np.ndarray) -> np.ndarray:
         spring, damper, bumpstop = self.parts(x_d, v)
         return spring + damper + bumpstop

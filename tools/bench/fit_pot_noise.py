@@ -1,0 +1,194 @@
+"""Fit and check the pot-noise watch (fsae_wheelload/pot_noise.py): reference noise, k_model, k_physics.
+
+    python -m tools.bench.fit_pot_noise [--data data/sim] [--vehicle fs_car] [--inject-mm 0.10] [--write]
+    python -m tools.bench.fit_pot_noise --check data/fresh/pot_0.02mm data/fresh/pot_0.15mm [--vehicle fs_car]
+
+Fit: the reference is the median of the live noise estimate over the vehicle's *train* segments
+(the noise the model and the physics band were calibrated with). The gains come from its *val*
+segments with white noise of --inject-mm added to the four pots (seeded per segment): k such that
+95 % of the rows are inside 1.96 sqrt(sigma^2 + k^2 sigma_Fz^2), on the MODEL rows of the shipped
+model (k_model) and the PHYSICS_FALLBACK rows of the physics-only estimator (k_physics). The test
+split is never read. --write puts them in models/<vehicle>/pot_noise.json.
+
+Check: replays folders of logs (e.g. `python -m tools.bench.fresh_check` writes fresh FS segments
+at any pot noise under data/fresh) with the watch off and on, and prints RMSE, 95 % coverage and
+mean sigma of the model and of physics-only, and the share of rows the watch widened.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from fsae_wheelload.canio.database import load_database
+from fsae_wheelload.canio.decode import read_log
+from fsae_wheelload.estimator import Estimator, build_estimator
+from fsae_wheelload.metrics import Z95
+from fsae_wheelload.mode import EstimatorMode
+from fsae_wheelload.pot_noise import NOISE_FILE, PotNoiseBand, PotNoiseWatch
+from fsae_wheelload.replay import replay_arrays
+from fsae_wheelload.timebase import RATE_ORDER, RATE_SAMPLES
+from fsae_wheelload.window import DAMPER_CHANNELS, trigger_timebase
+from tools.bench.machine import load_line, machine_line
+
+MODES = {"model": int(EstimatorMode.MODEL), "physics": int(EstimatorMode.PHYSICS_FALLBACK)}
+
+
+def segments(data: Path, vehicle: str, split: str) -> list[Path]:
+    from tools.train.data import discover
+
+    return [s.log for s in discover(data) if s.vehicle == vehicle and s.split == split]
+
+
+def watch(est: Estimator, band: PotNoiseBand, db) -> PotNoiseWatch:
+    trig = est.channel_map["damper_fl"].message
+    return PotNoiseWatch(band, est.linkage, trigger_timebase(db, trig).period_s, RATE_SAMPLES, RATE_ORDER)
+
+
+def injector(sigma_m: float, seed: int):
+    """A `replay_arrays(perturb=)` that adds white noise of sigma_m to the four pots."""
+    def perturb(decoded: dict) -> None:
+        if sigma_m <= 0:
+            return
+        rng = np.random.default_rng(seed)
+        for msg in decoded.values():
+            for ch in DAMPER_CHANNELS:
+                if ch in msg.channels:
+                    v = np.asarray(msg.channels[ch], np.float64)
+                    msg.channels[ch] = v + rng.normal(0.0, sigma_m, v.shape)
+    return perturb
+
+
+def rows(est: Estimator, w: PotNoiseWatch, logs: list[Path], db, inject_m: float = 0.0) -> dict[str, np.ndarray]:
+    """Per row of every log: error, sigma without the watch, sigma_Fz of the watch (k = 1), mode, sigma_x."""
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("err", "sigma", "add", "mode", "sx")}
+    for log in logs:
+        seed = zlib.crc32(str(log).encode())
+        win, res = replay_arrays(read_log(log), est, db=db, source=str(log), perturb=injector(inject_m, seed))
+        if win.fz_true is None:
+            continue
+        sx = w.process(win)
+        out["err"].append(res.fz - win.fz_true)
+        out["sigma"].append(res.sigma)
+        out["add"].append(w.sigma_fz(sx, win.v_d))
+        out["mode"].append(np.repeat(res.mode[:, None], 4, 1))
+        out["sx"].append(sx)
+    return {k: np.concatenate(v) if v else np.zeros((0, 4)) for k, v in out.items()}
+
+
+def coverage(r: dict[str, np.ndarray], mode: int, k: float) -> tuple[float, float, float, int]:
+    """(RMSE, cov95, mean sigma, values) on the rows of ``mode`` with finite error, sigma widened by k."""
+    m = (r["mode"] == mode) & np.isfinite(r["err"]) & np.isfinite(r["sigma"])
+    e, s, a = r["err"][m], r["sigma"][m], r["add"][m]
+    s = np.where(a > 0, np.sqrt(s * s + (k * a) ** 2), s)
+    if not e.size:
+        return float("nan"), float("nan"), float("nan"), 0
+    return float(np.sqrt(np.mean(e * e))), float(np.mean(np.abs(e) <= Z95 * s)), float(np.mean(s)), int(e.size)
+
+
+def fit_k(r: dict[str, np.ndarray], mode: int, target: float = 0.95) -> float:
+    """The smallest k in [0, 5] with coverage >= target on the widened rows (bisection: coverage grows with k)."""
+    widened = dict(r)
+    keep = (r["add"] > 0).any(1)
+    widened = {k: v[keep] for k, v in r.items()}
+    lo, hi = 0.0, 5.0
+    if coverage(widened, mode, hi)[1] < target:
+        return hi
+    for _ in range(40):
+        mid = 0.5 * (lo + hi)
+        if coverage(widened, mode, mid)[1] >= target:
+            hi = mid
+        else:
+            lo = mid
+    return round(hi, 3)
+
+
+def estimators(toml: Path) -> dict[str, Estimator]:
+    return {"model": build_estimator(toml), "physics": build_estimator(toml, physics_only=True)}
+
+
+def fit(a: argparse.Namespace) -> int:
+    toml = a.models / a.vehicle / "vehicle.toml"
+    db = load_database()
+    ests = estimators(toml)
+    if ests["model"].model is None:
+        raise SystemExit(f"{toml}: no model beside the vehicle file ({ests['model'].model_unavailable_reason})")
+    t0 = time.perf_counter()
+    tr, va = segments(a.data, a.vehicle, "train"), segments(a.data, a.vehicle, "val")
+    if not tr or not va:
+        raise SystemExit(f"{a.data}: no {a.vehicle} train/val segments (python -m tools.sim dataset)")
+    probe = watch(ests["physics"], PotNoiseBand((1e-5,) * 4), db)
+    ref = np.nanmedian(rows(ests["physics"], probe, tr, db)["sx"], 0)
+    band = PotNoiseBand(tuple(float(x) for x in ref), alarm_ratio=a.alarm_ratio, window_samples=a.window)
+    print(f"{machine_line()}; {load_line()}")
+    print(f"{a.vehicle}: reference pot noise (median over {len(tr)} train segments) "
+          f"{', '.join(f'{1e3 * x:.4f}' for x in ref)} mm; val with +{a.inject_mm} mm injected ({len(va)} segments)")
+    ks = {}
+    for name, est in ests.items():
+        w = watch(est, band, db)
+        r = rows(est, w, va, db, a.inject_mm * 1e-3)
+        ks[name] = fit_k(r, MODES[name])
+        for label, k in (("watch off", 0.0), (f"k = {ks[name]}", ks[name])):
+            rm, cov, ms, nv = coverage(r, MODES[name], k)
+            print(f"  {name:8s} val +{a.inject_mm} mm, {label:12s}: RMSE {rm:6.1f} N  cov95 {cov:.3f}  "
+                  f"mean sigma {ms:6.1f} N  ({nv} values; rows widened {np.mean((r['add'] > 0).any(1)):.3f})")
+    if a.write:
+        p = toml.parent / NOISE_FILE
+        p.write_text(json.dumps({
+            "reference_mm": [round(1e3 * float(x), 5) for x in ref], "k_model": ks["model"], "k_physics": ks["physics"],
+            "alarm_ratio": a.alarm_ratio, "window_samples": a.window,
+            "fitted_by": f"python -m tools.bench.fit_pot_noise --vehicle {a.vehicle} --inject-mm {a.inject_mm} --write",
+            "fitted_on": f"reference: median noise estimate over the {a.vehicle} train split of {a.data}; k: its val "
+                         f"split with {a.inject_mm} mm of white noise added to the pots (95 % coverage)",
+            "model": str(ests["model"].model.path),
+        }, indent=2) + "\n")
+        print(f"wrote {p} ({time.perf_counter() - t0:.0f} s)")
+    return 0
+
+
+def check(a: argparse.Namespace) -> int:
+    toml = a.models / a.vehicle / "vehicle.toml"
+    band = PotNoiseBand.for_vehicle(toml)
+    if band is None:
+        raise SystemExit(f"{toml.parent / NOISE_FILE}: not found (fit it: python -m tools.bench.fit_pot_noise --write)")
+    db = load_database()
+    ests = estimators(toml)
+    print(f"{machine_line()}; {load_line()}")
+    print(f"{toml.parent / NOISE_FILE}: reference {', '.join(f'{1e3 * x:.4f}' for x in band.reference_m)} mm, "
+          f"k_model {band.k_model}, k_physics {band.k_physics}, alarm x{band.alarm_ratio}")
+    print("| logs | estimate | noise measured [mm] | RMSE [N] | cov95 watch off / on | mean sigma off / on [N] | rows widened |")
+    print("|---|---|---|---|---|---|---|")
+    for folder in a.check:
+        logs = sorted(Path(folder).rglob("can.blf"))
+        for name, est in ests.items():
+            w = watch(est, band, db)
+            r = rows(est, w, logs, db)
+            k = band.k_model if name == "model" else band.k_physics
+            rm, c0, s0, _ = coverage(r, MODES[name], 0.0)
+            _, c1, s1, _ = coverage(r, MODES[name], k)
+            print(f"| {folder} ({len(logs)}) | {name} | {1e3 * float(np.nanmedian(r['sx'])):.3f} | {rm:.1f} | "
+                  f"{c0:.3f} / {c1:.3f} | {s0:.1f} / {s1:.1f} | {np.mean((r['add'] > 0).any(1)):.3f} |")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, default=Path("data/sim"))
+    ap.add_argument("--models", type=Path, default=Path("models"))
+    ap.add_argument("--vehicle", default="fs_car")
+    ap.add_argument("--inject-mm", type=float, default=0.10, help="white noise added to the val pots for the gains")
+    ap.add_argument("--alarm-ratio", type=float, default=1.5)
+    ap.add_argument("--window", type=int, default=250, help="samples in the noise estimate's window")
+    ap.add_argument("--write", action="store_true", help=f"write models/<vehicle>/{NOISE_FILE}")
+    ap.add_argument("--check", nargs="+", default=None, metavar="DIR", help="folders of logs to check the watch on")
+    a = ap.parse_args(argv)
+    return check(a) if a.check else fit(a)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
