@@ -102,7 +102,7 @@ class PotNoiseFilter:
     MIN_BLOCKS finite), updated when a block completes. The median is why: a glitch or a step in a
     pot (a fault, a connector) makes five huge d4 in one or two blocks and moves a mean, not a median."""
 
-    __slots__ = ("_last", "_n_ok", "_sum", "_cnt", "_blocks", "_out")
+    __slots__ = ("_blocks", "_cnt", "_last", "_n_ok", "_out", "_sum")
 
     def __init__(self, window_samples: int = DEFAULT_WINDOW) -> None:
         self._blocks: deque[tuple[float, ...]] = deque(maxlen=max(int(window_samples) // BLOCK, 1))
@@ -172,8 +172,7 @@ def pot_noise_offline(x: np.ndarray, run_index: np.ndarray, window_samples: int 
     bs, bc = cs[ends + 1] - cs[starts], cc[ends + 1] - cc[starts]
     with np.errstate(invalid="ignore", divide="ignore"):
         bm = np.where(bc >= BLOCK_MIN, bs / np.maximum(bc, 1) / NM / D4_GAIN, np.nan)  # (B,4) block noise
-    # the last nb blocks of the same run: block j's run start, and its position in that run
-    brun = run_start[ends]
+    # the last nb blocks of the same run: each block's position in its run
     pos = ri[ends] // BLOCK
     pad = np.concatenate([np.full((nb - 1, 4), np.nan), bm])
     win = np.lib.stride_tricks.sliding_window_view(pad, nb, axis=0)  # (B, 4, nb), oldest first
@@ -187,7 +186,6 @@ def pot_noise_offline(x: np.ndarray, run_index: np.ndarray, window_samples: int 
         hi = np.take_along_axis(srt, np.maximum(k // 2, 0)[..., None], -1)[..., 0]
         med = np.where(k % 2 == 1, hi, (lo + hi) / 2)
     med = np.where(k >= MIN_BLOCKS, med, np.nan)
-    del brun
     # each row: the latest completed block of its run
     j = np.searchsorted(ends, idx, side="right") - 1
     have = (j >= 0) & (np.where(j >= 0, ends[np.maximum(j, 0)], -1) >= run_start)

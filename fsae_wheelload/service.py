@@ -51,13 +51,13 @@ from typing import Any
 import can
 
 from .calibration import SelfCalConfig, SelfCalibration, estimate_calibrated, offsets_frames
-from .pot_noise import PotNoiseError, watch_for
 from .canio.database import load_database
 from .canio.decode import DecodeCounters, FrameDecoder
 from .canio.encode import OutputEncoder
 from .canio.validity import StatusBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
 from .mode import EstimatorMode
+from .pot_noise import PotNoiseError, watch_for
 from .ratelog import RateLimitedLog
 from .window import SensorWindow
 from .window_assembler import WindowAssembler

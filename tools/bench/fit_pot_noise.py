@@ -93,7 +93,6 @@ def coverage(r: dict[str, np.ndarray], mode: int, k: float) -> tuple[float, floa
 
 def fit_k(r: dict[str, np.ndarray], mode: int, target: float = 0.95) -> float:
     """The smallest k in [0, 5] with coverage >= target on the widened rows (bisection: coverage grows with k)."""
-    widened = dict(r)
     keep = (r["add"] > 0).any(1)
     widened = {k: v[keep] for k, v in r.items()}
     lo, hi = 0.0, 5.0
