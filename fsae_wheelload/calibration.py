@@ -712,19 +712,18 @@ def estimate_calibrated(estimator: Any, cal: SelfCalibration | None, win: Sensor
     ``noise`` (a `pot_noise.PotNoiseWatch`) sigma widened where the pots are noisier than calibrated (bit 12).
 
     ``batch`` None: `Estimator.estimate` (live, one row); else `estimate_batched` (replay)."""
-    sx = noise.process(win) if noise is not None else None
     if cal is None or not cal.cfg.enabled:
         res = estimator.estimate(win, validity) if batch is None else estimator.estimate_batched(win, validity, batch)
-        if sx is not None:
-            noise.widen(res, win, sx)
+        if noise is not None:
+            noise.widen(res, win)
         return res, None
     rows = cal.process(win)
     cwin = apply_offsets(win, rows.offsets) if rows.active.any() else win
     res = estimator.estimate(cwin, validity) if batch is None else estimator.estimate_batched(cwin, validity, batch)
     cal.drift(win, res.physics_fz, rows)
     res.stale_bits = res.stale_bits | rows.bits()
-    if sx is not None:
-        noise.widen(res, win, sx)
+    if noise is not None:
+        noise.widen(res, win)
     cal.last = rows
     return res, rows
 

@@ -13,13 +13,15 @@ d4 = x_t - 4 x_{t-1} + 6 x_{t-2} - 4 x_{t-3} + x_{t-4}, is blind to the car's mo
 (a 15 Hz wheel hop of 2 mm gives 2.5 um) and to white noise has E|d4| = sqrt(70) sqrt(2/pi) sigma_x.
 The median of its 50 ms block means over the last ``window_samples`` of the run gives sigma_x per
 corner (a median, so a glitch or a step in one pot does not read as noise). Where sigma_x exceeds
-``alarm_ratio`` x the reference the model was calibrated with, the excess
-sigma_ex = sqrt(sigma_x^2 - sigma_ref^2) is carried through the physics,
+``alarm_ratio`` x the reference the model was calibrated with, that corner's rate is the straight-line
+fit over the same samples (`timebase.NOISY_RATE_ORDER`: a quarter of the noise gain; the window
+assembly and `windows_from_streams` switch it), and the excess sigma_ex = sqrt(sigma_x^2 - sigma_ref^2)
+is carried through the physics,
 
     sigma_Fz = g_axis * sqrt((dF_damper/dv * |w_rate|)^2 + k_spring^2) * sigma_ex,
 
 (g_axis the influence coefficient of the damper force at the static pose, paper Eq. 25 via the
-influence coefficients; |w_rate| the norm of the rate filter's weights), scaled by a factor fitted on
+influence coefficients; |w_rate| the norm of the order-1 rate weights), scaled by a factor fitted on
 val with noise injected (``k_model`` for MODEL rows, ``k_physics`` for the physics band), added to
 sigma in quadrature, and bit 12 (ENVELOPE) is set. `tools.bench.fit_pot_noise` fits and checks it.
 
@@ -83,6 +85,11 @@ class PotNoiseBand:
                                     f"in [{lo:g}, {hi:g}], got {v!r}")
             vals[key] = kind(v)
         return cls(tuple(float(x) * 1e-3 for x in ref), **vals)  # type: ignore[arg-type]
+
+    @property
+    def alarm_m(self) -> tuple[float, float, float, float]:
+        """sigma_x [m] above which a corner is noisy (its rate switches order, its sigma widens)."""
+        return tuple(r * self.alarm_ratio for r in self.reference_m)  # type: ignore[return-value]
 
     @classmethod
     def for_vehicle(cls, vehicle_path: str | Path) -> PotNoiseBand | None:
@@ -195,39 +202,26 @@ def pot_noise_offline(x: np.ndarray, run_index: np.ndarray, window_samples: int 
 
 # ---------------------------------------------------------------------------- what it does to sigma
 class PotNoiseWatch:
-    """The estimator's side: sigma_x per row (live or a whole log), and the widening of sigma.
+    """The estimator's side: the widening of sigma where a pot is noisier than calibrated.
 
-    One object per run, like the self-calibration: ``process(win)`` with a 1-row window pushes one
-    sample (live), with a longer one recomputes the log (replay; it is one run)."""
+    The noise itself is measured where the rate is made (`WindowAssembler` live, `windows_from_streams`
+    offline: `SensorWindow.pot_noise`), because a noisy corner's rate switches to the NOISY_RATE_ORDER fit
+    there; this widens sigma for what is left."""
 
-    def __init__(self, band: PotNoiseBand, linkage: Any, period_s: float, rate_samples: int, rate_order: int) -> None:
-        from .timebase import sg_rate_weights
+    def __init__(self, band: PotNoiseBand, linkage: Any, period_s: float, rate_samples: int) -> None:
+        from .timebase import NOISY_RATE_ORDER, sg_rate_weights
 
         self.band = band
         self.ref = np.asarray(band.reference_m, np.float64)
-        self.alarm = self.ref * band.alarm_ratio
-        self._alarm = tuple(float(a) for a in self.alarm)
-        self.filter = PotNoiseFilter(band.window_samples)
-        w = sg_rate_weights(int(rate_samples), int(rate_order), float(period_s))[int(rate_samples)]
-        self.rate_gain = math.sqrt(sum(v * v for v in w))  # [1/s]: rate noise per metre of pot noise
+        self.alarm = np.asarray(band.alarm_m, np.float64)
+        self._alarm = band.alarm_m
+        # the rate a noisy corner gets: its gain turns pot noise [m] into rate noise [m/s]
+        w = sg_rate_weights(int(rate_samples), NOISY_RATE_ORDER, float(period_s))[int(rate_samples)]
+        self.rate_gain = math.sqrt(sum(v * v for v in w))
         self.axis = linkage.axis_force
         x0, _ = linkage.static_state()
         geo, _ = linkage.geometry(x0[None, :], np.zeros(1))
         self.g_axis = np.abs(linkage.coefficient(geo, "g_axis")[0])  # (4,) Fz per N of damper force, static pose
-        self.last: np.ndarray | None = None  # sigma_x of the rows of the last call
-
-    def reset(self) -> None:
-        self.filter.reset()
-
-    def process(self, win: Any) -> np.ndarray:
-        """sigma_x (N,4) [m] of the window's rows."""
-        if win.n == 1:
-            xd = win.x_d[0]
-            s = self.filter.push((float(xd[0]), float(xd[1]), float(xd[2]), float(xd[3])), int(win.run_index[0]))
-            self.last = out = np.array([s])
-            return out
-        self.last = out = pot_noise_offline(win.x_d, win.run_index, self.band.window_samples)
-        return out
 
     def noisy(self, sigma_x: np.ndarray) -> np.ndarray:
         """(N,4) bool: corners above the alarm level."""
@@ -241,14 +235,17 @@ class PotNoiseWatch:
         per_m = self.g_axis * np.sqrt((slope * self.rate_gain) ** 2 + self.axis.rate ** 2)
         return np.where(sx > self.alarm, per_m * ex, 0.0)
 
-    def widen(self, res: Any, win: Any, sigma_x: np.ndarray) -> None:
+    def widen(self, res: Any, win: Any) -> None:
         """In place on an `EstimateResult`: sigma^2 += (k sigma_Fz)^2 where a corner is noisy, ENVELOPE set.
 
         The live row returns at once unless a pot is above its alarm level (the common case costs a
         few float compares)."""
+        sigma_x = win.pot_noise
+        if sigma_x is None:
+            return
         if win.n == 1:
             a = self._alarm
-            s = sigma_x[0]
+            s = sigma_x[0].tolist()
             if not (s[0] > a[0] or s[1] > a[1] or s[2] > a[2] or s[3] > a[3]):
                 return
         from .canio.validity import StatusBits
@@ -265,9 +262,14 @@ class PotNoiseWatch:
         res.stale_bits = np.where(rows, res.stale_bits | int(StatusBits.ENVELOPE), res.stale_bits)
 
 
-def watch_for(estimator: Any, period_s: float, rate_samples: int, rate_order: int) -> PotNoiseWatch | None:
-    """The watch for an estimator's vehicle (its ``pot_noise.json``), or None where the vehicle has none.
-    A wrong file raises `PotNoiseError` naming it, the key and the expected value."""
+def band_for(estimator: Any) -> PotNoiseBand | None:
+    """The band of an estimator's vehicle (its ``pot_noise.json``), or None where it has none. A wrong file
+    raises `PotNoiseError` naming it, the key and the expected value."""
     path = getattr(estimator.vehicle, "path", None)
-    band = PotNoiseBand.for_vehicle(path) if path is not None else None
-    return None if band is None else PotNoiseWatch(band, estimator.linkage, period_s, rate_samples, rate_order)
+    return PotNoiseBand.for_vehicle(path) if path is not None else None
+
+
+def watch_for(estimator: Any, period_s: float, rate_samples: int) -> PotNoiseWatch | None:
+    """`band_for` as a watch (None without a band)."""
+    band = band_for(estimator)
+    return None if band is None else PotNoiseWatch(band, estimator.linkage, period_s, rate_samples)

@@ -28,7 +28,7 @@ from .estimator import EstimateResult, Estimator, RowValidity
 from .metrics import ErrorSums
 from .mode import EstimatorMode
 from .pot_noise import PotNoiseWatch, watch_for
-from .timebase import RATE_ORDER, RATE_SAMPLES
+from .timebase import RATE_SAMPLES
 from .window import CORNERS, SensorWindow, trigger_timebase, windows_from_streams
 
 __all__ = ["INPUT_COLUMNS", "ReplayResult", "ReplayTotals", "metrics", "replay_arrays", "replay_logs", "row_validity",
@@ -122,7 +122,8 @@ def replay_arrays(arrays: Any, estimator: Estimator, *, db: Any = None, source: 
     if perturb is not None:
         perturb(decoded)
     trigger = estimator.channel_map["damper_fl"].message
-    win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger))
+    win = windows_from_streams(decoded, trigger=trigger, timebase=trigger_timebase(db, trigger),
+                               pot_noise=noise.band if noise is not None else None)
     tracker = ValidityTracker(db, estimator.channel_map, validity_config)
     errs = np.sort(np.asarray(arrays.t, np.float64)[(np.asarray(arrays.flags) & FLAG_ERROR) != 0]) \
         if getattr(arrays, "flags", None) is not None else None
@@ -145,8 +146,7 @@ def replay_logs(paths: Sequence[str | os.PathLike[str]], estimator: Estimator, *
     if cal is not None:
         cal.state_path = None  # replay reads a saved state, never writes one
     trigger = estimator.channel_map["damper_fl"].message
-    noise = watch_for(estimator, trigger_timebase(db, trigger).period_s, RATE_SAMPLES, RATE_ORDER) \
-        if pot_noise else None
+    noise = watch_for(estimator, trigger_timebase(db, trigger).period_s, RATE_SAMPLES) if pot_noise else None
     return ReplayResult.concat([_replay_one(p, estimator, db, batch, validity_config, cal, noise) for p in paths])
 
 

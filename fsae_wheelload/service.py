@@ -57,7 +57,7 @@ from .canio.encode import OutputEncoder
 from .canio.validity import StatusBits, ValidityConfig, ValidityStatus, ValidityTracker
 from .estimator import EstimateResult, Estimator
 from .mode import EstimatorMode
-from .pot_noise import PotNoiseError, watch_for
+from .pot_noise import PotNoiseError, PotNoiseWatch, band_for
 from .ratelog import RateLimitedLog
 from .window import SensorWindow
 from .window_assembler import WindowAssembler
@@ -201,17 +201,18 @@ class EstimatorService:
         cmap = estimator.channel_map
         self.decoder = FrameDecoder(self.db, cmap)
         self.tracker = ValidityTracker(self.db, cmap, validity_config)
-        self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message, db=self.db)
+        band = None  # pot_noise.PotNoiseBand: a noisy pot's rate switches order, its sigma widens
+        if self.config.pot_noise:
+            try:
+                band = band_for(estimator)
+            except PotNoiseError as e:  # a broken file must not stop the service: run without the watch
+                log.warning("%s; running without the pot-noise watch", e)
+        self.assembler = WindowAssembler(trigger=cmap["damper_fl"].message, db=self.db, pot_noise=band)
         self.encoder = OutputEncoder(self.db)
         sc = self.config
         self.selfcal = SelfCalibration(estimator.linkage, sc.selfcal, sc.selfcal_state_path) if sc.selfcal.enabled else None
-        self.pot_noise = None  # pot_noise.PotNoiseWatch: sigma widened where the pots are noisier than calibrated
-        if sc.pot_noise:
-            try:
-                a = self.assembler
-                self.pot_noise = watch_for(estimator, a.timebase.period_s, a.k, a.order)
-            except PotNoiseError as e:  # a broken file must not stop the service: run without the watch
-                log.warning("%s; running without the pot-noise watch", e)
+        self.pot_noise = None if band is None else PotNoiseWatch(band, estimator.linkage,
+                                                                 self.assembler.timebase.period_s, self.assembler.k)
         self.bus_factory = bus_factory
         self.bus: can.BusABC | None = None
         self.notifier: can.Notifier | None = None
@@ -344,10 +345,7 @@ class EstimatorService:
                 if late > self.config.deadline_s:
                     st.dropped += 1
                     # keep x_{t-1} and the model's history in step with the samples; the estimate is skipped
-                    skip_win = self.assembler.window()
-                    self.estimator.skip(skip_win)
-                    if self.pot_noise is not None:
-                        self.pot_noise.process(skip_win)  # the noise window stays in step with the samples
+                    self.estimator.skip(self.assembler.window())
                     bits = int(self.tracker.status(ts, self.assembler.clock_lag).bitmask) | (self._last_bits & ~self._tracker_bits)
                     self.rlog("late", f"service behind: trigger {late * 1e3:.1f} ms late, "
                               f"estimate skipped, status sent (dropped so far: {st.dropped})")

@@ -79,6 +79,10 @@ DEFAULT_MAX_DRIFT = 1e-2
 # Tuned on val (tools/bench/tune_rate_filter.py; docs/physics.md has the table).
 RATE_SAMPLES = 19
 RATE_ORDER = 2
+# On a corner whose pot is noisier than calibrated (pot_noise.py): the same 19 samples, order 1. Val with
+# +0.15 mm on the pots: physics-only 100.5 N vs 171.2 N at order 2 (docs/physics.md table): a straight-line
+# slope has a quarter of the endpoint quadratic's noise gain (21 vs 80 per second).
+NOISY_RATE_ORDER = 1
 # The damper acceleration (deriv 2): the FS car's val optimum for the unsprung inertia without upright
 # accelerometers (tools/bench/tune_accel_filter.py). No runtime path uses it: on noisy pots it does not
 # pay (docs/physics.md "Unsprung inertia without upright accelerometers").
@@ -266,19 +270,39 @@ class DamperRateFilter:
 
     ``push(x, run_index)`` with x the four travels [m] (NaN = SNA) returns the four rates
     [m/s] (``deriv`` 1) or accelerations [m/s^2] (``deriv`` 2). A corner's fit uses only its
-    samples since the run start and since its last SNA.
+    samples since the run start and since its last SNA. ``alt`` (four bools) takes the corners
+    marked by the ``alt_order`` fit instead (a noisy pot, NOISY_RATE_ORDER), summed in the same order.
     """
 
-    __slots__ = ("_count", "_ring", "_w", "k")
+    __slots__ = ("_count", "_ring", "_w", "_w_alt", "k")
 
     def __init__(self, samples: int = RATE_SAMPLES, order: int = RATE_ORDER,
-                 period_s: float = DEFAULT_PERIOD_S, deriv: int = 1) -> None:
+                 period_s: float = DEFAULT_PERIOD_S, deriv: int = 1, alt_order: int = NOISY_RATE_ORDER) -> None:
         self.k = int(samples)
         self._w = sg_derivative_weights(self.k, int(order), float(period_s), int(deriv))
+        self._w_alt = sg_derivative_weights(self.k, max(int(alt_order), int(deriv)), float(period_s), int(deriv))
         self._ring: deque[tuple[float, ...]] = deque(maxlen=self.k)
         self._count = [0, 0, 0, 0]
 
-    def push(self, x: tuple[float, float, float, float], run_index: int) -> tuple[float, float, float, float]:
+    def push(self, x: tuple[float, float, float, float], run_index: int,
+             alt: tuple[bool, bool, bool, bool] | None = None) -> tuple[float, float, float, float]:
+        out = self._push(x, run_index)
+        if alt is None or not (alt[0] or alt[1] or alt[2] or alt[3]):
+            return out
+        ring, cnt = self._ring, self._count
+        m = len(ring)
+        res = list(out)
+        for c in range(4):
+            n = cnt[c]
+            if alt[c] and n:
+                w = self._w_alt[n]
+                acc = 0.0
+                for i in range(n):
+                    acc = acc + w[i] * ring[m - n + i][c]
+                res[c] = acc
+        return res[0], res[1], res[2], res[3]
+
+    def _push(self, x: tuple[float, float, float, float], run_index: int) -> tuple[float, float, float, float]:
         ring, cnt, k = self._ring, self._count, self.k
         if run_index == 0:
             ring.clear()

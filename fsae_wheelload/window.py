@@ -20,7 +20,9 @@ from typing import Any
 import numpy as np
 
 from .canio.decode import DecodedMessage
+from .pot_noise import DEFAULT_WINDOW, PotNoiseBand, pot_noise_offline
 from .timebase import (
+    NOISY_RATE_ORDER,
     RATE_ORDER,
     RATE_SAMPLES,
     TimeBaseConfig,
@@ -61,6 +63,7 @@ class SensorWindow:
     run_index: np.ndarray | None = None  # (N,) samples since the contiguous run began (0 = start/break)
     time_gap: np.ndarray | None = None  # (N,) bool: a real gap in the trigger stream within hold_s
     clock_lag: np.ndarray | None = None  # (N,) [s] arrival - sensor-clock estimate (the stream's backlog)
+    pot_noise: np.ndarray | None = None  # (N,4) [m] each pot's noise sigma measured from the run (pot_noise.py), NaN early
 
     @property
     def n(self) -> int:
@@ -98,16 +101,23 @@ def _default_period(trigger: str) -> float:
 
 def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dampers", *,
                          timebase: TimeBaseConfig | None = None, rate_samples: int = RATE_SAMPLES,
-                         rate_order: int = RATE_ORDER) -> SensorWindow:
+                         rate_order: int = RATE_ORDER, pot_noise: PotNoiseBand | None = None) -> SensorWindow:
     """Every trigger of a bulk-decoded log as one SensorWindow (the offline path).
 
-    ``timebase`` defaults to the project DBC's period of ``trigger``."""
+    ``timebase`` defaults to the project DBC's period of ``trigger``. With ``pot_noise`` (the vehicle's
+    band) a corner whose pot is noisier than its alarm level takes the NOISY_RATE_ORDER rate."""
     trig = decoded[trigger]
     t = trig.t
     tb = timebase if timebase is not None else trigger_timebase(None, trigger)
     x_d = np.stack([trig.channels[c] for c in DAMPER_CHANNELS], -1)
     run_index, time_gap, lag = sample_clock(t, tb)
     v_d = damper_rate_offline(x_d, run_index, rate_samples, rate_order, tb.period_s)
+    sx = pot_noise_offline(x_d, run_index, pot_noise.window_samples if pot_noise is not None else DEFAULT_WINDOW)
+    if pot_noise is not None:
+        noisy = np.nan_to_num(sx, nan=0.0) > np.asarray(pot_noise.alarm_m)
+        if noisy.any():
+            alt = damper_rate_offline(x_d, run_index, rate_samples, NOISY_RATE_ORDER, tb.period_s)
+            v_d = np.where(noisy, alt, v_d)
 
     by_channel: dict[str, DecodedMessage] = {}
     for msg in decoded.values():
@@ -146,4 +156,4 @@ def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dam
         wheel_speed=np.stack([held(c) for c in WHEEL_SPEED_CHANNELS], -1),
         upright_accel=np.stack([held(c) for c in UPRIGHT_CHANNELS], -1),
         dpc_prev=prev, fz_true=truth, run_index=run_index, time_gap=time_gap,
-        clock_lag=lag)
+        clock_lag=lag, pot_noise=sx)

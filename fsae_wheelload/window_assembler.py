@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 
 from .canio.decode import DecodedFrame
+from .pot_noise import DEFAULT_WINDOW, PotNoiseBand, PotNoiseFilter
 from .timebase import RATE_ORDER, DamperRateFilter, SampleClock, TimeBaseConfig
 from .window import (
     DPC_DIM,
@@ -50,7 +51,7 @@ class WindowAssembler:
     """
 
     def __init__(self, trigger: str = "Dampers", rate_samples: int = RATE_SAMPLES, *, rate_order: int = RATE_ORDER,
-                 timebase: TimeBaseConfig | None = None, db: Any = None) -> None:
+                 timebase: TimeBaseConfig | None = None, db: Any = None, pot_noise: PotNoiseBand | None = None) -> None:
         self.trigger = trigger
         self.k = int(rate_samples)
         self.order = int(rate_order)
@@ -59,6 +60,11 @@ class WindowAssembler:
         self.stamps: dict[str, float] = {}  # channel -> timestamp of that value
         self.clock = SampleClock(self.timebase)
         self.rate = DamperRateFilter(self.k, self.order, self.timebase.period_s)
+        # each pot's noise (pot_noise.py); with the vehicle's band a noisy corner's rate switches order
+        self.pot_noise_band = pot_noise
+        self.noise = PotNoiseFilter(pot_noise.window_samples if pot_noise is not None else DEFAULT_WINDOW)
+        self._alarm = pot_noise.alarm_m if pot_noise is not None else None
+        self._sx: tuple[float, ...] = (_NAN,) * 4
         self._x: tuple[float, ...] = (_NAN,) * 4
         self._v: tuple[float, ...] = (0.0,) * 4
         self._state: tuple[float, ...] | None = None  # x_t of the latest sample (DPC layout)
@@ -71,8 +77,8 @@ class WindowAssembler:
         self.triggers = 0
 
     def reset(self) -> None:
-        tb, k, order, trig = self.timebase, self.k, self.order, self.trigger
-        self.__init__(trig, k, rate_order=order, timebase=tb)  # type: ignore[misc]
+        tb, k, order, trig, band = self.timebase, self.k, self.order, self.trigger, self.pot_noise_band
+        self.__init__(trig, k, rate_order=order, timebase=tb, pot_noise=band)  # type: ignore[misc]
 
     def update(self, frame: DecodedFrame) -> bool:
         """Store a decoded frame; True if it is a damper sample (a trigger in trigger mode)."""
@@ -90,7 +96,9 @@ class WindowAssembler:
         run, gap = self.clock.step(ts)
         if run == 0 and self.triggers:
             self.gaps += 1
-        v = self.rate.push(x, run)
+        sx = self._sx = self.noise.push(x, run)
+        a = self._alarm
+        v = self.rate.push(x, run, None if a is None else (sx[0] > a[0], sx[1] > a[1], sx[2] > a[2], sx[3] > a[3]))
         self._x, self._v = x, v
         gv = vals.get
         state = (gv("rack", _NAN),) + x + v + (gv("accel_x", _NAN), gv("accel_y", _NAN), gv("accel_z", _NAN))
@@ -127,7 +135,8 @@ class WindowAssembler:
         tt = self.last_trigger_t if t is None else float(t)
         flat = [*now, *prev, tt, g("steer_wheel", _NAN), g("speed", _NAN), self.clock.lag_s]
         flat += [g(n, _NAN) for n in _ROW_CHANNELS]
-        row = np.array(flat)[None, :]  # (1, 49)
+        flat += self._sx
+        row = np.array(flat)[None, :]  # (1, 53)
         truth = None
         if all(c in self.values for c in TRUTH_CHANNELS):
             truth = np.array([self._held(TRUTH_CHANNELS)])
@@ -136,7 +145,7 @@ class WindowAssembler:
             accel=row[:, 9:12], gyro=row[:, 28:31], speed=row[0, 26:27], wheel_speed=row[:, 31:35],
             upright_accel=row[:, 35:39], dpc_prev=row[:, 12:24], fz_true=truth,
             run_index=np.array([max(self.run_index, 0)]), time_gap=np.array([self.time_gap]),
-            clock_lag=row[0, 27:28])
+            clock_lag=row[0, 27:28], pot_noise=row[:, 39:43])
 
 
 # `window`'s row after [x_t (DPC_DIM), x_{t-1} (DPC_DIM), t, steer_wheel, speed, clock lag]: gyro, wheel speeds, uprights.

@@ -106,8 +106,14 @@ def test_noisy_pots_widen_sigma_and_set_the_envelope_bit(noisy_log, rt_log, rt_e
     assert (noisy.estimate.stale_bits[after] & env).all()
     ok = after & np.isfinite(noisy.estimate.sigma).all(1)
     ratio = noisy.estimate.sigma[ok] / plain.estimate.sigma[ok]
-    assert ratio.min() > 1.1 and np.median(ratio) > 2.0  # 0.15 mm: ~170 N of physics error on a ~60 N band
-    np.testing.assert_array_equal(noisy.estimate.fz, plain.estimate.fz)  # sigma only, never the estimate
+    assert ratio.min() > 1.0 and np.median(ratio) > 1.1  # what the order-1 rate leaves of 0.15 mm, on a ~60 N band
+    np.testing.assert_array_equal(noisy.estimate.fz[before], plain.estimate.fz[before])
+    # on the noisy rows the rate switches to the straight-line fit: the estimate gets better, not only wider
+    truth = quiet.truth
+    def rmse(r):
+        e = (r.estimate.fz - truth)[after]
+        return float(np.sqrt(np.nanmean(e * e)))
+    assert rmse(noisy) < 0.8 * rmse(plain), (rmse(noisy), rmse(plain))
     phys = noisy.estimate.mode[after] == int(EstimatorMode.PHYSICS_FALLBACK)
     assert phys.mean() > 0.9  # a physics-only estimator: the band of the fallback rows is what widened
 
@@ -127,3 +133,5 @@ def test_live_service_widens_like_the_replay(noisy_log, rt_reference_estimator, 
     np.testing.assert_array_equal(live_bits & env, ref.stale_bits[:n] & env)
     ok = np.isfinite(ref.sigma[:n]).all(1) & np.isfinite(live_sigma).all(1)
     np.testing.assert_allclose(live_sigma[ok], ref.sigma[:n][ok], rtol=1e-9)
+    live_fz = np.concatenate([r.fz for r in out])
+    np.testing.assert_allclose(live_fz[ok], ref.fz[:n][ok], rtol=1e-9)  # the switched rate too

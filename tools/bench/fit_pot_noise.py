@@ -32,7 +32,7 @@ from fsae_wheelload.metrics import Z95
 from fsae_wheelload.mode import EstimatorMode
 from fsae_wheelload.pot_noise import NOISE_FILE, PotNoiseBand, PotNoiseWatch
 from fsae_wheelload.replay import replay_arrays
-from fsae_wheelload.timebase import RATE_ORDER, RATE_SAMPLES
+from fsae_wheelload.timebase import NOISY_RATE_ORDER, RATE_SAMPLES
 from fsae_wheelload.window import DAMPER_CHANNELS, trigger_timebase
 from tools.bench.machine import load_line, machine_line
 
@@ -47,7 +47,7 @@ def segments(data: Path, vehicle: str, split: str) -> list[Path]:
 
 def watch(est: Estimator, band: PotNoiseBand, db) -> PotNoiseWatch:
     trig = est.channel_map["damper_fl"].message
-    return PotNoiseWatch(band, est.linkage, trigger_timebase(db, trig).period_s, RATE_SAMPLES, RATE_ORDER)
+    return PotNoiseWatch(band, est.linkage, trigger_timebase(db, trig).period_s, RATE_SAMPLES)
 
 
 def injector(sigma_m: float, seed: int):
@@ -64,24 +64,26 @@ def injector(sigma_m: float, seed: int):
     return perturb
 
 
-def rows(est: Estimator, w: PotNoiseWatch, logs: list[Path], db, inject_m: float = 0.0) -> dict[str, np.ndarray]:
-    """Per row of every log: error, sigma without the watch, sigma_Fz of the watch (k = 1), mode, sigma_x."""
+def rows(est: Estimator, w: PotNoiseWatch | None, logs: list[Path], db, inject_m: float = 0.0) -> dict[str, np.ndarray]:
+    """Per row of every log, through the runtime's replay with watch ``w`` (None: off): error, sigma,
+    sigma_Fz of the excess noise (k = 1), mode, the measured pot noise."""
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("err", "sigma", "add", "mode", "sx")}
+    probe = w if w is not None else watch(est, PotNoiseBand((1e-5,) * 4), db)
     for log in logs:
         seed = zlib.crc32(str(log).encode())
-        win, res = replay_arrays(read_log(log), est, db=db, source=str(log), perturb=injector(inject_m, seed))
+        win, res = replay_arrays(read_log(log), est, db=db, source=str(log), noise=w,
+                                 perturb=injector(inject_m, seed))
         if win.fz_true is None:
             continue
-        sx = w.process(win)
         out["err"].append(res.fz - win.fz_true)
         out["sigma"].append(res.sigma)
-        out["add"].append(w.sigma_fz(sx, win.v_d))
+        out["add"].append(probe.sigma_fz(win.pot_noise, win.v_d) if w is not None else np.zeros((win.n, 4)))
         out["mode"].append(np.repeat(res.mode[:, None], 4, 1))
-        out["sx"].append(sx)
+        out["sx"].append(win.pot_noise)
     return {k: np.concatenate(v) if v else np.zeros((0, 4)) for k, v in out.items()}
 
 
-def coverage(r: dict[str, np.ndarray], mode: int, k: float) -> tuple[float, float, float, int]:
+def coverage(r: dict[str, np.ndarray], mode: int, k: float = 0.0) -> tuple[float, float, float, int]:
     """(RMSE, cov95, mean sigma, values) on the rows of ``mode`` with finite error, sigma widened by k."""
     m = (r["mode"] == mode) & np.isfinite(r["err"]) & np.isfinite(r["sigma"])
     e, s, a = r["err"][m], r["sigma"][m], r["add"][m]
@@ -121,21 +123,21 @@ def fit(a: argparse.Namespace) -> int:
     tr, va = segments(a.data, a.vehicle, "train"), segments(a.data, a.vehicle, "val")
     if not tr or not va:
         raise SystemExit(f"{a.data}: no {a.vehicle} train/val segments (python -m tools.sim dataset)")
-    probe = watch(ests["physics"], PotNoiseBand((1e-5,) * 4), db)
-    ref = np.nanmedian(rows(ests["physics"], probe, tr, db)["sx"], 0)
-    band = PotNoiseBand(tuple(float(x) for x in ref), alarm_ratio=a.alarm_ratio, window_samples=a.window)
+    ref = np.nanmedian(rows(ests["physics"], None, tr, db)["sx"], 0)
+    band = PotNoiseBand(tuple(float(x) for x in ref), k_model=0.0, k_physics=0.0, alarm_ratio=a.alarm_ratio,
+                        window_samples=a.window)  # k = 0: the replay switches the rate but leaves sigma alone
     print(f"{machine_line()}; {load_line()}")
     print(f"{a.vehicle}: reference pot noise (median over {len(tr)} train segments) "
           f"{', '.join(f'{1e3 * x:.4f}' for x in ref)} mm; val with +{a.inject_mm} mm injected ({len(va)} segments)")
     ks = {}
     for name, est in ests.items():
-        w = watch(est, band, db)
-        r = rows(est, w, va, db, a.inject_mm * 1e-3)
+        off = rows(est, None, va, db, a.inject_mm * 1e-3)
+        r = rows(est, watch(est, band, db), va, db, a.inject_mm * 1e-3)
         ks[name] = fit_k(r, MODES[name])
-        for label, k in (("watch off", 0.0), (f"k = {ks[name]}", ks[name])):
-            rm, cov, ms, nv = coverage(r, MODES[name], k)
-            print(f"  {name:8s} val +{a.inject_mm} mm, {label:12s}: RMSE {rm:6.1f} N  cov95 {cov:.3f}  "
-                  f"mean sigma {ms:6.1f} N  ({nv} values; rows widened {np.mean((r['add'] > 0).any(1)):.3f})")
+        for label, rr, k in (("watch off", off, 0.0), ("rate switched", r, 0.0), (f"+ k = {ks[name]}", r, ks[name])):
+            rm, cov, ms, nv = coverage(rr, MODES[name], k)
+            print(f"  {name:8s} val +{a.inject_mm} mm, {label:14s}: RMSE {rm:6.1f} N  cov95 {cov:.3f}  "
+                  f"mean sigma {ms:6.1f} N  ({nv} values; rows widened {np.mean((rr['add'] > 0).any(1)):.3f})")
     if a.write:
         p = toml.parent / NOISE_FILE
         p.write_text(json.dumps({
@@ -143,7 +145,8 @@ def fit(a: argparse.Namespace) -> int:
             "alarm_ratio": a.alarm_ratio, "window_samples": a.window,
             "fitted_by": f"python -m tools.bench.fit_pot_noise --vehicle {a.vehicle} --inject-mm {a.inject_mm} --write",
             "fitted_on": f"reference: median noise estimate over the {a.vehicle} train split of {a.data}; k: its val "
-                         f"split with {a.inject_mm} mm of white noise added to the pots (95 % coverage)",
+                         f"split with {a.inject_mm} mm of white noise added to the pots (95 % coverage), the rate "
+                         f"of a noisy corner switched to order {NOISY_RATE_ORDER}",
             "model": str(ests["model"].model.path),
         }, indent=2) + "\n")
         print(f"wrote {p} ({time.perf_counter() - t0:.0f} s)")
@@ -160,18 +163,18 @@ def check(a: argparse.Namespace) -> int:
     print(f"{machine_line()}; {load_line()}")
     print(f"{toml.parent / NOISE_FILE}: reference {', '.join(f'{1e3 * x:.4f}' for x in band.reference_m)} mm, "
           f"k_model {band.k_model}, k_physics {band.k_physics}, alarm x{band.alarm_ratio}")
-    print("| logs | estimate | noise measured [mm] | RMSE [N] | cov95 watch off / on | mean sigma off / on [N] | rows widened |")
+    print("| logs | estimate | noise measured [mm] | RMSE watch off / on [N] | cov95 off / on | "
+          "mean sigma off / on [N] | rows widened |")
     print("|---|---|---|---|---|---|---|")
     for folder in a.check:
         logs = sorted(Path(folder).rglob("can.blf"))
         for name, est in ests.items():
-            w = watch(est, band, db)
-            r = rows(est, w, logs, db)
-            k = band.k_model if name == "model" else band.k_physics
-            rm, c0, s0, _ = coverage(r, MODES[name], 0.0)
-            _, c1, s1, _ = coverage(r, MODES[name], k)
-            print(f"| {folder} ({len(logs)}) | {name} | {1e3 * float(np.nanmedian(r['sx'])):.3f} | {rm:.1f} | "
-                  f"{c0:.3f} / {c1:.3f} | {s0:.1f} / {s1:.1f} | {np.mean((r['add'] > 0).any(1)):.3f} |")
+            off = rows(est, None, logs, db)
+            on = rows(est, watch(est, band, db), logs, db)  # the runtime's widening is in its sigma
+            r0, c0, s0, _ = coverage(off, MODES[name])
+            r1, c1, s1, _ = coverage(on, MODES[name])
+            print(f"| {folder} ({len(logs)}) | {name} | {1e3 * float(np.nanmedian(on['sx'])):.3f} | {r0:.1f} / {r1:.1f} | "
+                  f"{c0:.3f} / {c1:.3f} | {s0:.1f} / {s1:.1f} | {np.mean((on['add'] > 0).any(1)):.3f} |")
     return 0
 
 
