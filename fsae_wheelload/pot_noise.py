@@ -251,15 +251,18 @@ class PotNoiseWatch:
         from .canio.validity import StatusBits
         from .mode import EstimatorMode
 
-        add = self.sigma_fz(sigma_x, win.v_d)
-        hit = add > 0.0
-        rows = hit.any(1)
-        if not rows.any():
+        rows = np.flatnonzero(self.noisy(sigma_x).any(1))  # a quiet log stops here (no damper slopes)
+        if not rows.size:
             return
-        k = np.where(res.mode == int(EstimatorMode.MODEL), self.band.k_model, self.band.k_physics)[:, None]
-        widened = np.sqrt(res.sigma * res.sigma + (k * add) ** 2)
-        res.sigma = np.where(hit & np.isfinite(res.sigma), widened, res.sigma)
-        res.stale_bits = np.where(rows, res.stale_bits | int(StatusBits.ENVELOPE), res.stale_bits)
+        add = self.sigma_fz(sigma_x[rows], win.v_d[rows])
+        hit = add > 0.0
+        k = np.where(res.mode[rows] == int(EstimatorMode.MODEL), self.band.k_model, self.band.k_physics)[:, None]
+        sig = res.sigma[rows]
+        res.sigma = np.array(res.sigma, dtype=np.float64, copy=True)
+        res.sigma[rows] = np.where(hit & np.isfinite(sig), np.sqrt(sig * sig + (k * add) ** 2), sig)
+        bits = np.array(res.stale_bits, copy=True)
+        bits[rows] |= int(StatusBits.ENVELOPE)
+        res.stale_bits = bits
 
 
 def band_for(estimator: Any) -> PotNoiseBand | None:
