@@ -63,6 +63,7 @@ class PotNoiseBand:
     k_physics: float = 1.0
     alarm_ratio: float = 1.5  # widen (and set ENVELOPE) only above this multiple of the reference
     window_samples: int = DEFAULT_WINDOW
+    switch_rate: bool = True  # a noisy corner takes the NOISY_RATE_ORDER rate (fit_pot_noise keeps it only where val gains)
 
     @classmethod
     def from_file(cls, path: str | Path) -> PotNoiseBand:
@@ -84,6 +85,10 @@ class PotNoiseBand:
                 raise PotNoiseError(f"{p}: key '{key}': expected {'an integer' if kind is int else 'a number'} "
                                     f"in [{lo:g}, {hi:g}], got {v!r}")
             vals[key] = kind(v)
+        sw = d.get("switch_rate", True)
+        if not isinstance(sw, bool):
+            raise PotNoiseError(f"{p}: key 'switch_rate': expected true or false, got {sw!r}")
+        vals["switch_rate"] = sw
         return cls(tuple(float(x) * 1e-3 for x in ref), **vals)  # type: ignore[arg-type]
 
     @property
@@ -209,14 +214,15 @@ class PotNoiseWatch:
     there; this widens sigma for what is left."""
 
     def __init__(self, band: PotNoiseBand, linkage: Any, period_s: float, rate_samples: int) -> None:
-        from .timebase import NOISY_RATE_ORDER, sg_rate_weights
+        from .timebase import NOISY_RATE_ORDER, RATE_ORDER, sg_rate_weights
 
         self.band = band
         self.ref = np.asarray(band.reference_m, np.float64)
         self.alarm = np.asarray(band.alarm_m, np.float64)
         self._alarm = band.alarm_m
         # the rate a noisy corner gets: its gain turns pot noise [m] into rate noise [m/s]
-        w = sg_rate_weights(int(rate_samples), NOISY_RATE_ORDER, float(period_s))[int(rate_samples)]
+        order = NOISY_RATE_ORDER if band.switch_rate else RATE_ORDER
+        w = sg_rate_weights(int(rate_samples), order, float(period_s))[int(rate_samples)]
         self.rate_gain = math.sqrt(sum(v * v for v in w))
         self.axis = linkage.axis_force
         x0, _ = linkage.static_state()

@@ -63,7 +63,7 @@ class WindowAssembler:
         # each pot's noise (pot_noise.py); with the vehicle's band a noisy corner's rate switches order
         self.pot_noise_band = pot_noise
         self.noise = PotNoiseFilter(pot_noise.window_samples if pot_noise is not None else DEFAULT_WINDOW)
-        self._alarm = pot_noise.alarm_m if pot_noise is not None else None
+        self._alarm = pot_noise.alarm_m if pot_noise is not None and pot_noise.switch_rate else None
         self._sx: tuple[float, ...] = (_NAN,) * 4
         self._x: tuple[float, ...] = (_NAN,) * 4
         self._v: tuple[float, ...] = (0.0,) * 4

@@ -135,3 +135,25 @@ def test_live_service_widens_like_the_replay(noisy_log, rt_reference_estimator, 
     np.testing.assert_allclose(live_sigma[ok], ref.sigma[:n][ok], rtol=1e-9)
     live_fz = np.concatenate([r.fz for r in out])
     np.testing.assert_allclose(live_fz[ok], ref.fz[:n][ok], rtol=1e-9)  # the switched rate too
+
+
+def test_the_rate_switches_only_where_the_band_says_so(noisy_log, rt_db):
+    """A band with switch_rate false (the passenger cars: the switch did not pay on val) leaves the rate alone."""
+    from fsae_wheelload.canio.decode import decode_bulk, read_log
+    from fsae_wheelload.window import windows_from_streams
+
+    _, log = noisy_log
+    a = read_log(log)
+    ref = (2e-5,) * 4
+
+    def win(band):
+        return windows_from_streams(decode_bulk(a.t, a.ids, a.data, a.dlc, flags=a.flags, db=rt_db), pot_noise=band)
+
+    plain, off, on = win(None), win(PotNoiseBand(ref, switch_rate=False)), win(PotNoiseBand(ref))
+    np.testing.assert_array_equal(off.v_d, plain.v_d)
+    np.testing.assert_array_equal(off.pot_noise, plain.pot_noise)  # measured either way
+    t = plain.t - plain.t[0]
+    np.testing.assert_array_equal(on.v_d[t < 2.0], plain.v_d[t < 2.0])
+    late = t > 2.6
+    # the straight-line slope of noisy pots is far steadier than the quadratic's
+    assert np.std(np.diff(on.v_d[late], axis=0)) < 0.5 * np.std(np.diff(plain.v_d[late], axis=0))

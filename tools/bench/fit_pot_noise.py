@@ -21,6 +21,7 @@ import argparse
 import json
 import time
 import zlib
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -110,15 +111,17 @@ def fit_k(r: dict[str, np.ndarray], mode: int, target: float = 0.95) -> float:
 
 
 def estimators(toml: Path) -> dict[str, Estimator]:
-    return {"model": build_estimator(toml), "physics": build_estimator(toml, physics_only=True)}
+    """The vehicle's model (where it has one beside its file) and physics-only estimators."""
+    out = {"model": build_estimator(toml), "physics": build_estimator(toml, physics_only=True)}
+    if out["model"].model is None:
+        del out["model"]
+    return out
 
 
 def fit(a: argparse.Namespace) -> int:
     toml = a.models / a.vehicle / "vehicle.toml"
     db = load_database()
     ests = estimators(toml)
-    if ests["model"].model is None:
-        raise SystemExit(f"{toml}: no model beside the vehicle file ({ests['model'].model_unavailable_reason})")
     t0 = time.perf_counter()
     tr, va = segments(a.data, a.vehicle, "train"), segments(a.data, a.vehicle, "val")
     if not tr or not va:
@@ -129,25 +132,35 @@ def fit(a: argparse.Namespace) -> int:
     print(f"{machine_line()}; {load_line()}")
     print(f"{a.vehicle}: reference pot noise (median over {len(tr)} train segments) "
           f"{', '.join(f'{1e3 * x:.4f}' for x in ref)} mm; val with +{a.inject_mm} mm injected ({len(va)} segments)")
-    ks = {}
-    for name, est in ests.items():
-        off = rows(est, None, va, db, a.inject_mm * 1e-3)
-        r = rows(est, watch(est, band, db), va, db, a.inject_mm * 1e-3)
-        ks[name] = fit_k(r, MODES[name])
-        for label, rr, k in (("watch off", off, 0.0), ("rate switched", r, 0.0), (f"+ k = {ks[name]}", r, ks[name])):
+    inj = a.inject_mm * 1e-3
+    off = {n: rows(e, None, va, db, inj) for n, e in ests.items()}
+    sw = {n: rows(e, watch(e, band, db), va, db, inj) for n, e in ests.items()}
+    # keep the rate switch only where it pays on val, for every estimate the vehicle has
+    switch = all(coverage(sw[n], MODES[n])[0] < coverage(off[n], MODES[n])[0] for n in ests)
+    if not switch:
+        band = replace(band, switch_rate=False)
+        sw = {n: rows(e, watch(e, band, db), va, db, inj) for n, e in ests.items()}
+    ks = {"model": 1.0}  # a vehicle without a model keeps the default (no MODEL rows to widen)
+    for name in ests:
+        ks[name] = fit_k(sw[name], MODES[name])
+        for label, rr, k in (("watch off", off[name], 0.0),
+                             ("rate switched" if switch else "not switched", sw[name], 0.0),
+                             (f"+ k = {ks[name]}", sw[name], ks[name])):
             rm, cov, ms, nv = coverage(rr, MODES[name], k)
             print(f"  {name:8s} val +{a.inject_mm} mm, {label:14s}: RMSE {rm:6.1f} N  cov95 {cov:.3f}  "
                   f"mean sigma {ms:6.1f} N  ({nv} values; rows widened {np.mean((rr['add'] > 0).any(1)):.3f})")
+    print(f"  rate switch for noisy pots: {'kept' if switch else 'off (not better on val)'}")
     if a.write:
         p = toml.parent / NOISE_FILE
         p.write_text(json.dumps({
             "reference_mm": [round(1e3 * float(x), 5) for x in ref], "k_model": ks["model"], "k_physics": ks["physics"],
-            "alarm_ratio": a.alarm_ratio, "window_samples": a.window,
+            "alarm_ratio": a.alarm_ratio, "window_samples": a.window, "switch_rate": switch,
             "fitted_by": f"python -m tools.bench.fit_pot_noise --vehicle {a.vehicle} --inject-mm {a.inject_mm} --write",
             "fitted_on": f"reference: median noise estimate over the {a.vehicle} train split of {a.data}; k: its val "
                          f"split with {a.inject_mm} mm of white noise added to the pots (95 % coverage), the rate "
-                         f"of a noisy corner switched to order {NOISY_RATE_ORDER}",
-            "model": str(ests["model"].model.path),
+                         f"of a noisy corner " + (f"switched to order {NOISY_RATE_ORDER}" if switch else
+                                                  "not switched (the switch was not better on val)"),
+            "model": str(ests["model"].model.path) if "model" in ests else None,
         }, indent=2) + "\n")
         print(f"wrote {p} ({time.perf_counter() - t0:.0f} s)")
     return 0
@@ -182,14 +195,17 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path("data/sim"))
     ap.add_argument("--models", type=Path, default=Path("models"))
-    ap.add_argument("--vehicle", default="fs_car")
+    ap.add_argument("--vehicle", default="fs_car", help="a vehicle under --models (comma-separated: several)")
     ap.add_argument("--inject-mm", type=float, default=0.10, help="white noise added to the val pots for the gains")
     ap.add_argument("--alarm-ratio", type=float, default=1.5)
     ap.add_argument("--window", type=int, default=250, help="samples in the noise estimate's window")
     ap.add_argument("--write", action="store_true", help=f"write models/<vehicle>/{NOISE_FILE}")
     ap.add_argument("--check", nargs="+", default=None, metavar="DIR", help="folders of logs to check the watch on")
     a = ap.parse_args(argv)
-    return check(a) if a.check else fit(a)
+    rc = 0
+    for v in a.vehicle.split(","):
+        rc |= (check if a.check else fit)(argparse.Namespace(**{**vars(a), "vehicle": v}))
+    return rc
 
 
 if __name__ == "__main__":
