@@ -169,14 +169,28 @@ def pot_noise_offline(x: np.ndarray, run_index: np.ndarray, window_samples: int 
     ri = np.asarray(run_index, np.int64)
     run_start = idx - ri
     fin = np.isfinite(x)
-    last_bad = np.maximum.accumulate(np.where(~fin, idx[:, None], -1), axis=0)
-    ok = (idx[:, None] - np.maximum(last_bad + 1, run_start[:, None]) >= 4) & fin  # 5 finite samples of this run
-    xp = np.concatenate([np.zeros((4, 4)), np.where(fin, x, 0.0)])
-    a, b, c, d, e = (xp[j:j + n] for j in range(5))
-    # the live order of operations: a - 4b + 6c - 4d + e, left to right
-    q = np.where(ok, np.round(np.abs(a - 4.0 * b + 6.0 * c - 4.0 * d + e) * NM), 0.0).astype(np.int64)
-    cs = np.concatenate([np.zeros((1, 4), np.int64), np.cumsum(q, 0)])
-    cc = np.concatenate([np.zeros((1, 4), np.int64), np.cumsum(ok, 0, dtype=np.int64)])
+    if fin.all():  # the common log: only the run starts break the 5-sample stencil
+        ok = np.repeat((ri >= 4)[:, None], 4, 1)
+        xf = x
+    else:
+        last_bad = np.maximum.accumulate(np.where(~fin, idx[:, None], -1), axis=0)
+        ok = (idx[:, None] - np.maximum(last_bad + 1, run_start[:, None]) >= 4) & fin  # 5 finite samples of the run
+        xf = np.where(fin, x, 0.0)
+    # the live order of operations: a - 4b + 6c - 4d + e, left to right, for rows 4.. (rows 0-3 have no stencil)
+    q = np.zeros((n, 4), np.int64)
+    if n > 4:
+        d4 = xf[:-4] - 4.0 * xf[1:-3]
+        d4 += 6.0 * xf[2:-2]
+        d4 -= 4.0 * xf[3:-1]
+        d4 += xf[4:]
+        np.abs(d4, out=d4)
+        d4 *= NM
+        q[4:] = np.round(d4)
+        q[~ok] = 0
+    cs = np.zeros((n + 1, 4), np.int64)
+    np.cumsum(q, 0, out=cs[1:])
+    cc = np.zeros((n + 1, 4), np.int64)
+    np.cumsum(ok, 0, dtype=np.int64, out=cc[1:])
     ends = np.flatnonzero(ri % BLOCK == BLOCK - 1)  # rows where a block completes
     if not ends.size:
         return out
