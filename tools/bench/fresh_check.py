@@ -2,6 +2,7 @@
 
     python -m tools.bench.fresh_check --models models/fs_car/damper_b_pinn.pt [OTHER.pt ...]
         [--pot-noise-mm 0.02 0.15] [--envelope]
+    python -m tools.bench.fresh_check --write-only --pot-noise-mm 0.02 0.15 0.3   # the segments alone
 
 Fresh segments: the FS car, every scenario but standstill x both styles, 30 s each, seeds 95000 + 10 i + j
 (the dataset uses 10000-19999 for the FS car), written once under --fresh (default data/fresh) per pot
@@ -112,7 +113,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", default="data/sim", help="the dataset (val split, for --envelope)")
     ap.add_argument("--cache", default="data/train_cache", help="decoded-segment cache")
     ap.add_argument("--envelope", action="store_true", help="sweep (d0, d1) on the first model")
+    ap.add_argument("--write-only", action="store_true",
+                    help="only write the fresh segments (e.g. for `python -m tools.bench.fit_pot_noise --check`)")
     a = ap.parse_args(argv)
+    if a.write_only:
+        for noise in a.pot_noise_mm:
+            print(fresh_segments(a.fresh, noise))
+        return 0
     from fsae_wheelload import sensor_set as S
     from fsae_wheelload.physics.vehicle import load_vehicle
     from tools.train import data as D
