@@ -40,6 +40,8 @@ from typing import Any
 
 import numpy as np
 
+from .errors import ConfigError
+
 NOISE_FILE = "pot_noise.json"  # beside the vehicle file, written by `python -m tools.bench.fit_pot_noise --write`
 D4_WEIGHTS = (1.0, -4.0, 6.0, -4.0, 1.0)  # oldest first
 D4_GAIN = math.sqrt(70.0) * math.sqrt(2.0 / math.pi)  # E|d4| / sigma for white noise
@@ -50,8 +52,8 @@ BLOCK_MIN = 20  # valid d4 a block needs
 MIN_BLOCKS = 5  # blocks the median needs (0.25 s of the run)
 
 
-class PotNoiseError(ValueError):
-    """A pot-noise file is unreadable or holds a wrong value."""
+class PotNoiseError(ConfigError):
+    """A pot-noise file is unreadable or holds a wrong value (a ConfigError: the CLIs exit with one line)."""
 
 
 @dataclass(frozen=True)

@@ -157,3 +157,24 @@ def test_the_rate_switches_only_where_the_band_says_so(noisy_log, rt_db):
     late = t > 2.6
     # the straight-line slope of noisy pots is far steadier than the quadratic's
     assert np.std(np.diff(on.v_d[late], axis=0)) < 0.5 * np.std(np.diff(plain.v_d[late], axis=0))
+
+
+def test_a_broken_pot_noise_file_leaves_the_service_running(tmp_path, rt_db, rt_messages, caplog):
+    """Live, a wrong pot_noise.json is a warning naming the file and key; the service runs without the watch."""
+    import shutil
+
+    from fsae_wheelload.estimator import build_estimator
+
+    car = tmp_path / "car"
+    shutil.copytree("models/fs_car", car, ignore=shutil.ignore_patterns("demo", "*.onnx", "*.pt"))
+    (car / NOISE_FILE).write_text(json.dumps({"reference_mm": "0.02"}))
+    est = build_estimator(car / "vehicle.toml", physics_only=True)
+    with caplog.at_level("WARNING"):
+        svc = EstimatorService(est, db=rt_db)
+    assert svc.pot_noise is None and svc.assembler.pot_noise_band is None
+    assert "pot_noise.json: key 'reference_mm'" in caplog.text
+    for m in rt_messages[:3000]:
+        svc.handle(m)
+    assert svc.stats.estimates > 0 and svc.stats.handler_errors == 0
+    with pytest.raises(PotNoiseError, match="reference_mm"):  # offline it is an error naming the file
+        replay_logs([], est, db=rt_db)
