@@ -289,18 +289,21 @@ class DamperRateFilter:
         out = self._push(x, run_index)
         if alt is None or not (alt[0] or alt[1] or alt[2] or alt[3]):
             return out
-        ring, cnt = self._ring, self._count
-        m = len(ring)
+        cnt = self._count
         res = list(out)
         for c in range(4):
-            n = cnt[c]
-            if alt[c] and n:
-                w = self._w_alt[n]
-                acc = 0.0
-                for i in range(n):
-                    acc = acc + w[i] * ring[m - n + i][c]
-                res[c] = acc
+            if alt[c] and cnt[c]:
+                res[c] = self._corner(self._w_alt[cnt[c]], c)
         return res[0], res[1], res[2], res[3]
+
+    def _corner(self, w: tuple[float, ...], c: int) -> float:
+        """One corner's fit over its last len(w) samples, oldest first (the summation order offline too)."""
+        ring = self._ring
+        m, n = len(ring), len(w)
+        acc = 0.0
+        for i in range(n):
+            acc = acc + w[i] * ring[m - n + i][c]
+        return acc
 
     def _push(self, x: tuple[float, float, float, float], run_index: int) -> tuple[float, float, float, float]:
         ring, cnt, k = self._ring, self._count, self.k
@@ -328,11 +331,7 @@ class DamperRateFilter:
                 cnt[c] = 0
                 continue
             n = cnt[c] = cnt[c] + 1 if cnt[c] < k else k
-            w = self._w[n]
-            acc = 0.0
-            for i in range(n):
-                acc = acc + w[i] * ring[m - n + i][c]
-            out[c] = acc
+            out[c] = self._corner(self._w[n], c)
         return out[0], out[1], out[2], out[3]
 
 
