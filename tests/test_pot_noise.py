@@ -159,8 +159,9 @@ def test_the_rate_switches_only_where_the_band_says_so(noisy_log, rt_db):
     assert np.std(np.diff(on.v_d[late], axis=0)) < 0.5 * np.std(np.diff(plain.v_d[late], axis=0))
 
 
-def test_a_broken_pot_noise_file_leaves_the_service_running(tmp_path, rt_db, rt_messages, caplog):
+def test_a_broken_pot_noise_file_leaves_the_service_running(tmp_path, rt_db, rt_messages):
     """Live, a wrong pot_noise.json is a warning naming the file and key; the service runs without the watch."""
+    import logging
     import shutil
 
     from fsae_wheelload.estimator import build_estimator
@@ -169,10 +170,24 @@ def test_a_broken_pot_noise_file_leaves_the_service_running(tmp_path, rt_db, rt_
     shutil.copytree("models/fs_car", car, ignore=shutil.ignore_patterns("demo", "*.onnx", "*.pt"))
     (car / NOISE_FILE).write_text(json.dumps({"reference_mm": "0.02"}))
     est = build_estimator(car / "vehicle.toml", physics_only=True)
-    with caplog.at_level("WARNING"):
+    seen: list[str] = []
+    handler = logging.Handler(logging.WARNING)
+    handler.emit = lambda r: seen.append(r.getMessage())  # type: ignore[method-assign]
+    # its own handler, level and enabled flag: an earlier test's dask cluster may have reconfigured logging
+    # (dictConfig disables the loggers that existed then)
+    svc_log = logging.getLogger("fsae_wheelload.service")
+    level, disabled = svc_log.level, svc_log.disabled
+    svc_log.addHandler(handler)
+    svc_log.setLevel(logging.WARNING)
+    svc_log.disabled = False
+    try:
         svc = EstimatorService(est, db=rt_db)
+    finally:
+        svc_log.removeHandler(handler)
+        svc_log.setLevel(level)
+        svc_log.disabled = disabled
     assert svc.pot_noise is None and svc.assembler.pot_noise_band is None
-    assert "pot_noise.json: key 'reference_mm'" in caplog.text
+    assert any("pot_noise.json: key 'reference_mm'" in m for m in seen), seen
     for m in rt_messages[:3000]:
         svc.handle(m)
     assert svc.stats.estimates > 0 and svc.stats.handler_errors == 0
