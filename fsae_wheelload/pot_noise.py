@@ -61,8 +61,8 @@ class PotNoiseBand:
     """What `pot_noise.json` holds: the reference noise and the fitted gains."""
 
     reference_m: tuple[float, float, float, float]  # sigma_x per corner the model and the band were calibrated with
-    k_model: float = 1.0
-    k_physics: float = 1.0
+    k_model: float | tuple[float, ...] = 1.0  # one gain, or one per corner (FL FR RL RR)
+    k_physics: float | tuple[float, ...] = 1.0
     alarm_ratio: float = 1.5  # widen (and set ENVELOPE) only above this multiple of the reference
     window_samples: int = DEFAULT_WINDOW
     switch_rate: bool = True  # a noisy corner takes the NOISY_RATE_ORDER rate (fit_pot_noise keeps it only where val gains)
@@ -79,8 +79,15 @@ class PotNoiseBand:
                 and all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < 10 for x in ref)):
             raise PotNoiseError(f"{p}: key 'reference_mm': expected 4 numbers in (0, 10) mm (FL FR RL RR), got {ref!r}")
         vals: dict[str, Any] = {}
-        for key, lo, hi, kind in (("k_model", 0.0, 10.0, float), ("k_physics", 0.0, 10.0, float),
-                                  ("alarm_ratio", 1.0, 100.0, float), ("window_samples", 8, 100000, int)):
+        for key in ("k_model", "k_physics"):
+            v = d.get(key, 1.0)
+            four = isinstance(v, list) and len(v) == 4
+            items = v if four else [v]
+            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0.0 <= x <= 10.0 for x in items):
+                raise PotNoiseError(f"{p}: key '{key}': expected a number in [0, 10] or 4 of them (FL FR RL RR), "
+                                    f"got {v!r}")
+            vals[key] = tuple(float(x) for x in v) if four else float(v)
+        for key, lo, hi, kind in (("alarm_ratio", 1.0, 100.0, float), ("window_samples", 8, 100000, int)):
             v = d.get(key, getattr(cls, key))
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (lo <= v <= hi) or (
                     kind is int and v != int(v)):
@@ -278,7 +285,8 @@ class PotNoiseWatch:
             return
         add = self.sigma_fz(sigma_x[rows], win.v_d[rows])
         hit = add > 0.0
-        k = np.where(res.mode[rows] == int(EstimatorMode.MODEL), self.band.k_model, self.band.k_physics)[:, None]
+        km, kp = (np.broadcast_to(np.asarray(g, np.float64), (4,)) for g in (self.band.k_model, self.band.k_physics))
+        k = np.where((res.mode[rows] == int(EstimatorMode.MODEL))[:, None], km, kp)
         sig = res.sigma[rows]
         res.sigma = np.array(res.sigma, dtype=np.float64, copy=True)
         res.sigma[rows] = np.where(hit & np.isfinite(sig), np.sqrt(sig * sig + (k * add) ** 2), sig)

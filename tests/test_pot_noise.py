@@ -62,6 +62,12 @@ def test_band_file_errors_name_the_file_and_key(tmp_path):
     p.write_text(json.dumps({"reference_mm": [0.02] * 4, "k_model": -1}))
     with pytest.raises(PotNoiseError, match=r"key 'k_model': expected a number in \[0, 10\]"):
         PotNoiseBand.from_file(p)
+    p.write_text(json.dumps({"reference_mm": [0.02] * 4, "k_physics": [1, 2, 3]}))
+    with pytest.raises(PotNoiseError, match=r"key 'k_physics': expected a number in \[0, 10\] or 4 of them"):
+        PotNoiseBand.from_file(p)
+    p.write_text(json.dumps({"reference_mm": [0.02] * 4, "k_model": [0.8, 0.8, 0.5, 0.4], "k_physics": 2}))
+    band = PotNoiseBand.from_file(p)
+    assert band.k_model == (0.8, 0.8, 0.5, 0.4) and band.k_physics == 2.0 and band.switch_rate
     p.write_text("{")
     with pytest.raises(PotNoiseError, match="not a readable JSON"):
         PotNoiseBand.from_file(p)

@@ -84,30 +84,42 @@ def rows(est: Estimator, w: PotNoiseWatch | None, logs: list[Path], db, inject_m
     return {k: np.concatenate(v) if v else np.zeros((0, 4)) for k, v in out.items()}
 
 
-def coverage(r: dict[str, np.ndarray], mode: int, k: float = 0.0) -> tuple[float, float, float, int]:
-    """(RMSE, cov95, mean sigma, values) on the rows of ``mode`` with finite error, sigma widened by k."""
+def coverage(r: dict[str, np.ndarray], mode: int, k: float | tuple[float, ...] = 0.0,
+             corner: int | None = None) -> tuple[float, float, float, int]:
+    """(RMSE, cov95, mean sigma, values) on the rows of ``mode`` with finite error (one ``corner``, or all),
+    sigma widened by k (one gain, or one per corner)."""
+    kk = np.broadcast_to(np.asarray(k, np.float64), (4,))
+    sig = np.where(r["add"] > 0, np.sqrt(r["sigma"] ** 2 + (kk * r["add"]) ** 2), r["sigma"])
     m = (r["mode"] == mode) & np.isfinite(r["err"]) & np.isfinite(r["sigma"])
-    e, s, a = r["err"][m], r["sigma"][m], r["add"][m]
-    s = np.where(a > 0, np.sqrt(s * s + (k * a) ** 2), s)
+    if corner is not None:
+        m &= np.arange(4) == corner
+    e, s = r["err"][m], sig[m]
     if not e.size:
         return float("nan"), float("nan"), float("nan"), 0
     return float(np.sqrt(np.mean(e * e))), float(np.mean(np.abs(e) <= Z95 * s)), float(np.mean(s)), int(e.size)
 
 
-def fit_k(r: dict[str, np.ndarray], mode: int, target: float = 0.95) -> float:
-    """The smallest k in [0, 5] with coverage >= target on the widened rows (bisection: coverage grows with k)."""
+def fit_k(r: dict[str, np.ndarray], mode: int, per_corner: bool, target: float = 0.95) -> float | list[float]:
+    """The smallest k in [0, 5] with coverage >= target on the widened rows (bisection: coverage grows with
+    k); ``per_corner``: one per corner (the FS car's fronts and rears differ: one k left the fronts at 0.934
+    and the rears at 0.970 at 0.15 mm). Where the noise hardly moves the error (the passenger cars) a
+    per-corner k would only fit the band's own corner-to-corner spread on val, so they get one."""
     keep = (r["add"] > 0).any(1)
     widened = {k: v[keep] for k, v in r.items()}
-    lo, hi = 0.0, 5.0
-    if coverage(widened, mode, hi)[1] < target:
-        return hi
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if coverage(widened, mode, mid)[1] >= target:
-            hi = mid
-        else:
-            lo = mid
-    return round(hi, 3)
+    out = []
+    for c in (range(4) if per_corner else [None]):
+        lo, hi = 0.0, 5.0
+        if coverage(widened, mode, hi, c)[1] < target:
+            out.append(hi)
+            continue
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if coverage(widened, mode, mid, c)[1] >= target:
+                hi = mid
+            else:
+                lo = mid
+        out.append(round(hi, 3))
+    return out if per_corner else out[0]
 
 
 def estimators(toml: Path) -> dict[str, Estimator]:
@@ -140,9 +152,9 @@ def fit(a: argparse.Namespace) -> int:
     if not switch:
         band = replace(band, switch_rate=False)
         sw = {n: rows(e, watch(e, band, db), va, db, inj) for n, e in ests.items()}
-    ks = {"model": 1.0}  # a vehicle without a model keeps the default (no MODEL rows to widen)
+    ks: dict[str, float | list[float]] = {"model": 1.0}  # a vehicle without a model: no MODEL rows to widen
     for name in ests:
-        ks[name] = fit_k(sw[name], MODES[name])
+        ks[name] = fit_k(sw[name], MODES[name], per_corner=switch)
         for label, rr, k in (("watch off", off[name], 0.0),
                              ("rate switched" if switch else "not switched", sw[name], 0.0),
                              (f"+ k = {ks[name]}", sw[name], ks[name])):
