@@ -43,7 +43,6 @@ import numpy as np
 from .errors import ConfigError
 
 NOISE_FILE = "pot_noise.json"  # beside the vehicle file, written by `python -m tools.bench.fit_pot_noise --write`
-D4_WEIGHTS = (1.0, -4.0, 6.0, -4.0, 1.0)  # oldest first
 D4_GAIN = math.sqrt(70.0) * math.sqrt(2.0 / math.pi)  # E|d4| / sigma for white noise
 NM = 1e9  # |d4| is summed in integer nanometres: exact, the same live and offline
 DEFAULT_WINDOW = 250  # samples (0.5 s of the 500 Hz Dampers stream)
