@@ -104,6 +104,11 @@ class PotNoiseBand:
         """sigma_x [m] above which a corner is noisy (its rate switches order, its sigma widens)."""
         return tuple(r * self.alarm_ratio for r in self.reference_m)  # type: ignore[return-value]
 
+    def noisy(self, sigma_x: np.ndarray) -> np.ndarray:
+        """(N,4) bool: corners above the alarm level (no estimate yet: not noisy). The live row's tuple
+        compares (`WindowAssembler.update`, `PotNoiseWatch.widen`) are this rule without numpy."""
+        return np.nan_to_num(sigma_x, nan=0.0) > np.asarray(self.alarm_m)
+
     @classmethod
     def for_vehicle(cls, vehicle_path: str | Path) -> PotNoiseBand | None:
         """The vehicle's file (``pot_noise.json`` beside it), or None: no noise watch."""
@@ -251,10 +256,6 @@ class PotNoiseWatch:
         geo, _ = linkage.geometry(x0[None, :], np.zeros(1))
         self.g_axis = np.abs(linkage.coefficient(geo, "g_axis")[0])  # (4,) Fz per N of damper force, static pose
 
-    def noisy(self, sigma_x: np.ndarray) -> np.ndarray:
-        """(N,4) bool: corners above the alarm level."""
-        return np.nan_to_num(sigma_x, nan=0.0) > self.alarm
-
     def sigma_fz(self, sigma_x: np.ndarray, v_d: np.ndarray) -> np.ndarray:
         """(N,4) [N]: the Fz sigma of the excess pot noise (k = 1), 0 below the alarm level."""
         sx = np.nan_to_num(sigma_x, nan=0.0)
@@ -279,7 +280,7 @@ class PotNoiseWatch:
         from .canio.validity import StatusBits
         from .mode import EstimatorMode
 
-        rows = np.flatnonzero(self.noisy(sigma_x).any(1))  # a quiet log stops here (no damper slopes)
+        rows = np.flatnonzero(self.band.noisy(sigma_x).any(1))  # a quiet log stops here (no damper slopes)
         if not rows.size:
             return
         add = self.sigma_fz(sigma_x[rows], win.v_d[rows])

@@ -114,7 +114,7 @@ def windows_from_streams(decoded: dict[str, DecodedMessage], trigger: str = "Dam
     v_d = damper_rate_offline(x_d, run_index, rate_samples, rate_order, tb.period_s)
     sx = pot_noise_offline(x_d, run_index, pot_noise.window_samples if pot_noise is not None else DEFAULT_WINDOW)
     if pot_noise is not None and pot_noise.switch_rate:
-        noisy = np.nan_to_num(sx, nan=0.0) > np.asarray(pot_noise.alarm_m)
+        noisy = pot_noise.noisy(sx)
         if noisy.any():
             alt = damper_rate_offline(x_d, run_index, rate_samples, NOISY_RATE_ORDER, tb.period_s)
             v_d = np.where(noisy, alt, v_d)

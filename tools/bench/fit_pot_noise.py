@@ -69,7 +69,6 @@ def rows(est: Estimator, w: PotNoiseWatch | None, logs: list[Path], db, inject_m
     """Per row of every log, through the runtime's replay with watch ``w`` (None: off): error, sigma,
     sigma_Fz of the excess noise (k = 1), mode, the measured pot noise."""
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("err", "sigma", "add", "mode", "sx")}
-    probe = w if w is not None else watch(est, PotNoiseBand((1e-5,) * 4), db)
     for log in logs:
         seed = zlib.crc32(str(log).encode())
         win, res = replay_arrays(read_log(log), est, db=db, source=str(log), noise=w,
@@ -78,7 +77,7 @@ def rows(est: Estimator, w: PotNoiseWatch | None, logs: list[Path], db, inject_m
             continue
         out["err"].append(res.fz - win.fz_true)
         out["sigma"].append(res.sigma)
-        out["add"].append(probe.sigma_fz(win.pot_noise, win.v_d) if w is not None else np.zeros((win.n, 4)))
+        out["add"].append(w.sigma_fz(win.pot_noise, win.v_d) if w is not None else np.zeros((win.n, 4)))
         out["mode"].append(np.repeat(res.mode[:, None], 4, 1))
         out["sx"].append(win.pot_noise)
     return {k: np.concatenate(v) if v else np.zeros((0, 4)) for k, v in out.items()}
