@@ -159,7 +159,7 @@ def test_export_parity_torch_vs_ort(onnx_file):
 @pytest.mark.parametrize("kw", [{}, {"dpc": False}, {"bayes": False}, {"dropout": "standard"}, {"dropout": "none"},
                                 {"aleatoric": False}, {"residual": False}, {"feature_mask": tuple(i % 5 != 2 for i in range(F))},
                                 {"linear_skip": True}, {"mlp_bound": 1.5},
-                                {"linear_skip": True, "mlp_bound": 2.0}])
+                                {"linear_skip": True, "mlp_bound": 2.0}, {"linear_target": True}])
 def test_lean_head_equals_predictive_head(kw):
     """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
     reference head's maths: every output, every model variant the bench trains, rows far outside the

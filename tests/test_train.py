@@ -50,6 +50,41 @@ def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
     assert torch.equal(net2.skip.weight, net.skip.weight) and torch.equal(net2.skip.bias, net.skip.bias)
 
 
+def test_linear_target_keeps_the_mlp_and_takes_over_outside_the_envelope():
+    """ModelConfig.linear_target: the same training gives bit-identical MLP weights to the default
+    model's (the ridge is not in the loss), the ridge is the closed-form fit, the envelope is the
+    linear target's (LINEAR_TARGET_ENVELOPE), and far outside it the estimate is physics + the linear
+    part where the default model returns physics-only."""
+    from tools.train.train import LINEAR_TARGET_ENVELOPE
+
+    def linear(n, seed):
+        d = synthetic(n, seed)
+        f = d["features"]
+        d["fz_true"] = d["fz_phys"] + 50.0 * f[:, 4:8] + np.random.default_rng(seed).normal(0, 5, (n, 4))
+        return d
+    tr, va = linear(3000, 0), linear(800, 1)
+    tc = TrainConfig(max_steps=200, eval_every=100, batch=256)
+    base = default_config(hidden=(16,), dpc_hidden=8)
+    net0, h0 = fit(base, tr, va, tc, progress=False)
+    net1, h1 = fit(default_config(hidden=(16,), dpc_hidden=8, linear_target=True), tr, va, tc, progress=False)
+    sd0, sd1 = net0.state_dict(), net1.state_dict()
+    for k, v in sd0.items():
+        if k not in ("cal_model", "cal_phys"):  # the calibration is on each model's own blended output
+            assert torch.equal(v, sd1[k]), k
+    assert set(sd1) - set(sd0) == {"skip.weight", "skip.bias"} and h1["skip"]["frozen"]
+    assert h1["skip"]["val_rmse_skip"] < 8.0 and h0["best_val_rmse"] == h1["best_val_rmse"]
+    n = net1.norm
+    assert (n.env_d0, n.env_d1, n.env_d2) == LINEAR_TARGET_ENVELOPE
+    far = {k: (v[:50].copy() if isinstance(v, np.ndarray) else v) for k, v in va.items()}
+    far["history"][:, :, 20] += 1e3  # a feature far outside its training range: full blend
+    m0, _ = predict(net0, far, "linkage", mc=False)
+    m1, _ = predict(net1, far, "linkage", mc=False)
+    np.testing.assert_allclose(m0, far["fz_phys"], atol=1e-3)  # the default: physics-only
+    with torch.no_grad():
+        lin = net1.res_scale * net1.linear_residual(torch.as_tensor(far["history"]), torch.as_tensor(far["mask"]))
+    np.testing.assert_allclose(m1, far["fz_phys"] + lin.numpy(), rtol=1e-5, atol=1e-2)
+
+
 def test_tiny_training_reduces_loss():
     tr, va = synthetic(4000, 0), synthetic(1000, 1)
     cfg = default_config(hidden=(32, 32), dpc_hidden=16)

@@ -253,8 +253,15 @@ def _fit_predict(fd, seed, env, cfg, tc, tr=None, va=None, note=""):
                   "note": (note + "; " if note else "") + f"torch, {env.budget.mc_samples} MC samples"}
 
 
-# The baselines are the paper's: no linear skip and no MLP bound (options of ours, off by default).
-PAPER_BASE = {"linear_skip": False, "mlp_bound": 0.0}
+# The baselines are the paper's: no linear skip, no MLP bound and no linear blend target (options of ours).
+PAPER_BASE = {"linear_skip": False, "mlp_bound": 0.0, "linear_target": False}
+
+
+def ours_config(fd, **kw):
+    """The Damper-B-PINN's configuration on this fold, as `python -m tools.train` builds it: the linear blend
+    target on a one-vehicle fold only (a pooled or leave-one-vehicle-out model keeps physics-only as its target:
+    a linear fit to several cars extrapolates badly on each and on a new one, docs/model.md)."""
+    return replace(default_config(linear_target=fd.fold.kind == "car"), **kw)
 
 
 def run_mlp(fd, seed, env):
@@ -288,9 +295,9 @@ def run_ours(fd, seed, env):
     """The Damper-B-PINN; on a single-vehicle fold through the shipped path (ONNX + OnnxBackend)."""
     tc = train_config(env, seed)
     if fd.fold.kind != "car":
-        return _fit_predict(fd, seed, env, default_config(), tc,
+        return _fit_predict(fd, seed, env, ours_config(fd), tc,
                             note="pooled training, no single vehicle hash for OnnxBackend")
-    net, h = fit(default_config(), fd.tr, fd.va, tc, progress=False)
+    net, h = fit(ours_config(fd), fd.tr, fd.va, tc, progress=False)
     loader = fd.loaders[fd.fold.vehicle]
     te = fd.te
     with tempfile.TemporaryDirectory() as tmp:
@@ -320,13 +327,13 @@ def model_inputs_of(d: dict, sl: slice) -> ModelInputs:
 
 def _ablation(**cfg_kw):
     def run(fd, seed, env):
-        return _fit_predict(fd, seed, env, replace(default_config(), **cfg_kw), train_config(env, seed))
+        return _fit_predict(fd, seed, env, ours_config(fd, **cfg_kw), train_config(env, seed))
     return run
 
 
 def run_basic_phys(fd, seed, env):
     """Residual on and physics loss from the basic whole-vehicle model; no linkage feature at all."""
-    cfg = replace(default_config(), feature_mask=data_only_mask())
+    cfg = ours_config(fd, feature_mask=data_only_mask())
     return _fit_predict(fd, seed, env, cfg, train_config(env, seed, base="basic"),
                         note="no linkage features; residual on / physics loss from the basic model")
 
@@ -342,7 +349,7 @@ def run_frac(fd, seed, env):
     vas = label_fraction(fd.by["val"], LABELLED_FRACTION, seed + 7919)
     tr, va = D.stack(trs, stride=b.train_stride), D.stack(vas, stride=b.val_stride)
     n_tr, n_va = sum(s.labelled for s in trs), sum(s.labelled for s in vas)
-    return _fit_predict(fd, seed, env, default_config(), train_config(env, seed), tr, va,
+    return _fit_predict(fd, seed, env, ours_config(fd), train_config(env, seed), tr, va,
                         note=f"{n_tr}/{len(trs)} train and {n_va}/{len(vas)} val segments labelled")
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import sys
 import time
@@ -75,6 +76,10 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--linear-skip", action=argparse.BooleanOptionalAction, default=None,
                    help="a linear path from the input to the residual beside the MLP, the blend target outside the "
                         "envelope (ModelConfig.linear_skip; default: off, docs/model.md)")
+    p.add_argument("--linear-target", action=argparse.BooleanOptionalAction, default=None,
+                   help="outside the training envelope blend toward physics + a ridge on the physics residual "
+                        "instead of physics-only (ModelConfig.linear_target; default: on for a one-vehicle model, "
+                        "off with --all-vehicles, where it is an error: docs/model.md \"Linear blend target\")")
     p.add_argument("--mlp-bound", type=float, default=None,
                    help="soft bound B of the MLP's residual, B tanh(o / B), in residual-scale units (0 = off; "
                         "default: default_config's)")
@@ -96,6 +101,11 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     out = Path(a.out)
     a.cache = a.cache if a.cache is not None else str(out.parent / "train_cache")
     a.checkpoint = a.checkpoint if a.checkpoint is not None else str(out.with_suffix(".pt"))
+    if a.linear_target and a.all_vehicles:
+        p.error("--linear-target needs a model of one vehicle: a linear fit to several cars extrapolates "
+                "badly on each (docs/model.md \"Linear blend target\"); drop --all-vehicles or --linear-target")
+    if a.linear_target is None:
+        a.linear_target = not a.all_vehicles and not a.linear_skip
     return a
 
 
@@ -138,7 +148,8 @@ def main(argv: list[str] | None = None) -> int:
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
-    extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip)) if v is not None}
+    extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip),
+                               ("linear_target", args.linear_target)) if v is not None}
     cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, **extra)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
@@ -151,7 +162,8 @@ def main(argv: list[str] | None = None) -> int:
               f"as exported (physics-only {cal['val_rmse_physics']:.1f} N)", flush=True)
     if hist.get("skip"):
         k = hist["skip"]
-        print(f"linear skip by ridge (lambda {k['lambda']:.0e}, {'frozen' if k['frozen'] else 'trained on'}): "
+        what = "linear blend target" if cfg.linear_target else "linear skip"
+        print(f"{what} by ridge (lambda {k['lambda']:.0e}, {'frozen' if k['frozen'] else 'trained on'}): "
               f"val RMSE linkage + skip {k['val_rmse_skip']:.1f} N (linkage {k['val_rmse_linkage']:.1f} N)", flush=True)
     dhash = D.data_hash(segs)
     export_onnx(net, args.out, n_samples=args.n_samples, vehicle_hash=vehicle.file_hash, lut_hash=lut_hash(lut),
@@ -273,6 +285,13 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"{'frozen' if tc.skip_fit == 'ridge' else 'trained on'}; val RMSE of linkage + skip alone "
             f"{(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). The MLP learns what it leaves.")]
           if cfg.linear_skip and tc.skip_fit != "sgd" else []),
+        *([("* Linear blend target: W_s, b_s, the ridge solution on the first layer's input (normalised history "
+            "window + mask) for the training residual, fitted in closed form (penalty "
+            f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val; val RMSE of linkage + this "
+            f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is not in "
+            "the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
+            "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not.")]
+          if cfg.linear_target else []),
         *([(f"* MLP bound: its residual is B tanh(o / B), B = {cfg.mlp_bound:g} s (chosen on val): rows unlike any "
             "in training cannot make it put out kN.")] if cfg.mlp_bound > 0 else []),
         ("* Physics residual at collocation points (all training rows, unlabelled segments included): "
@@ -305,7 +324,9 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          + (f"t is the model's linear part (physics + the ridge skip), which extrapolates as the linear dynamics it "
             f"fits do, faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - "
             f"{net_norm.env_d1}), 0, 1) far outside (a car unlike the training cars)."
-            if cfg.linear_skip and cfg.residual else "t is physics-only.")),
+            if cfg.linear_skip and cfg.residual else
+            (f"t is the linear blend target (physics + the ridge above){', never faded to physics-only (d2 infinite: a one-vehicle model runs on its own car only, so far outside means harder driving, not a new car)' if math.isinf(net_norm.env_d2) else f', faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - {net_norm.env_d1}), 0, 1)'}; the variance still uses the physics band."
+             if cfg.linear_target and cfg.residual else "t is physics-only."))),
         ("* Sigma calibration: split conformal on the val split, per corner: the factor that makes "
          "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
          f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "

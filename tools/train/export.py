@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import warnings
 from pathlib import Path
 
@@ -81,8 +82,10 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
             "distance": "max over the history window and the row's present features of the excess beyond [lo, hi]",
             "blend": f"w = clip((d - {n.env_d0}) / ({n.env_d1} - {n.env_d0}), 0, 1); ENVELOPE bit where w > 0",
             "target": ("linear part: fz_phys + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1)"
+                       + (" (d2 null: never faded, w2 = 0)" if math.isinf(n.env_d2) else "")
                        if net.blends_to_linear() else "physics-only: fz_phys"),
-            "d0": n.env_d0, "d1": n.env_d1, "d2": n.env_d2, "widen": n.env_widen}),
+            "d0": n.env_d0, "d1": n.env_d1, "d2": None if math.isinf(n.env_d2) else n.env_d2,
+            "widen": n.env_widen}),
         "calibration": json.dumps({"cal_model": n.cal_model, "cal_phys": n.cal_phys, "phys_floor_n": n.phys_floor,
                                    "phys_rel": n.phys_rel, "method": "split conformal on the val split, per corner"}),
         "outputs": "fz_mean (B,4) N; fz_sigma (B,4) N = calibrated sqrt(epistemic var of samples + aleatoric), "

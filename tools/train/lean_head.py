@@ -67,6 +67,7 @@ class LeanHead(nn.Module):
         reg("a0", a0)
         biases = [c0] + [d(lin.bias) for lin in net.hidden[1:]]
         self.skip = net.skip is not None
+        self.linear_target = bool(cfg.linear_target)
         if self.skip:
             a_s, c_s = fold(d(net.skip.weight).T, d(net.skip.bias))
             reg("skip_w", a_s)
@@ -218,7 +219,8 @@ class LeanHead(nn.Module):
             r = torch.tanh(r) * self.mlp_bound
         if self.skip:
             r_lin = torch.addmm(self.skip_b, x, self.skip_w)
-            r = r + r_lin
+            if not self.linear_target:  # with linear_target the linear part is the blend target only
+                r = r + r_lin
         m_r = r.mean(0)
         dr = r - m_r
         sig2 = (dr * dr).mean(0) * self.var_r_scale + self.ale_floor

@@ -75,6 +75,11 @@ class ModelConfig:
     # in the training range |o| stays well below B (docs/model.md), but on rows unlike any in training
     # the SiLU trunk can put out tens of s, i.e. kN; the bound keeps that error finite (chosen on val).
     mlp_bound: float = 0.0
+    # The ridge on the physics residual as the blend target only, not in the MLP's residual: the MLP is the
+    # default model's (same weights), and outside the envelope the estimate blends toward the linear part
+    # instead of physics-only (it extrapolates as the linear dynamics it fits do). Needs a model trained on
+    # one vehicle: a linear fit to other cars extrapolates badly on a new one (docs/model.md).
+    linear_target: bool = False
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -221,7 +226,10 @@ class DamperBPINN(nn.Module):
             self.out.weight.data *= 0.1
             nn.init.zeros_(self.out.bias)
         self.dpc = DPC(cfg.dpc_dim, cfg.dpc_hidden, tuple(cfg.hidden)) if cfg.dpc else None
-        if cfg.linear_skip:
+        if cfg.linear_skip and cfg.linear_target:
+            raise ValueError("ModelConfig: linear_skip (the linear part in the residual) and linear_target (the "
+                             "linear part as the blend target only) exclude each other")
+        if cfg.linear_skip or cfg.linear_target:
             self.skip = nn.Linear(cfg.n_features * len(cfg.lags) + g, N_CORNERS)
             nn.init.zeros_(self.skip.weight)
             nn.init.zeros_(self.skip.bias)
@@ -318,7 +326,7 @@ class DamperBPINN(nn.Module):
         if self.cfg.mlp_bound > 0:
             b = self.cfg.mlp_bound
             r = b * torch.tanh(r / b)
-        if self.skip is not None:
+        if self.skip is not None and not self.cfg.linear_target:
             r = r + self.skip(x)
         if self.cfg.aleatoric:
             logvar = self.cfg.logvar_min + (self.cfg.logvar_max - self.cfg.logvar_min) * torch.sigmoid(

@@ -20,6 +20,13 @@ from .losses import PhysicsSigma, PhysicsWeights, elbo_terms
 from .network import DamperBPINN, ModelConfig, Normalisation, PredictiveHead
 from .ridge_skip import fit_skip_ridge
 
+# Envelope (d0, d1, d2) of a model with the linear blend target (ModelConfig.linear_target), chosen on
+# val, fresh segments and the demo log (docs/model.md "Linear blend target"): the estimate leaves the MLP
+# for the linear part as soon as a row leaves the training range, and the linear part never fades to
+# physics-only (d2 infinite): such a model is trained on one car and runs on that car only (the ONNX
+# metadata's vehicle hash), so "far outside" means harder driving, never a new car.
+LINEAR_TARGET_ENVELOPE = (0.0, 1.0, math.inf)
+
 PHYSICS_FEATURES = tuple(i for i, n in enumerate(feat.FEATURE_NAMES)
                          if n.startswith(("fz_phys", "f_axis", "g_axis", "wheel_travel")))
 
@@ -224,6 +231,8 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
     seed_everything(tc.seed)
     tr, va = _usable(tr), _usable(va)
     norm = fit_normalisation(tr, tc.base, tc.sigma_data)
+    if cfg.linear_target:
+        norm.env_d0, norm.env_d1, norm.env_d2 = LINEAR_TARGET_ENVELOPE
     net = DamperBPINN(cfg, norm)
     phys = PhysicsSigma(physics_weights(tr, tc.base, tc.physics_weight, tc.physics_sigma)) \
         if tc.physics_weight > 0 else None
@@ -235,11 +244,12 @@ def fit(cfg: ModelConfig, tr: dict, va: dict, tc: TrainConfig, *, progress: bool
     va_lab = {k: (v[va["labelled"]] if isinstance(v, np.ndarray) and v.shape[:1] == va["labelled"].shape else v)
               for k, v in va.items()}
     skip_info = None
-    if net.skip is not None and tc.skip_fit != "sgd":
-        if tc.skip_fit not in ("ridge", "ridge_tuned"):
+    if net.skip is not None and (tc.skip_fit != "sgd" or cfg.linear_target):
+        if tc.skip_fit not in ("ridge", "ridge_tuned") and not cfg.linear_target:
             raise ValueError(f"skip_fit: expected 'ridge', 'ridge_tuned' or 'sgd', got {tc.skip_fit!r}")
+        # a linear target is never trained on (it is not in the loss): the ridge solution, frozen
         skip_info = fit_skip_ridge(net, t, to_tensors(va_lab, tc.base, tuple(cfg.lags)),
-                                   freeze=tc.skip_fit == "ridge")
+                                   freeze=tc.skip_fit == "ridge" or cfg.linear_target)
     params = [p for p in net.parameters() if p.requires_grad] + (
         [p for p in phys.parameters() if p.requires_grad] if phys else [])
     opt = torch.optim.Adam(params, lr=tc.lr, weight_decay=tc.weight_decay)
