@@ -159,7 +159,8 @@ def test_export_parity_torch_vs_ort(onnx_file):
 @pytest.mark.parametrize("kw", [{}, {"dpc": False}, {"bayes": False}, {"dropout": "standard"}, {"dropout": "none"},
                                 {"aleatoric": False}, {"residual": False}, {"feature_mask": tuple(i % 5 != 2 for i in range(F))},
                                 {"linear_skip": True}, {"mlp_bound": 1.5},
-                                {"linear_skip": True, "mlp_bound": 2.0}, {"linear_target": True}])
+                                {"linear_skip": True, "mlp_bound": 2.0}, {"linear_target": True},
+                                {"linear_target": True, "env": (0.0, 1.0, float("inf"))}])
 def test_lean_head_equals_predictive_head(kw):
     """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
     reference head's maths: every output, every model variant the bench trains, rows far outside the
@@ -167,9 +168,13 @@ def test_lean_head_equals_predictive_head(kw):
     from tools.train.lean_head import LeanHead
     from tools.train.network import PredictiveHead
 
+    kw = dict(kw)
+    env = kw.pop("env", None)  # (d0, d1, d2): LINEAR_TARGET_ENVELOPE's infinite d2 leaves the fade out of the graph
     net = _net(**kw)
     rng = np.random.default_rng(5)
     n = net.norm
+    if env is not None:
+        n.env_d0, n.env_d1, n.env_d2 = env
     n.feat_mean, n.feat_std = list(rng.normal(0, 3, F)), list(rng.uniform(0.5, 4.0, F))
     n.env_lo, n.env_hi = list(rng.uniform(-3.0, -1.0, F)), list(rng.uniform(1.0, 3.0, F))
     n.dpc_mean, n.dpc_std = list(rng.normal(0, 2, DPC_DIM)), list(rng.uniform(0.5, 2.0, DPC_DIM))
@@ -200,7 +205,7 @@ def test_lean_head_equals_predictive_head(kw):
         assert float((a - g).abs().max()) <= tol * (float(a.abs().max()) + 1.0)
     w = ref[4]
     assert float(w.max()) == 1.0 and bool(((w > 0) & (w < 1)).any()) and float((w == 0).float().mean()) > 0.1
-    if net.blends_to_linear():  # the target's fade to physics-only is exercised at both ends and between
+    if net.blends_to_linear() and np.isfinite(n.env_d2):  # the target's fade is exercised at both ends and between
         w2 = net.linear_weight(ref[3])
         assert float(w2.max()) == 1.0 and bool(((w2 > 0) & (w2 < 1)).any()) and bool(((w2 < 1) & (w == 1)).any())
     for name, a, g in zip(("mean", "sigma", "samples", "envelope", "blend"), ref, got):

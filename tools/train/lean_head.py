@@ -168,6 +168,7 @@ class LeanHead(nn.Module):
         self.to_linear = net.blends_to_linear()
         span2 = max(float(n.env_d2) - float(n.env_d1), 1e-6)
         self.lin_k2, self.lin_c2 = span / span2, float(n.env_d1) / span2
+        self.lin_fades = not math.isinf(float(n.env_d2))  # d2 infinite (LINEAR_TARGET_ENVELOPE): w2 = 0, no nodes
         self._mult = net._mult
         self.dropout = cfg.dropout
 
@@ -232,8 +233,11 @@ class LeanHead(nn.Module):
         omw = 1.0 - wc
         sm = self.res_scale * m_r
         if self.residual and self.to_linear:  # toward fz_phys + (1 - w2) s r_lin
-            w2 = torch.clamp(m * self.lin_k2 - self.lin_c2, 0.0, 1.0).unsqueeze(-1)
-            tl = self.res_scale * ((1.0 - w2) * r_lin)
+            if self.lin_fades:
+                w2 = torch.clamp(m * self.lin_k2 - self.lin_c2, 0.0, 1.0).unsqueeze(-1)
+                tl = self.res_scale * ((1.0 - w2) * r_lin)
+            else:
+                tl = self.res_scale * r_lin
             diff = sm - tl
             wt = wc * tl
             mean_b = fz_phys + omw * sm + wt
