@@ -45,7 +45,8 @@ NAN_INPUT for a non-finite input it needed, OUT_OF_RANGE for damper/rack travel 
 the lookup table, MODEL (bit 10) on rows where the model was unavailable (not loaded,
 raised, or non-finite output), ENVELOPE (bit 12) on MODEL rows whose inputs (over the
 model's history window) lie outside its training envelope: there the model's output is
-already blended toward physics and its sigma widened (inside the graph).
+already blended toward its target (physics-only, or physics + its linear part) and its
+sigma widened (inside the graph).
 
 Sensor set (`fsae_wheelload.sensor_set`): the estimator sees only the channels its sensor set
 has (the model's, as trained, on this vehicle's ``[logger]``; physics-only: the logger's);
@@ -264,7 +265,7 @@ class Estimator:
         the tracker, every model input and past history row finite and inside the table (the
         graph's model_valid, then the rule's exact bounds on damper and rack travel), every group
         the model requires present, finite output with sigma >= 0. Then mode MODEL and stale bits
-        = the tracker's bitmask (+ ENVELOPE where the graph blended toward physics), as `estimate`
+        = the tracker's bitmask (+ ENVELOPE where the graph blended toward its target), as `estimate`
         gives, and the row's features go to the history ring; anything else (NaN, stale, out of
         range, a failing graph) goes through the reference path unchanged, which pushes its own
         row. The graph reads the history ring in place (bound by reference) at this row's lag

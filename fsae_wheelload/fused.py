@@ -15,14 +15,14 @@ Graph inputs  : ``sensors`` (B, len(SENSOR_NAMES)) float64 raw SI, NaN where mis
                 rows of the run (live: the `History` ring itself, bound by reference); ``lag_idx``
                 (B, L) int64, the row of [ring; this batch's features] at each history lag
                 (`History.lag_index_into`; a batch's rows see the batch's own earlier rows).
-Graph outputs : ``fz_mean``, ``fz_sigma`` (B,4) the model (clamped >= 0, blended toward physics
+Graph outputs : ``fz_mean``, ``fz_sigma`` (B,4) the model (clamped >= 0, blended toward its target
                 outside the training envelope, like OnnxBackend); ``fz_phys`` (B,4) the physics Fz
                 (NaN inputs replaced as `features.sensor_state` does); ``in_range`` (B,4) bool;
                 ``model_valid`` (B,) bool (every model input and past row finite and in the table:
                 `ModelInputs.valid` and the history test of `Estimator.estimate`); ``features``
                 (B, N_FEATURES) float32, this row's features (what the History ring keeps);
-                ``presence`` (B, G) the effective mask; ``blend`` (B,) the weight toward physics
-                (> 0: ENVELOPE bit).
+                ``presence`` (B, G) the effective mask; ``blend`` (B,) the weight toward the target
+                (physics-only, or physics + the linear part; > 0: ENVELOPE bit).
 
 The runtime never builds this graph (no torch on the logger); it only checks that the
 file was made from the network it sits beside (``network_sha256``) and for the same
