@@ -37,6 +37,10 @@ from .train import TrainConfig, default_config, fit
 PROG = "python -m tools.train"
 
 
+# Below this many labelled train segments tools.train warns about the linear blend target (docs/model.md).
+LINEAR_TARGET_MIN_SEGMENTS = 20
+
+
 def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
                                 epilog="Training data layout, manifest keys and split rules: docs/training_data.md")
@@ -148,6 +152,12 @@ def main(argv: list[str] | None = None) -> int:
           f"train rows {len(tr['t'])} ({int(tr['labelled'].sum())} labelled), val rows {len(va['t'])} "
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
+    n_lab = sum(1 for s in segs if s.split == "train" and s.labelled and s.has_truth)
+    if args.linear_target and n_lab < LINEAR_TARGET_MIN_SEGMENTS:
+        print(f"warning: the linear blend target is fitted on {n_lab} labelled train segments (fewer than "
+              f"{LINEAR_TARGET_MIN_SEGMENTS}): with 6 of them, one bench seed of three extrapolated to a 5.5 kN error "
+              "on rough road (docs/model.md \"Why the issue-9 targets are missed\"); consider --no-linear-target",
+              file=sys.stderr, flush=True)
     extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip),
                                ("linear_target", args.linear_target)) if v is not None}
     cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, **extra)
