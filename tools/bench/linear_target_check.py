@@ -1,0 +1,160 @@
+"""Where the linear blend target beats physics-only, and its envelope thresholds, on FS data no training saw.
+
+    python -m tools.bench.linear_target_check [--model models/fs_car/damper_b_pinn.pt] [--fresh data/fresh]
+
+docs/model.md "Linear blend target" holds the two tables this prints:
+1. RMSE of physics-only, the linear part (physics + the ridge on the physics residual) and the MLP without
+   the blend, by the row's distance d beyond the training range (train stds), on val, the 20 fresh segments of
+   `tools.bench.fresh_check` and 10 fresh aggressive segments written here once (six rough road, endurance,
+   autocross, double lane change, slalom; seeds 96000+, never in any split), and the demo log;
+2. the blended model (32 MC samples) with physics-only as the target (d0, d1 = 0.5, 3: the model before the
+   linear target) and with the linear target at several (d0, d1, d2), and the aggressive segments one by one.
+The network's weights are the checkpoint's throughout; only the target and the thresholds change. The linear
+part is the checkpoint's own where it has one (a model trained with the target), else fitted here by ridge
+on the train split (stride 2, penalty on val) as `tools.train` does. The test split is never read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from tools.bench import fresh_check as FC
+from tools.bench.machine import load_line, machine_line
+
+VARIANTS = ((0.5, 3.0, 20.0), (0.0, 1.0, 20.0), (0.0, 1.0, 50.0), (0.0, 1.0, math.inf))
+BINS = ((0.0, 0.0), (0.0, 1.0), (1.0, 3.0), (3.0, 10.0), (10.0, 30.0), (30.0, math.inf))
+AGGRESSIVE = tuple(("rough_road", 96000 + i) for i in range(6)) + tuple(
+    (sc, 96100 + i) for i, sc in enumerate(("endurance", "autocross", "double_lane_change", "slalom")))
+
+
+def aggressive_segments(root: Path) -> Path:
+    """Write (once) the fresh aggressive FS segments; returns their folder."""
+    from tools.sim import generate as gen
+
+    out = root / "aggr_ood"
+    for sc, seed in AGGRESSIVE:
+        d = out / f"{sc}_aggressive_{seed}"
+        if (d / "manifest.json").is_file():
+            continue
+        seg = gen.Segment(FC.VEHICLE, sc, "aggressive", seed, 30.0)
+        sim, truth = gen.simulate([seg], 1000.0)
+        gen.write_segment(d, seg, sim, truth[0], "blf", include_wft=True)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--model", type=Path, default=Path("models/fs_car/damper_b_pinn.pt"),
+                    help="training checkpoint (.pt) beside its exported ONNX (whose metadata holds the calibration)")
+    ap.add_argument("--fresh", type=Path, default=Path("data/fresh"))
+    ap.add_argument("--data", default="data/sim")
+    ap.add_argument("--cache", default="data/train_cache", help="decoded-segment cache")
+    a = ap.parse_args(argv)
+    import torch
+
+    from fsae_wheelload import sensor_set as S
+    from fsae_wheelload.onnx_model import read_metadata
+    from fsae_wheelload.physics.vehicle import load_vehicle
+    from tools.train import data as D
+    from tools.train.__main__ import lut_for
+    from tools.train.network import DamperBPINN, ModelConfig, Normalisation
+    from tools.train.ridge_skip import fit_skip_ridge
+    from tools.train.train import predict, set_calibration, to_tensors
+
+    if not a.model.is_file():
+        raise SystemExit(f"{a.model}: checkpoint not found (tools.train writes <model>.pt beside --out)")
+    torch.set_num_threads(1)
+    print(f"{machine_line()}; {load_line()}")
+    ck = torch.load(a.model, weights_only=False)
+    cfgd = {k: (tuple(tuple(x) for x in v) if k == "group_features" else tuple(v) if isinstance(v, list) else v)
+            for k, v in ck["cfg"].items()}
+    if cfgd.get("linear_skip"):
+        raise SystemExit(f"{a.model}: a linear-skip model (its MLP is trained on top of the linear part); "
+                         "this check is for the default model")
+    cal = json.loads(read_metadata(a.model.with_suffix(".onnx"))["calibration"])
+
+    def make(target: bool, d0: float, d1: float, d2: float = 20.0):
+        norm = Normalisation(**ck["norm"])
+        norm.env_d0, norm.env_d1, norm.env_d2 = d0, d1, d2
+        net = DamperBPINN(ModelConfig(**{**cfgd, "linear_target": target}), norm)
+        state = {k: v for k, v in ck["state"].items() if target or not k.startswith("skip.")}
+        net.load_state_dict(state, strict=False)
+        set_calibration(net, cal["cal_model"], cal["cal_phys"])
+        return net.eval()
+
+    veh = load_vehicle(FC.VEHICLE)
+    ss = S.from_vehicle(veh)
+    loader = D.Loader(veh, lut_for(veh, None), a.cache, sensor_set=ss)
+    segs = D.select(D.discover(a.data), "fs_car")
+    by = {k: [s for s in segs if s.split == k] for k in ("train", "val")}  # never the test split
+    for s in by["train"] + by["val"]:
+        loader.load(s)
+
+    def segs_of(path):
+        sg = D.discover(path, D.SplitRules.from_args(test=["*"]))
+        for s in sg:
+            loader.load(s)
+        return sg
+    lags = tuple(cfgd["lags"])
+    aggr = segs_of(aggressive_segments(a.fresh))
+    sets = FC.stacks({"val": by["val"], "fresh": segs_of(FC.fresh_segments(a.fresh, 0.02)),
+                      "aggressive, fresh": aggr, "demo log": segs_of("models/fs_car/demo")}, lags)
+    lin = make(True, 0.0, 1.0, math.inf)
+    if "skip.weight" in ck["state"]:
+        print(f"linear part: the checkpoint's ({a.model})")
+    else:
+        tr = D.stack([s for s in by["train"] if s.has_truth], stride=2, labelled_only=True, lags=lags, sensor_set=ss)
+        info = fit_skip_ridge(lin, to_tensors(tr, "linkage", lags), to_tensors(sets["val"], "linkage", lags))
+        print(f"linear part: ridge fitted here, lambda {info['lambda']:.0e}, val RMSE {info['val_rmse_skip']:.1f} N")
+    w_lin = {k: v.clone() for k, v in lin.skip.state_dict().items()}
+    base = make(False, 0.5, 3.0)
+
+    print("\n| set | d | rows | physics-only | linear part | MLP (no blend) |\n|---|---|---|---|---|---|")
+    for name, d in sets.items():
+        y, p = d["fz_true"], d["fz_phys"]
+        raw, _ = predict(base, d, "linkage", mc=False, envelope=False)
+        t = to_tensors(d, "linkage", lags)
+        with torch.no_grad():
+            dist, _ = lin.envelope(t["history"], t["mask"])
+            part = p + (lin.res_scale * lin.linear_residual(t["history"], t["mask"])).numpy()
+        dist = dist.numpy()
+        for lo, hi in BINS:
+            k = dist <= 0 if hi == 0 else (dist > lo) & (dist <= hi)
+            if k.any():
+                r = lambda m, k=k, y=y: float(np.sqrt(np.mean((m[k] - y[k]) ** 2)))
+                label = "inside" if hi == 0 else f"{lo:g}-{hi:g}"
+                print(f"| {name} | {label} | {int(k.sum())} | {r(p):.1f} | {r(part):.1f} | {r(raw):.1f} |", flush=True)
+
+    print("\nRMSE [N] / 95 % coverage / segments worse than physics-only (blended, 32 MC samples)")
+    print("\n| target | d0, d1, d2 | " + " | ".join(sets) + " |\n|---|---|" + "---|" * len(sets))
+    nets = {("physics-only", (0.5, 3.0, None)): base}
+    for d0, d1, d2 in VARIANTS:
+        n = make(True, d0, d1, d2)
+        n.skip.load_state_dict(w_lin)
+        nets[("linear", (d0, d1, d2))] = n
+    for (target, (d0, d1, d2)), net in nets.items():
+        cells = []
+        for d in sets.values():
+            r, _, c, worse, n_seg = FC.scores(net, d)
+            cells.append(f"{r:.1f} / {c:.3f} / {worse} of {n_seg}")
+        print(f"| {target} | {d0:g}, {d1:g}, {'-' if d2 is None else f'{d2:g}'} | " + " | ".join(cells) + " |",
+              flush=True)
+    d = sets["aggressive, fresh"]
+    best = nets[("linear", VARIANTS[-1])]
+    m0, _ = predict(base, d, "linkage", k=32)
+    m1, _ = predict(best, d, "linkage", k=32)
+    print("\n| aggressive fresh segment | physics-only | physics-only target | linear target 0, 1, inf |\n|---|---|---|---|")
+    for i in np.unique(d["seg"]):
+        k = d["seg"] == i
+        r = lambda m, k=k: float(np.sqrt(np.mean((m[k] - d["fz_true"][k]) ** 2)))
+        print(f"| {aggr[i].name} | {r(d['fz_phys']):.1f} | {r(m0):.1f} | {r(m1):.1f} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
