@@ -41,6 +41,13 @@ PROG = "python -m tools.train"
 LINEAR_TARGET_MIN_SEGMENTS = 20
 
 
+def _target_fade(n) -> str:
+    if math.isinf(n.env_d2):
+        return ("never faded to physics-only (d2 infinite: a one-vehicle model runs on its own car only, so far "
+                "outside means harder driving, not a new car)")
+    return f"faded to physics-only by w2 = clip((d - {n.env_d1}) / ({n.env_d2} - {n.env_d1}), 0, 1)"
+
+
 def parse(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
                                 epilog="Training data layout, manifest keys and split rules: docs/training_data.md")
@@ -108,6 +115,9 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if a.linear_target and a.all_vehicles:
         p.error("--linear-target needs a model of one vehicle: a linear fit to several cars extrapolates "
                 "badly on each (docs/model.md \"Linear blend target\"); drop --all-vehicles or --linear-target")
+    if a.linear_target and a.linear_skip:
+        p.error("--linear-target and --linear-skip exclude each other: the linear part is either the blend target "
+                "only or in the MLP's residual")
     if a.linear_target is None:
         a.linear_target = not a.all_vehicles and not a.linear_skip
     return a
@@ -335,8 +345,8 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"fits do, faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - "
             f"{net_norm.env_d1}), 0, 1) far outside (a car unlike the training cars)."
             if cfg.linear_skip and cfg.residual else
-            (f"t is the linear blend target (physics + the ridge above){', never faded to physics-only (d2 infinite: a one-vehicle model runs on its own car only, so far outside means harder driving, not a new car)' if math.isinf(net_norm.env_d2) else f', faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - {net_norm.env_d1}), 0, 1)'}; the variance still uses the physics band."
-             if cfg.linear_target and cfg.residual else "t is physics-only."))),
+            (f"t is the linear blend target (physics + the ridge above), {_target_fade(net_norm)}; the variance "
+             "still uses the physics band." if cfg.linear_target and cfg.residual else "t is physics-only."))),
         ("* Sigma calibration: split conformal on the val split, per corner: the factor that makes "
          "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
          f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "
