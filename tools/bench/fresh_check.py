@@ -50,10 +50,12 @@ def fresh_segments(root: Path, pot_noise_mm: float) -> Path:
     return out
 
 
-def load_net(path: Path, d0: float | None = None, d1: float | None = None):
+def load_net(path: Path, d0: float | None = None, d1: float | None = None, d2: float | None = None,
+             linear_target: bool | None = None):
     """The DamperBPINN of a training checkpoint with the sigma calibration of the ONNX file beside it
     (the checkpoint is saved at the best val step, before `calibrate`), optionally with other
-    envelope thresholds."""
+    envelope thresholds, or with the linear blend target switched on or off (the same MLP weights; a
+    switched-on target without one in the checkpoint starts at zero: fit it with `ridge_skip`)."""
     import json
 
     import torch
@@ -65,11 +67,16 @@ def load_net(path: Path, d0: float | None = None, d1: float | None = None):
     ck = torch.load(path, weights_only=False)
     cfg = ModelConfig(**{k: (tuple(tuple(x) for x in v) if k == "group_features" else
                              tuple(v) if isinstance(v, list) else v) for k, v in ck["cfg"].items()})
+    if linear_target is not None:
+        cfg = replace(cfg, linear_target=linear_target)
     norm = Normalisation(**ck["norm"])
     if d0 is not None:
         norm.env_d0, norm.env_d1 = d0, d1
+    if d2 is not None:
+        norm.env_d2 = d2
     net = DamperBPINN(cfg, norm)
-    net.load_state_dict(ck["state"])
+    state = {k: v for k, v in ck["state"].items() if net.skip is not None or not k.startswith("skip.")}
+    net.load_state_dict(state, strict=linear_target is None)
     onnx = Path(path).with_suffix(".onnx")
     if not onnx.is_file():
         raise SystemExit(f"{path}: no {onnx.name} beside it, whose metadata holds the sigma calibration")

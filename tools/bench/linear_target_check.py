@@ -17,7 +17,6 @@ on the train split (stride 2, penalty on val) as `tools.train` does. The test sp
 from __future__ import annotations
 
 import argparse
-import json
 import math
 from pathlib import Path
 
@@ -58,34 +57,24 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from fsae_wheelload import sensor_set as S
-    from fsae_wheelload.onnx_model import read_metadata
     from fsae_wheelload.physics.vehicle import load_vehicle
     from tools.train import data as D
     from tools.train.__main__ import lut_for
-    from tools.train.network import DamperBPINN, ModelConfig, Normalisation
     from tools.train.ridge_skip import fit_skip_ridge
-    from tools.train.train import predict, set_calibration, to_tensors
+    from tools.train.train import predict, to_tensors
 
     if not a.model.is_file():
         raise SystemExit(f"{a.model}: checkpoint not found (tools.train writes <model>.pt beside --out)")
     torch.set_num_threads(1)
     print(f"{machine_line()}; {load_line()}")
     ck = torch.load(a.model, weights_only=False)
-    cfgd = {k: (tuple(tuple(x) for x in v) if k == "group_features" else tuple(v) if isinstance(v, list) else v)
-            for k, v in ck["cfg"].items()}
-    if cfgd.get("linear_skip"):
+    if ck["cfg"].get("linear_skip"):
         raise SystemExit(f"{a.model}: a linear-skip model (its MLP is trained on top of the linear part); "
                          "this check is for the default model")
-    cal = json.loads(read_metadata(a.model.with_suffix(".onnx"))["calibration"])
+    lags = tuple(ck["cfg"]["lags"])
 
     def make(target: bool, d0: float, d1: float, d2: float = 20.0):
-        norm = Normalisation(**ck["norm"])
-        norm.env_d0, norm.env_d1, norm.env_d2 = d0, d1, d2
-        net = DamperBPINN(ModelConfig(**{**cfgd, "linear_target": target}), norm)
-        state = {k: v for k, v in ck["state"].items() if target or not k.startswith("skip.")}
-        net.load_state_dict(state, strict=False)
-        set_calibration(net, cal["cal_model"], cal["cal_phys"])
-        return net.eval()
+        return FC.load_net(a.model, d0, d1, d2, linear_target=target)
 
     veh = load_vehicle(FC.VEHICLE)
     ss = S.from_vehicle(veh)
@@ -100,7 +89,6 @@ def main(argv: list[str] | None = None) -> int:
         for s in sg:
             loader.load(s)
         return sg
-    lags = tuple(cfgd["lags"])
     aggr = segs_of(aggressive_segments(a.fresh))
     sets = FC.stacks({"val": by["val"], "fresh": segs_of(FC.fresh_segments(a.fresh, 0.02)),
                       "aggressive, fresh": aggr, "demo log": segs_of("models/fs_car/demo")}, lags)
