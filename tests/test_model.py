@@ -181,6 +181,9 @@ def test_lean_head_equals_predictive_head(kw):
     n.ddpc_std, n.res_scale = list(rng.uniform(0.1, 1.0, DPC_DIM)), list(rng.uniform(50, 150, 4))
     n.out_offset, n.cal_model, n.cal_phys = list(rng.uniform(200, 900, 4)), [1.2, 0.9, 1.1, 1.3], [1.1, 1.0, 0.8, 1.4]
     net = _rebuilt(net, n)
+    if net.cfg.linear_target:  # a tight training residual range: the blend target's clip is exercised
+        net.lin_lo.copy_(torch.tensor([-0.3, -0.1, -0.5, -0.2]))
+        net.lin_hi.copy_(torch.tensor([0.2, 0.4, 0.1, 0.3]))
     b, k = 40, 7
     inp = _inputs(b, seed=9)
     z = inp["history"] * 0.3
@@ -208,6 +211,11 @@ def test_lean_head_equals_predictive_head(kw):
     if net.blends_to_linear() and np.isfinite(n.env_d2):  # the target's fade is exercised at both ends and between
         w2 = net.linear_weight(ref[3])
         assert float(w2.max()) == 1.0 and bool(((w2 > 0) & (w2 < 1)).any()) and bool(((w2 < 1) & (w == 1)).any())
+    if net.cfg.linear_target:  # the clip to the training residual range binds on some blended rows, not all
+        with torch.no_grad():
+            lin = net.linear_residual(args[0], args[4])
+        at = (lin == net.lin_lo) | (lin == net.lin_hi)
+        assert bool(at[w > 0].any()) and not bool(at.all())
     for name, a, g in zip(("mean", "sigma", "samples", "envelope", "blend"), ref, got):
         assert a.shape == g.shape, name
         scale = float(a.abs().max()) + 1.0

@@ -71,7 +71,9 @@ def test_linear_target_keeps_the_mlp_and_takes_over_outside_the_envelope():
     for k, v in sd0.items():
         if k not in ("cal_model", "cal_phys"):  # the calibration is on each model's own blended output
             assert torch.equal(v, sd1[k]), k
-    assert set(sd1) - set(sd0) == {"skip.weight", "skip.bias"} and h1["skip"]["frozen"]
+    assert set(sd1) - set(sd0) == {"skip.weight", "skip.bias", "lin_lo", "lin_hi"} and h1["skip"]["frozen"]
+    res = (tr["fz_true"] - tr["fz_phys"])[tr["labelled"]]  # the bound: the training residual range per corner
+    np.testing.assert_allclose(np.array(h1["skip"]["bound_N"]), np.c_[res.min(0), res.max(0)], rtol=1e-5)
     assert h1["skip"]["val_rmse_skip"] < 8.0 and h0["best_val_rmse"] == h1["best_val_rmse"]
     n = net1.norm
     assert (n.env_d0, n.env_d1, n.env_d2) == LINEAR_TARGET_ENVELOPE
@@ -83,6 +85,10 @@ def test_linear_target_keeps_the_mlp_and_takes_over_outside_the_envelope():
     with torch.no_grad():
         lin = net1.res_scale * net1.linear_residual(torch.as_tensor(far["history"]), torch.as_tensor(far["mask"]))
     np.testing.assert_allclose(m1, far["fz_phys"] + lin.numpy(), rtol=1e-5, atol=1e-2)
+    # the channels the linear part rides on, far out: it stops at the training residual range
+    far["history"][:, :, 4:8] += 1e3
+    m1, _ = predict(net1, far, "linkage", mc=False)
+    np.testing.assert_allclose(m1 - far["fz_phys"], np.broadcast_to(res.max(0), m1.shape), rtol=1e-4, atol=1e-2)
 
 
 def test_tiny_training_reduces_loss():

@@ -310,7 +310,11 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val; val RMSE of linkage + this "
             f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is not in "
             "the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
-            "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not.")]
+            "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. "
+            "It is clipped per corner to the residual range of the labelled training rows ("
+            + ", ".join(f"{c} {lo:.0f}…{hi:.0f} N" for c, (lo, hi) in zip(
+                ("FL", "FR", "RL", "RR"), (hist.get('skip') or {}).get('bound_N', [])))
+            + "), so a ridge fitted on few segments cannot extrapolate to kilonewtons.")]
           if cfg.linear_target else []),
         *([(f"* MLP bound: its residual is B tanh(o / B), B = {cfg.mlp_bound:g} s (chosen on val): rows unlike any "
             "in training cannot make it put out kN.")] if cfg.mlp_bound > 0 else []),

@@ -83,7 +83,11 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
             "blend": f"w = clip((d - {n.env_d0}) / ({n.env_d1} - {n.env_d0}), 0, 1); ENVELOPE bit where w > 0",
             "target": ("linear part: fz_phys + (1 - w2) s x W_s, w2 = clip((d - d1) / (d2 - d1), 0, 1)"
                        + (" (d2 null: never faded, w2 = 0)" if math.isinf(n.env_d2) else "")
+                       + (", s x W_s clipped per corner to linear_bound_n" if net.cfg.linear_target else "")
                        if net.blends_to_linear() else "physics-only: fz_phys"),
+            **({"linear_bound_n": [[float(a), float(b)] for a, b in zip(
+                (net.lin_lo * net.res_scale).tolist(), (net.lin_hi * net.res_scale).tolist())]}
+               if net.cfg.linear_target else {}),
             "d0": n.env_d0, "d1": n.env_d1, "d2": None if math.isinf(n.env_d2) else n.env_d2,
             "widen": n.env_widen}),
         "calibration": json.dumps({"cal_model": n.cal_model, "cal_phys": n.cal_phys, "phys_floor_n": n.phys_floor,

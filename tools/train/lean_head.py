@@ -20,7 +20,8 @@ all exactly (up to float32 rounding), at export:
   into the output layer's residual columns: B tanh(o / B) = B tanh(o');
 * the blend: mean - fz_phys = s mean(r) (residual model), and
   max(sqrt(var), sigma_m) = sqrt(sigma_m^2 + w relu(sp^2 - sigma_m^2 + (1 - w)(mean - t)^2)), with the
-  target t - fz_phys = s (1 - w2) r_lin (0 without the linear skip).
+  target t - fz_phys = s (1 - w2) r_lin (0 without the linear skip); as a blend target
+  (``ModelConfig.linear_target``) r_lin is clipped to the training residual range (Min, Max).
 """
 
 from __future__ import annotations
@@ -72,6 +73,9 @@ class LeanHead(nn.Module):
             a_s, c_s = fold(d(net.skip.weight).T, d(net.skip.bias))
             reg("skip_w", a_s)
             reg("skip_b", c_s)
+        if self.linear_target:
+            reg("lin_lo", d(net.lin_lo))
+            reg("lin_hi", d(net.lin_hi))
         for i, lin in enumerate(net.hidden[1:], 1):
             reg(f"w{i}", d(lin.weight).T)
         if g:
@@ -220,7 +224,9 @@ class LeanHead(nn.Module):
             r = torch.tanh(r) * self.mlp_bound
         if self.skip:
             r_lin = torch.addmm(self.skip_b, x, self.skip_w)
-            if not self.linear_target:  # with linear_target the linear part is the blend target only
+            if self.linear_target:  # the linear part is the blend target only, clipped to the train range
+                r_lin = torch.maximum(torch.minimum(r_lin, self.lin_hi), self.lin_lo)
+            else:
                 r = r + r_lin
         m_r = r.mean(0)
         dr = r - m_r

@@ -235,6 +235,12 @@ class DamperBPINN(nn.Module):
             nn.init.zeros_(self.skip.bias)
         else:
             self.skip = None
+        if cfg.linear_target:
+            # the blend target's linear part is clipped to the residual range seen in training, per corner
+            # (residual-scale units; set by ridge_skip.fit_skip_ridge): a ridge fitted on few segments
+            # must not extrapolate to kilonewtons where the MLP is blended out (docs/model.md)
+            self.register_buffer("lin_lo", torch.full((N_CORNERS,), -1e6))
+            self.register_buffer("lin_hi", torch.full((N_CORNERS,), 1e6))
 
     @property
     def n_noise(self) -> int:
@@ -282,9 +288,13 @@ class DamperBPINN(nn.Module):
         return self.skip is not None and self.cfg.residual
 
     def linear_residual(self, history: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-        """(B, 4) the linear skip's residual x W_s + b_s (residual-scale units)."""
+        """(B, 4) the linear skip's residual x W_s + b_s (residual-scale units); as a blend target
+        (linear_target) clipped to the training residual range [lin_lo, lin_hi]."""
         z, _ = self.normalised(history, mask)
-        return self.skip(torch.cat([z.reshape(z.shape[0], -1), mask], -1))
+        r = self.skip(torch.cat([z.reshape(z.shape[0], -1), mask], -1))
+        if self.cfg.linear_target:
+            r = torch.maximum(torch.minimum(r, self.lin_hi), self.lin_lo)
+        return r
 
     def forward(self, history: torch.Tensor, dpc_now: torch.Tensor, dpc_prev: torch.Tensor, mask: torch.Tensor,
                 noise: torch.Tensor | None = None, wnoise: torch.Tensor | None = None

@@ -21,17 +21,19 @@ class _Gram:
     chunks: a pooled fold's design matrix (10^6 rows x 362 columns) would not fit in memory."""
 
     def __init__(self):
-        self.g = self.b = self.rr = self.sx = None
+        self.g = self.b = self.rr = self.sx = self.r_lo = self.r_hi = None
         self.n = 0
 
     def add(self, xa: np.ndarray, r: np.ndarray) -> None:
         if self.g is None:
             self.g, self.b, self.rr, self.sx = xa.T @ xa, xa.T @ r, (r * r).sum(0), xa.sum(0)
+            self.r_lo, self.r_hi = r.min(0), r.max(0)
         else:
             self.g += xa.T @ xa
             self.b += xa.T @ r
             self.rr += (r * r).sum(0)
             self.sx += xa.sum(0)
+            self.r_lo, self.r_hi = np.minimum(self.r_lo, r.min(0)), np.maximum(self.r_hi, r.max(0))
         self.n += len(r)
 
     def sse(self, w: np.ndarray) -> np.ndarray:
@@ -40,28 +42,52 @@ class _Gram:
 
 
 @torch.no_grad()
-def _gram(net, t: dict, chunk: int = 32768) -> _Gram:
+def _gram(net, t: dict, chunk: int = 32768) -> tuple[_Gram, dict[int, _Gram]]:
     """The Gram of x = [normalised history, mask] (the first layer's input) and the residual target
-    r = (Fz_true - Fz_linkage) / s on the labelled rows of ``t`` (to_tensors)."""
-    gm = _Gram()
+    r = (Fz_true - Fz_linkage) / s on the labelled rows of ``t`` (to_tensors): in all, and per segment
+    where ``t`` carries segment ids (``seg``) for the penalty's leave-one-segment-out choice."""
+    gm, per = _Gram(), {}
     lab = t["labelled"]
+    seg = t.get("seg")
     for i in range(0, len(lab), chunk):
         sl = slice(i, i + chunk)
         z, _ = net.normalised(t["history"][sl], t["mask"][sl])
         x = torch.cat([z.reshape(z.shape[0], -1), t["mask"][sl]], -1).double().numpy()
         r = ((t["fz_true"][sl] - t["fz_phys"][sl]) / net.res_scale).double().numpy()
         ok = lab[sl].numpy().astype(bool) & np.isfinite(x).all(1) & np.isfinite(r).all(1)
-        if ok.any():
-            gm.add(np.c_[x[ok], np.ones(int(ok.sum()))], r[ok])
-    return gm
+        if not ok.any():
+            continue
+        xa, ra = np.c_[x[ok], np.ones(int(ok.sum()))], r[ok]
+        gm.add(xa, ra)
+        if seg is not None:
+            sg = seg[sl].numpy()[ok]
+            for j in np.unique(sg):
+                k = sg == j
+                per.setdefault(int(j), _Gram()).add(xa[k], ra[k])
+    return gm, per
+
+
+def _solve(g: _Gram, lam: float, pen: np.ndarray) -> np.ndarray:
+    return np.linalg.solve(g.g + lam * g.n * np.diag(pen) + 1e-9 * np.eye(len(pen)), g.b)
+
+
+def _minus(a: _Gram, b: _Gram) -> _Gram:
+    out = _Gram()
+    out.g, out.b, out.rr, out.sx, out.n = a.g - b.g, a.b - b.b, a.rr - b.rr, a.sx - b.sx, a.n - b.n
+    return out
 
 
 def fit_skip_ridge(net, t_train: dict, t_val: dict, freeze: bool = True) -> dict:
-    """Set ``net.skip`` to the ridge solution (lambda by val RMSE in N); freeze it unless told not to.
+    """Set ``net.skip`` to the ridge solution on the train rows; freeze it unless told not to.
+
+    The penalty is the one with the least squared error, in N, summed over the val rows (fit on all of
+    train) and, where ``t_train`` carries segment ids, over each labelled train segment held out in
+    turn (fit on the others): with few labelled segments (a single val segment) a val-only choice
+    is noise, and an under-penalised ridge extrapolates to kilonewtons (docs/model.md).
     Returns the chosen lambda and the val RMSE of linkage + skip alone."""
     if net.skip is None:
         raise ValueError("fit_skip_ridge: the model has no linear skip (ModelConfig.linear_skip)")
-    gt, gv = _gram(net, t_train), _gram(net, t_val)
+    (gt, per), (gv, _) = _gram(net, t_train), _gram(net, t_val)
     if gt.n == 0:
         raise ValueError("fit_skip_ridge: no labelled training rows")
     d = gt.g.shape[0] - 1
@@ -71,17 +97,29 @@ def fit_skip_ridge(net, t_train: dict, t_val: dict, freeze: bool = True) -> dict
     pen = np.r_[var, 0.0]  # the intercept is not penalised
     s2 = net.res_scale.double().numpy() ** 2
     ref = gv if gv.n else gt
+    folds = [(_minus(gt, gj), gj) for gj in per.values()] if len(per) > 1 else []
     best = None
     for lam in LAMBDAS:
-        w = np.linalg.solve(gt.g + lam * n * np.diag(pen) + 1e-9 * np.eye(d + 1), gt.b)
+        w = _solve(gt, lam, pen)
         e = float(np.sqrt(max(float((ref.sse(w) * s2).sum()), 0.0) / (4 * ref.n)))
-        if best is None or e < best[0]:
-            best = (e, lam, w)
-    e, lam, w = best
+        sse = (float((ref.sse(w) * s2).sum()) if gv.n or not folds else 0.0) + sum(
+            float((gj.sse(_solve(rest, lam, pen)) * s2).sum()) for rest, gj in folds)
+        if best is None or sse < best[0]:
+            best = (sse, lam, w, e)
+    _, lam, w, e = best
     with torch.no_grad():
         net.skip.weight.copy_(torch.as_tensor(w[:d].T, dtype=net.skip.weight.dtype))
         net.skip.bias.copy_(torch.as_tensor(w[d], dtype=net.skip.bias.dtype))
     net.skip.weight.requires_grad_(not freeze)
     net.skip.bias.requires_grad_(not freeze)
+    if hasattr(net, "lin_lo"):  # a linear blend target: clipped to the training residual range
+        with torch.no_grad():
+            net.lin_lo.copy_(torch.as_tensor(gt.r_lo, dtype=net.lin_lo.dtype))
+            net.lin_hi.copy_(torch.as_tensor(gt.r_hi, dtype=net.lin_hi.dtype))
     rv_phys = float(np.sqrt((gv.rr * s2).sum() / (4 * gv.n))) if gv.n else float("nan")
-    return {"lambda": lam, "val_rmse_skip": e, "val_rmse_linkage": rv_phys, "frozen": freeze, "rows": n}
+    out = {"lambda": lam, "val_rmse_skip": e, "val_rmse_linkage": rv_phys, "frozen": freeze, "rows": n,
+           "lambda_folds": len(folds) + (1 if gv.n else 0)}
+    if hasattr(net, "lin_lo"):
+        s = net.res_scale.double().numpy()
+        out["bound_N"] = [[float(a), float(b)] for a, b in zip(gt.r_lo * s, gt.r_hi * s)]
+    return out

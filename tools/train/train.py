@@ -165,7 +165,8 @@ def to_tensors(d: dict, base: str, lags: tuple[int, ...] = DEFAULT_LAGS) -> dict
     f = lambda a: torch.as_tensor(np.asarray(a, np.float32))
     return {"history": f(_history(d, lags)), "mask": f(_mask(d)), "dpc_now": f(d["dpc_now"]), "dpc_prev": f(d["dpc_prev"]),
             "fz_phys": f(base_fz(d, base)), "fz_prior": f(base_fz(d, base)), "f_vert": f(d["f_vert"]),
-            "fz_true": f(np.nan_to_num(d["fz_true"])), "labelled": torch.as_tensor(d["labelled"].astype(bool))}
+            "fz_true": f(np.nan_to_num(d["fz_true"])), "labelled": torch.as_tensor(d["labelled"].astype(bool)),
+            **({"seg": torch.as_tensor(np.asarray(d["seg"], np.int64))} if "seg" in d else {})}
 
 
 def draw_noise(net: DamperBPINN, k: int, b: int, gen: torch.Generator) -> tuple[torch.Tensor | None, torch.Tensor | None]:
