@@ -301,13 +301,15 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
         "hysteresis/friction)."),
         *([("* Linear skip: r = x W_s + b_s + MLP, with W_s, b_s the ridge solution on the first layer's input "
             "(normalised history window + mask) for the training residual, fitted in closed form before the MLP "
-            f"(penalty {(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val; "
+            f"(penalty {(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val and train segments "
+            "held out; "
             f"{'frozen' if tc.skip_fit == 'ridge' else 'trained on'}; val RMSE of linkage + skip alone "
             f"{(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). The MLP learns what it leaves.")]
           if cfg.linear_skip and tc.skip_fit != "sgd" else []),
         *([("* Linear blend target: W_s, b_s, the ridge solution on the first layer's input (normalised history "
             "window + mask) for the training residual, fitted in closed form (penalty "
-            f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val; val RMSE of linkage + this "
+            f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val and train segments held out; "
+            "val RMSE of linkage + this "
             f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is not in "
             "the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
             "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. "
