@@ -50,6 +50,48 @@ def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
     assert torch.equal(net2.skip.weight, net.skip.weight) and torch.equal(net2.skip.bias, net.skip.bias)
 
 
+def test_ridge_penalty_is_chosen_by_leave_one_segment_out_plus_val():
+    """fit_skip_ridge's lambda is the argmin of the squared error summed over val (fit on all train)
+    and over each train segment held out in turn (fit on the rest), as a plain numpy re-derivation
+    over the same grid gives it; without segment ids it falls back to val alone."""
+    from tools.train.network import DamperBPINN
+    from tools.train.ridge_skip import LAMBDAS, fit_skip_ridge
+    from tools.train.train import fit_normalisation, to_tensors
+
+    def noisy(n, seed):  # 4 train segments, a residual linear in 4 of ~360 columns: the penalty matters
+        d = synthetic(n, seed)
+        d["fz_true"] = d["fz_phys"] + 50.0 * d["features"][:, 4:8] + np.random.default_rng(seed).normal(0, 40, (n, 4))
+        return d
+    tr, va = noisy(800, 3), noisy(200, 4)
+    net = DamperBPINN(default_config(hidden=(16,), dpc_hidden=8, linear_skip=True), fit_normalisation(tr, "linkage", 5.0))
+    tt, tv = to_tensors(tr, "linkage"), to_tensors(va, "linkage")
+    info = fit_skip_ridge(net, tt, tv)
+    with torch.no_grad():
+        xs = [torch.cat([net.normalised(t["history"], t["mask"])[0].reshape(len(t["history"]), -1), t["mask"]],
+                        -1).double().numpy() for t in (tt, tv)]
+    s = net.res_scale.double().numpy()
+    xa = [np.c_[x, np.ones(len(x))] for x in xs]
+    ra = [((t["fz_true"] - t["fz_phys"]).double().numpy() / s) for t in (tt, tv)]
+    pen = np.r_[np.maximum(xs[0].var(0), 1e-12), 0.0]  # the intercept is not penalised
+    seg = tr["seg"]
+
+    def solve(x, r, lam):
+        return np.linalg.solve(x.T @ x + lam * len(x) * np.diag(pen) + 1e-9 * np.eye(x.shape[1]), x.T @ r)
+
+    def err(lam):
+        e = (((xa[1] @ solve(xa[0], ra[0], lam) - ra[1]) * s) ** 2).sum()
+        for j in np.unique(seg):
+            k = seg == j
+            e += (((xa[0][k] @ solve(xa[0][~k], ra[0][~k], lam) - ra[0][k]) * s) ** 2).sum()
+        return e
+    errs = [err(lam) for lam in LAMBDAS]
+    assert info["lambda"] == LAMBDAS[int(np.argmin(errs))] and info["lambda_folds"] == len(np.unique(seg)) + 1
+    val_only = [(((xa[1] @ solve(xa[0], ra[0], lam) - ra[1]) * s) ** 2).sum() for lam in LAMBDAS]
+    assert np.argmin(val_only) != np.argmin(errs)  # the data tell the two rules apart
+    info2 = fit_skip_ridge(net, {k: v for k, v in tt.items() if k != "seg"}, tv)
+    assert info2["lambda"] == LAMBDAS[int(np.argmin(val_only))] and info2["lambda_folds"] == 1
+
+
 def test_linear_target_keeps_the_mlp_and_takes_over_outside_the_envelope():
     """ModelConfig.linear_target: the same training gives bit-identical MLP weights to the default
     model's (the ridge is not in the loss), the ridge is the closed-form fit, the envelope is the
