@@ -80,3 +80,14 @@ def test_sim_dataset_unknown_vehicle_is_a_usage_error(tmp_path, monkeypatch, cap
     err = capsys.readouterr().err
     assert "'nope'" in err and "fs_car" in err and "Traceback" not in err
     assert not (tmp_path / "ds").exists()
+
+
+def test_fresh_check_compare_rejects_bad_thresholds_before_working(capsys):
+    from tools.bench import fresh_check
+
+    for bad in ("0,1", "a,b,c", "1,0,5"):
+        with pytest.raises(SystemExit) as ei:
+            fresh_check.main(["--models", "nope.pt", "--compare", bad])
+        assert ei.value.code == ExitCode.USAGE
+        assert "--compare" in capsys.readouterr().err
+    assert fresh_check._thresholds("0,1,inf") == (0.0, 1.0, float("inf"))

@@ -1,7 +1,7 @@
 """FS models on fresh segments that no training saw, and the envelope thresholds on val / fresh / demo.
 
     python -m tools.bench.fresh_check --models models/fs_car/damper_b_pinn.pt [OTHER.pt ...]
-        [--pot-noise-mm 0.02 0.15] [--envelope]
+        [--pot-noise-mm 0.02 0.15] [--envelope] [--compare [D0,D1,D2 ...]]
     python -m tools.bench.fresh_check --write-only --pot-noise-mm 0.02 0.15 0.3   # the segments alone
 
 Fresh segments: the FS car, every scenario but standstill x both styles, 30 s each, seeds 95000 + 10 i + j
@@ -10,7 +10,10 @@ noise level; 0.02 mm is the dataset's own damper-pot noise, larger values ask ho
 fares on a noisier logger. Each model is the checkpoint (.pt) beside an exported ONNX file (whose metadata gives the sigma
 calibration), run by the torch reference of the exported graph (`tools.train.train.predict`, 32 MC samples, calibrated, blended).
 --envelope sweeps the envelope's (d0, d1) on the first model over val, the fresh segments and the demo
-log (docs/model.md "History, linear skip and MLP bound" holds the table).
+log (docs/model.md "History, linear skip and MLP bound" holds the table). --compare scores every model on
+val, the fresh segments, the aggressive fresh ones (`linear_target_check.aggressive_segments`) and the demo
+log, with its own envelope and with each D0,D1,D2 given (inf allowed): never the test split (docs/model.md
+"A candidate for one-vehicle models" holds the table).
 """
 
 from __future__ import annotations
@@ -120,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", default="data/sim", help="the dataset (val split, for --envelope)")
     ap.add_argument("--cache", default="data/train_cache", help="decoded-segment cache")
     ap.add_argument("--envelope", action="store_true", help="sweep (d0, d1) on the first model")
+    ap.add_argument("--compare", nargs="*", metavar="D0,D1,D2", default=None, type=_thresholds,
+                    help="score each model on val / fresh / aggressive fresh / demo with its own envelope and with "
+                         "each D0,D1,D2 given (e.g. 0,1,inf)")
     ap.add_argument("--write-only", action="store_true",
                     help="only write the fresh segments (e.g. for `python -m tools.bench.fit_pot_noise --check`)")
     a = ap.parse_args(argv)
@@ -164,7 +170,50 @@ def main(argv: list[str] | None = None) -> int:
             net = load_net(a.models[0], d0, d1)
             cells = [f"{scores(net, d)[0]:.1f} N" for d in sets.values()]
             print(f"| {d0:g}, {d1:g} | " + " | ".join(cells) + " |", flush=True)
+    if a.compare is not None:
+        compare(a, loader, segs_of)
     return 0
+
+
+def _thresholds(text: str) -> tuple[float, float, float]:
+    """'D0,D1,D2' -> envelope thresholds (argparse type: a bad value is a usage error before any work)."""
+    try:
+        d0, d1, d2 = (float(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected D0,D1,D2 (three numbers, inf allowed), e.g. 0,1,inf"
+                                         ) from None
+    if not 0 <= d0 < d1 <= d2:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 0 <= D0 < D1 <= D2")
+    return d0, d1, d2
+
+
+def compare(a, loader, segs_of) -> None:
+    """RMSE (physics-only) / 95 % coverage / segments worse than physics per model and envelope, on
+    data no split of the bench tests on."""
+    from tools.bench.linear_target_check import aggressive_segments
+    from tools.train import data as D
+
+    envs = [None, *a.compare]
+    val = [s for s in D.select(D.discover(a.data), "fs_car") if s.split == "val"]
+    for s in val:
+        loader.load(s)
+    raw = {"val": val, "fresh": segs_of(fresh_segments(a.fresh, a.pot_noise_mm[0])),
+           "aggressive, fresh": segs_of(aggressive_segments(a.fresh)), "demo log": segs_of("models/fs_car/demo")}
+    print("\n| model | d0, d1, d2 | " + " | ".join(raw) + " |\n|---|---|" + "---|" * len(raw))
+    by_lags: dict = {}
+    for m in a.models:
+        for env in envs:
+            net = load_net(m, *env) if env else load_net(m)
+            lags = tuple(net.cfg.lags)
+            if lags not in by_lags:
+                by_lags[lags] = stacks(raw, lags)
+            n = net.norm
+            cells = []
+            for d in by_lags[lags].values():
+                r, p, c, w, k = scores(net, d)
+                cells.append(f"{r:.1f} ({p:.1f}) / {c:.3f} / {w} of {k}")
+            print(f"| {m} | {n.env_d0:g}, {n.env_d1:g}, {n.env_d2:g}{'' if env else ' (own)'} | "
+                  + " | ".join(cells) + " |", flush=True)
 
 
 if __name__ == "__main__":
