@@ -11,7 +11,7 @@ fares on a noisier logger. Each model is the checkpoint (.pt) beside an exported
 calibration), run by the torch reference of the exported graph (`tools.train.train.predict`, 32 MC samples, calibrated, blended).
 --envelope sweeps the envelope's (d0, d1) on the first model over val, the fresh segments and the demo
 log (docs/model.md "History, linear skip and MLP bound" holds the table). --compare scores every model on
-val, the fresh segments, the aggressive fresh ones (`linear_target_check.aggressive_segments`) and the demo
+val, the fresh segments, the aggressive fresh ones (`aggressive_segments`) and the demo
 log, with its own envelope and with each D0,D1,D2 given (inf allowed): never the test split (docs/model.md
 "A candidate for one-vehicle models" holds the table).
 """
@@ -31,6 +31,9 @@ SCENARIOS = ("skidpad", "acceleration", "autocross", "endurance", "slalom", "dou
              "sine_with_dwell", "braking_in_turn", "rough_road")
 STYLES = ("smooth", "aggressive")
 ENVELOPES = ((0.5, 3.0), (0.25, 2.0), (0.0, 2.0), (0.0, 1.0))
+# fresh aggressive FS segments (six rough road, endurance, autocross, double lane change, slalom), never in any split
+AGGRESSIVE = tuple(("rough_road", 96000 + i) for i in range(6)) + tuple(
+    (sc, 96100 + i) for i, sc in enumerate(("endurance", "autocross", "double_lane_change", "slalom")))
 
 
 def fresh_segments(root: Path, pot_noise_mm: float) -> Path:
@@ -51,6 +54,38 @@ def fresh_segments(root: Path, pot_noise_mm: float) -> Path:
                 ch[f"damper_{c}"] = replace(ch[f"damper_{c}"], noise=pot_noise_mm * 1e-3)
             gen.write_segment(d, seg, sim, truth[0], "blf", sensors=SensorConfig(channels=ch), include_wft=True)
     return out
+
+
+def aggressive_segments(root: Path) -> Path:
+    """Write (once) the fresh aggressive FS segments; returns their folder."""
+    from tools.sim import generate as gen
+
+    out = root / "aggr_ood"
+    for sc, seed in AGGRESSIVE:
+        d = out / f"{sc}_aggressive_{seed}"
+        if (d / "manifest.json").is_file():
+            continue
+        seg = gen.Segment(VEHICLE, sc, "aggressive", seed, 30.0)
+        sim, truth = gen.simulate([seg], 1000.0)
+        gen.write_segment(d, seg, sim, truth[0], "blf", include_wft=True)
+    return out
+
+
+def offline_sets(loader, data: str, fresh: Path, pot_noise_mm: float = 0.02) -> dict[str, list]:
+    """The FS segments a model is judged on outside the bench, loaded: the val split of ``data``, the fresh
+    segments, the fresh aggressive ones and the demo log (never the test split)."""
+    from tools.train import data as D
+
+    def load(segs):
+        for s in segs:
+            loader.load(s)
+        return segs
+
+    def folder(path):
+        return load(D.discover(path, D.SplitRules.from_args(test=["*"])))
+    return {"val": load([s for s in D.select(D.discover(data), "fs_car") if s.split == "val"]),
+            "fresh": folder(fresh_segments(fresh, pot_noise_mm)), "aggressive, fresh": folder(aggressive_segments(fresh)),
+            "demo log": folder("models/fs_car/demo")}
 
 
 def load_net(path: Path, d0: float | None = None, d1: float | None = None, d2: float | None = None,
@@ -171,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
             cells = [f"{scores(net, d)[0]:.1f} N" for d in sets.values()]
             print(f"| {d0:g}, {d1:g} | " + " | ".join(cells) + " |", flush=True)
     if a.compare is not None:
-        compare(a, loader, segs_of)
+        compare(a, loader)
     return 0
 
 
@@ -187,18 +222,11 @@ def _thresholds(text: str) -> tuple[float, float, float]:
     return d0, d1, d2
 
 
-def compare(a, loader, segs_of) -> None:
+def compare(a, loader) -> None:
     """RMSE (physics-only) / 95 % coverage / segments worse than physics per model and envelope, on
     data no split of the bench tests on."""
-    from tools.bench.linear_target_check import aggressive_segments
-    from tools.train import data as D
-
     envs = [None, *a.compare]
-    val = [s for s in D.select(D.discover(a.data), "fs_car") if s.split == "val"]
-    for s in val:
-        loader.load(s)
-    raw = {"val": val, "fresh": segs_of(fresh_segments(a.fresh, a.pot_noise_mm[0])),
-           "aggressive, fresh": segs_of(aggressive_segments(a.fresh)), "demo log": segs_of("models/fs_car/demo")}
+    raw = offline_sets(loader, a.data, a.fresh, a.pot_noise_mm[0])
     print("\n| model | d0, d1, d2 | " + " | ".join(raw) + " |\n|---|---|" + "---|" * len(raw))
     by_lags: dict = {}
     for m in a.models:

@@ -5,13 +5,14 @@
 docs/model.md "Linear blend target" holds the two tables this prints:
 1. RMSE of physics-only, the linear part (physics + the ridge on the physics residual) and the MLP without
    the blend, by the row's distance d beyond the training range (train stds), on val, the 20 fresh segments of
-   `tools.bench.fresh_check` and 10 fresh aggressive segments written here once (six rough road, endurance,
-   autocross, double lane change, slalom; seeds 96000+, never in any split), and the demo log;
+   `tools.bench.fresh_check` and its 10 fresh aggressive segments (`fresh_check.aggressive_segments`, written
+   once: six rough road, endurance, autocross, double lane change, slalom; seeds 96000+, never in any split),
+   and the demo log;
 2. the blended model (32 MC samples) with physics-only as the target (d0, d1 = 0.5, 3: the model before the
    linear target) and with the linear target at several (d0, d1, d2), and the aggressive segments one by one.
 The network's weights are the checkpoint's throughout; only the target and the thresholds change. The linear
 part is the checkpoint's own where it has one (a model trained with the target), else fitted here by ridge
-on the train split (stride 2, penalty on val) as `tools.train` does. The test split is never read.
+on the train split (stride 2, penalty as `tools.train` chooses it). The test split is never read.
 """
 
 from __future__ import annotations
@@ -27,25 +28,6 @@ from tools.bench.machine import load_line, machine_line
 
 VARIANTS = ((0.5, 3.0, 20.0), (0.0, 1.0, 20.0), (0.0, 1.0, 50.0), (0.0, 1.0, math.inf))
 BINS = ((0.0, 0.0), (0.0, 1.0), (1.0, 3.0), (3.0, 10.0), (10.0, 30.0), (30.0, math.inf))
-AGGRESSIVE = tuple(("rough_road", 96000 + i) for i in range(6)) + tuple(
-    (sc, 96100 + i) for i, sc in enumerate(("endurance", "autocross", "double_lane_change", "slalom")))
-
-
-def aggressive_segments(root: Path) -> Path:
-    """Write (once) the fresh aggressive FS segments; returns their folder."""
-    from tools.sim import generate as gen
-
-    out = root / "aggr_ood"
-    for sc, seed in AGGRESSIVE:
-        d = out / f"{sc}_aggressive_{seed}"
-        if (d / "manifest.json").is_file():
-            continue
-        seg = gen.Segment(FC.VEHICLE, sc, "aggressive", seed, 30.0)
-        sim, truth = gen.simulate([seg], 1000.0)
-        gen.write_segment(d, seg, sim, truth[0], "blf", include_wft=True)
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, default=Path("models/fs_car/damper_b_pinn.pt"),
@@ -79,24 +61,17 @@ def main(argv: list[str] | None = None) -> int:
     veh = load_vehicle(FC.VEHICLE)
     ss = S.from_vehicle(veh)
     loader = D.Loader(veh, lut_for(veh, None), a.cache, sensor_set=ss)
-    segs = D.select(D.discover(a.data), "fs_car")
-    by = {k: [s for s in segs if s.split == k] for k in ("train", "val")}  # never the test split
-    for s in by["train"] + by["val"]:
-        loader.load(s)
-
-    def segs_of(path):
-        sg = D.discover(path, D.SplitRules.from_args(test=["*"]))
-        for s in sg:
-            loader.load(s)
-        return sg
-    aggr = segs_of(aggressive_segments(a.fresh))
-    sets = FC.stacks({"val": by["val"], "fresh": segs_of(FC.fresh_segments(a.fresh, 0.02)),
-                      "aggressive, fresh": aggr, "demo log": segs_of("models/fs_car/demo")}, lags)
+    raw = FC.offline_sets(loader, a.data, a.fresh)  # never the test split
+    aggr = raw["aggressive, fresh"]
+    sets = FC.stacks(raw, lags)
     lin = make(True, 0.0, 1.0, math.inf)
     if "skip.weight" in ck["state"]:
         print(f"linear part: the checkpoint's ({a.model})")
     else:
-        tr = D.stack([s for s in by["train"] if s.has_truth], stride=2, labelled_only=True, lags=lags, sensor_set=ss)
+        train = [s for s in D.select(D.discover(a.data), "fs_car") if s.split == "train" and s.has_truth]
+        for s in train:
+            loader.load(s)
+        tr = D.stack(train, stride=2, labelled_only=True, lags=lags, sensor_set=ss)
         info = fit_skip_ridge(lin, to_tensors(tr, "linkage", lags), to_tensors(sets["val"], "linkage", lags))
         print(f"linear part: ridge fitted here, lambda {info['lambda']:.0e}, val RMSE {info['val_rmse_skip']:.1f} N")
     w_lin = {k: v.clone() for k, v in lin.skip.state_dict().items()}
