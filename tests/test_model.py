@@ -160,7 +160,8 @@ def test_export_parity_torch_vs_ort(onnx_file):
                                 {"aleatoric": False}, {"residual": False}, {"feature_mask": tuple(i % 5 != 2 for i in range(F))},
                                 {"linear_skip": True}, {"mlp_bound": 1.5},
                                 {"linear_skip": True, "mlp_bound": 2.0}, {"linear_target": True},
-                                {"linear_target": True, "env": (0.0, 1.0, float("inf"))}])
+                                {"linear_target": True, "env": (0.0, 1.0, float("inf"))}, {"sig_map": True},
+                                {"linear_target": True, "sig_map": True}, {"aleatoric": False, "sig_map": True}])
 def test_lean_head_equals_predictive_head(kw):
     """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
     reference head's maths: every output, every model variant the bench trains, rows far outside the
@@ -170,6 +171,7 @@ def test_lean_head_equals_predictive_head(kw):
 
     kw = dict(kw)
     env = kw.pop("env", None)  # (d0, d1, d2): LINEAR_TARGET_ENVELOPE's infinite d2 leaves the fade out of the graph
+    sig_map = kw.pop("sig_map", False)  # a sigma-level map whose knots sit inside the rows' sigma range
     net = _net(**kw)
     rng = np.random.default_rng(5)
     n = net.norm
@@ -199,10 +201,19 @@ def test_lean_head_equals_predictive_head(kw):
     wnoise = t(rng.normal(size=(k, b, net.n_out)))
     args = (t(inp["history"]), t(inp["dpc_now"]), t(inp["dpc_prev"]), t(inp["fz_phys"]), t(inp["mask"]), noise,
             wnoise if net.cfg.bayes else None)
+    if sig_map:
+        with torch.no_grad():
+            plain = PredictiveHead(net).eval()(*args)[1]
+            s0 = PredictiveHead(net, envelope=False).eval()(*args)[1]
+        xs = np.quantile(np.log(s0.numpy().astype(float) ** 2), [0.25, 0.5, 0.75])
+        n.sig_map_x, n.sig_map_y = xs.tolist(), np.maximum.accumulate(xs + 2 * np.log([1.4, 0.8, 1.1])).tolist()
     with torch.no_grad():
         ref = PredictiveHead(net).eval()(*args)
         got = LeanHead(net).eval()(*args)
         mean_pass = [h.eval()(*args[:5], None, None) for h in (PredictiveHead(net), LeanHead(net))]
+    if sig_map:  # the map changes sigma (both ends and between the knots)
+        ratio = (ref[1] / plain).numpy()
+        assert ratio.max() > 1.3 and ratio.min() < 1.0 and np.mean(np.abs(ratio - 1) > 0.01) > 0.5
     tol = 3e-5  # float32: the folded first layer subtracts mu istd W summed over 9 lags (c0 = b0 - keep M)
     for a, g in zip(*mean_pass):  # no noise: the mean pass
         assert float((a - g).abs().max()) <= tol * (float(a.abs().max()) + 1.0)

@@ -50,6 +50,41 @@ def test_ridge_skip_is_the_closed_form_fit_and_stays_frozen():
     assert torch.equal(net2.skip.weight, net.skip.weight) and torch.equal(net2.skip.bias, net.skip.bias)
 
 
+def test_sigma_level_map_calibrates_each_sigma_level_and_never_lowers_a_larger_sigma():
+    """Errors whose spread grows faster than the model's sigma (small sigmas too narrow, large ones too wide,
+    as the pooled passenger model's were on val): after the per-sigma-level map each level of held-out rows
+    covers ~95 %, the mapped sigma rises with sigma; too few rows, or every level already in the band, leave
+    the map out."""
+    from tools.train.network import Normalisation, apply_sigma_map
+    from tools.train.train import SIGMA_MAP_BINS, SIGMA_MAP_MIN_PER_BIN, sigma_map_knots
+
+    rng = np.random.default_rng(3)
+
+    def rows(n):
+        sigma = np.exp(rng.uniform(np.log(10.0), np.log(400.0), (n, 4)))
+        true = 0.51 * sigma * (sigma / 60.0) ** -0.7  # 1.96 sigma: ~73 % at the smallest, ~100 % at the largest
+        return rng.normal(size=(n, 4)) * true, sigma, true
+
+    err, sigma, _ = rows(20000)
+    x, y = sigma_map_knots(err, sigma)
+    assert len(x) == SIGMA_MAP_BINS and np.all(np.diff(x) > 0) and np.all(np.diff(y) >= 0)
+    norm = Normalisation([], [], [], [], [], [], sig_map_x=x, sig_map_y=y)
+    mapped = lambda s: np.sqrt(apply_sigma_map(torch.as_tensor(s ** 2), norm).numpy())
+    err2, sigma2, _ = rows(20000)  # fresh rows: the map is not judged on the rows it was fitted on
+    before, after = np.abs(err2) <= 1.96 * sigma2, np.abs(err2) <= 1.96 * mapped(sigma2)
+    lo, hi = sigma2 < 18.0, sigma2 > 150.0
+    assert before[lo].mean() < 0.92 and before[hi].mean() > 0.98  # the problem is there
+    for k in (lo, hi, ~lo & ~hi):
+        assert 0.93 <= after[k].mean() <= 0.97
+    grid = np.exp(np.linspace(np.log(1.0), np.log(5000.0), 400))[:, None].repeat(4, 1)
+    assert np.all(np.diff(mapped(grid)[:, 0]) > 0)  # monotone, tails included
+    few = SIGMA_MAP_BINS * SIGMA_MAP_MIN_PER_BIN // 4 - 1  # fewer (row, corner) values than the bins need
+    assert sigma_map_knots(err[:few], sigma[:few]) == ([], [])
+    assert torch.equal(apply_sigma_map(torch.ones(2, 4), Normalisation([], [], [], [], [], [])), torch.ones(2, 4))
+    gauss = rng.normal(size=(20000, 4))  # errors as sigma says at every level: every bin in the band, no map
+    assert sigma_map_knots(gauss * sigma, sigma) == ([], [])
+
+
 def test_ridge_penalty_is_chosen_by_leave_one_segment_out_plus_val():
     """fit_skip_ridge's lambda is the argmin of the squared error summed over val (fit on all train)
     and over each train segment held out in turn (fit on the rest), as a plain numpy re-derivation

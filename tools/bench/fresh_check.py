@@ -119,7 +119,7 @@ def load_net(path: Path, d0: float | None = None, d1: float | None = None, d2: f
     if not onnx.is_file():
         raise SystemExit(f"{path}: no {onnx.name} beside it, whose metadata holds the sigma calibration")
     cal = json.loads(read_metadata(onnx)["calibration"])
-    set_calibration(net, cal["cal_model"], cal["cal_phys"])
+    set_calibration(net, cal["cal_model"], cal["cal_phys"], (cal.get("sig_map_x", []), cal.get("sig_map_y", [])))
     return net.eval()
 
 

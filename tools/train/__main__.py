@@ -41,6 +41,24 @@ PROG = "python -m tools.train"
 LINEAR_TARGET_MIN_SEGMENTS = 20
 
 
+def _sigma_map_text(n, cal: dict) -> str:
+    """The sigma-level check and map (sigma -> factor at its knots), for the model card."""
+    from tools.train.train import SIGMA_MAP_BAND
+    levels = cal.get("sigma_levels") or []
+    if not levels:
+        return "no sigma-level check (too few val rows)"
+    lo, hi = SIGMA_MAP_BAND
+    seen = ", ".join(f"{s:.1f} N: {c:.3f}" for s, c in levels)
+    head = (f"then the coverage per sigma level (val rows in {len(levels)} equal-count bins of sigma, all corners; "
+            f"bin median: coverage): {seen}")
+    if not n.sig_map_x:
+        return head + f", all in [{lo}, {hi}]: no sigma-level map"
+    pts = ", ".join(f"{math.exp(x / 2):.1f} N x {math.exp((y - x) / 2):.3f}" for x, y in zip(n.sig_map_x, n.sig_map_y))
+    return (head + f"; a level outside [{lo}, {hi}] gets the factor that makes it 95 % (1 inside), sigma' = sigma x "
+            f"factor interpolated in ln sigma between the bins' medians, the end factors beyond them, sigma' never "
+            f"falling as sigma rises: {pts}")
+
+
 def _target_fade(n) -> str:
     if math.isinf(n.env_d2):
         return ("never faded to physics-only (d2 infinite: a one-vehicle model runs on its own car only, so far "
@@ -357,7 +375,8 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
          f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "
          f"MC sigma. Factors: model {[round(x, 3) for x in net_norm.cal_model]}, physics "
-         f"{[round(x, 3) for x in net_norm.cal_phys]}; val coverage after calibration "
+         f"{[round(x, 3) for x in net_norm.cal_phys]}; "
+         + _sigma_map_text(net_norm, hist.get("calibration") or {}) + "; val coverage after calibration "
          f"{(hist.get('calibration') or {}).get('val_coverage', float('nan')):.3f}, val rows outside the envelope "
          f"{(hist.get('calibration') or {}).get('val_envelope_fraction', float('nan')):.3f}."), "",
         "## Data", "",

@@ -91,7 +91,9 @@ def export_onnx(net: DamperBPINN, path: str | Path, *, n_samples: int, vehicle_h
             "d0": n.env_d0, "d1": n.env_d1, "d2": None if math.isinf(n.env_d2) else n.env_d2,
             "widen": n.env_widen}),
         "calibration": json.dumps({"cal_model": n.cal_model, "cal_phys": n.cal_phys, "phys_floor_n": n.phys_floor,
-                                   "phys_rel": n.phys_rel, "method": "split conformal on the val split, per corner"}),
+                                   "phys_rel": n.phys_rel, "sig_map_x": n.sig_map_x, "sig_map_y": n.sig_map_y,
+                                   "method": "split conformal on the val split, per corner, then per sigma level "
+                                             "(knots: ln sigma^2 -> ln sigma'^2, slope 1 beyond the end knots)"}),
         "outputs": "fz_mean (B,4) N; fz_sigma (B,4) N = calibrated sqrt(epistemic var of samples + aleatoric), "
                    "blended toward the envelope's target outside it; fz_samples (K,B,4) N; envelope (B,) train stds; "
                    "blend (B,) physics weight",

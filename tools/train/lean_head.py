@@ -14,6 +14,8 @@ all exactly (up to float32 rounding), at export:
   gamma (h W + b) + beta = gamma (h W) + (beta + gamma b), linear in the FiLM output;
 * the aleatoric log-variance offset (+0.8) into the output bias, s^2 and the conformal scale into
   the exponent: cal^2 (exp(lv) s^2 + sd^2) = exp(lv + ln(cal^2 s^2)) + cal^2 sd^2;
+* the sigma-level map (``Normalisation.sig_map_x/y``) as hinges on ln sigma_m^2:
+  v + a + relu(v - x) k (`network.sigma_map_hinges`);
 * the envelope: relu(z - hi) + relu(lo - z) = relu(|z - mid| - half) for lo <= hi, in raw units
   (|h - c| istd - half), divided by (d1 - d0) so the blend weight is one Clip;
 * the linear skip (``ModelConfig.linear_skip``) folded like the first layer, and the MLP bound's 1 / B
@@ -32,7 +34,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from .network import N_CORNERS, DamperBPINN
+from .network import N_CORNERS, DamperBPINN, sigma_map_hinges
 
 
 def _c(x) -> torch.Tensor:
@@ -151,6 +153,12 @@ class LeanHead(nn.Module):
         if not cfg.aleatoric:
             floor2 = floor2 + cal * cal * math.exp(lmin) * s * s
         reg("ale_floor", floor2)
+        a, x, k = sigma_map_hinges(n.sig_map_x, n.sig_map_y)
+        self.sig_map = bool(x)
+        if self.sig_map:  # sigma-level map on ln sigma_m^2: one Log, one hinge MatMul, one Exp
+            self.sig_map_a = a
+            reg("sig_map_x", _c(x))
+            reg("sig_map_k", _c(k))
         self.residual = cfg.residual
         reg("out_offset", d(net.out_offset))
         # -- envelope, in raw units, scaled by 1 / (d1 - d0)
@@ -234,6 +242,9 @@ class LeanHead(nn.Module):
         if self.aleatoric:
             lv = torch.sigmoid(o[..., N_CORNERS:]) * self.lv_span + self.lv_off
             sig2 = sig2 + torch.exp(lv).mean(0)
+        if self.sig_map:
+            v = torch.log(sig2)
+            sig2 = torch.exp(v + torch.relu(v.unsqueeze(-1) - self.sig_map_x) @ self.sig_map_k + self.sig_map_a)
         # blend toward physics outside the envelope
         wc = w.unsqueeze(-1)
         omw = 1.0 - wc

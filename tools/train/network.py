@@ -112,12 +112,36 @@ class Normalisation:
     # at full blend sigma is widened by (1 + env_widen).
     cal_model: list[float] = field(default_factory=lambda: [1.0] * N_CORNERS)
     cal_phys: list[float] = field(default_factory=lambda: [1.0] * N_CORNERS)
+    # Sigma-level map (val, after cal_model): ln sigma_model^2 -> the piecewise-linear curve through the knots
+    # (sig_map_x, sig_map_y), slope 1 beyond the end knots (a constant factor there); [] = identity. A per-corner
+    # factor alone left small sigmas too narrow and large ones too wide (docs/model.md "Sigma-level map").
+    sig_map_x: list[float] = field(default_factory=list)
+    sig_map_y: list[float] = field(default_factory=list)
     phys_floor: float = 40.0
     phys_rel: float = 0.06
     env_widen: float = 1.0
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def sigma_map_hinges(x: list[float], y: list[float]) -> tuple[float, list[float], list[float]]:
+    """The sigma-level map as hinges: h(v) = v + a + sum_j k_j relu(v - x_j) (v = ln sigma^2), the curve
+    through (x_j, y_j) with slope 1 below x_0 and above the last knot. Returns (a, x, k)."""
+    if not x:
+        return 0.0, [], []
+    slopes = [1.0] + [(y[j + 1] - y[j]) / (x[j + 1] - x[j]) for j in range(len(x) - 1)] + [1.0]
+    return float(y[0] - x[0]), list(x), [slopes[j + 1] - slopes[j] for j in range(len(x))]
+
+
+def apply_sigma_map(var: torch.Tensor, norm: Normalisation) -> torch.Tensor:
+    """sigma^2 through the sigma-level map (identity when the map is empty)."""
+    a, x, k = sigma_map_hinges(norm.sig_map_x, norm.sig_map_y)
+    if not x:
+        return var
+    v = torch.log(torch.clamp(var, min=1e-30))
+    hinge = torch.relu(v.unsqueeze(-1) - torch.tensor(x, dtype=var.dtype)) @ torch.tensor(k, dtype=var.dtype)
+    return torch.exp(v + a + hinge)
 
 
 def ns_multiplier(h: torch.Tensor) -> torch.Tensor:
@@ -360,7 +384,8 @@ class DamperBPINN(nn.Module):
 class PredictiveHead(nn.Module):
     """The exported graph: K MC samples on the batch axis -> mean, sigma, samples (N), envelope.
 
-    sigma_model = cal_model * sqrt(var of samples (epistemic) + mean aleatoric variance); outside the
+    sigma_model = map(cal_model * sqrt(var of samples (epistemic) + mean aleatoric variance)), map = the
+    sigma-level map (`apply_sigma_map`, identity until calibrated); outside the
     training envelope (blend weight w > 0) the estimate is the mixture of the model and a target t:
     mean = (1 - w) mean_model + w t, var = (1 - w) sigma_model^2 + w sigma_phys^2
     + w (1 - w) (mean_model - t)^2, sigma = max(sqrt(var), sigma_model) (1 + env_widen w), sigma_phys =
@@ -380,7 +405,10 @@ class PredictiveHead(nn.Module):
         mean = samples.mean(0)
         epi = ((samples - mean.unsqueeze(0)) ** 2).mean(0)
         ale = net.aleatoric_var(logvar).mean(0)
-        sig = torch.sqrt(epi + ale) * net.cal_model
+        if net.norm.sig_map_x:
+            sig = torch.sqrt(apply_sigma_map((epi + ale) * net.cal_model ** 2, net.norm))
+        else:
+            sig = torch.sqrt(epi + ale) * net.cal_model
         d, w = net.envelope(history, mask)
         if not self.use_envelope:
             w = torch.zeros_like(w)

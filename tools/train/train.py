@@ -332,17 +332,57 @@ def _conformal(err: np.ndarray, sigma: np.ndarray, level: float = 0.95) -> np.nd
     return q / 1.959964
 
 
-def set_calibration(net: DamperBPINN, cal_model, cal_phys) -> None:
+def set_calibration(net: DamperBPINN, cal_model, cal_phys, sig_map=None) -> None:
+    """The val calibration into the net: per-corner factors and the sigma-level map ((x, y) knots; None or
+    empty: identity)."""
     net.norm.cal_model = [float(x) for x in cal_model]
     net.norm.cal_phys = [float(x) for x in cal_phys]
+    x, y = sig_map or ([], [])
+    net.norm.sig_map_x, net.norm.sig_map_y = [float(v) for v in x], [float(v) for v in y]
     net.cal_model.copy_(torch.tensor(net.norm.cal_model))
     net.cal_phys.copy_(torch.tensor(net.norm.cal_phys))
 
 
+SIGMA_MAP_BINS = 5
+SIGMA_MAP_MIN_PER_BIN = 500  # (row, corner) values per bin; fewer val rows: no map (the per-corner factor alone)
+# A level is corrected only where its val coverage leaves the issue's target band: on the FS car every level
+# was inside it, and a full map fitted there did not carry to fresh segments (docs/model.md "Sigma-level map").
+SIGMA_MAP_BAND = (0.93, 0.97)
+
+
+def sigma_map_knots(err: np.ndarray, sigma: np.ndarray, bins: int = SIGMA_MAP_BINS,
+                    level: float = 0.95) -> tuple[list[float], list[float]]:
+    """Split conformal per sigma level: the rows (all corners pooled) in `bins` equal-count bins of the
+    calibrated sigma; in a bin whose coverage at 1.96 sigma is outside SIGMA_MAP_BAND, the factor c_b with
+    P(|err| <= 1.96 c_b sigma) = level (else 1). Knots at the bins' median ln sigma^2 -> ln (c_b sigma)^2,
+    made non-decreasing so the mapped sigma rises with sigma. Returns ([], []) (no map) where every bin is
+    inside the band, there are too few rows or the bins do not separate."""
+    xs, ys = [], []
+    for c, cov, q in sigma_levels(err, sigma, bins, level):
+        xs.append(c)
+        ys.append(c + 2.0 * math.log(max(1.0 if SIGMA_MAP_BAND[0] <= cov <= SIGMA_MAP_BAND[1] else q, 1e-3)))
+    if not xs or np.any(np.diff(xs) <= 1e-9) or np.allclose(ys, xs, rtol=0.0, atol=0.0):
+        return [], []
+    return xs, np.maximum.accumulate(ys).tolist()
+
+
+def sigma_levels(err: np.ndarray, sigma: np.ndarray, bins: int = SIGMA_MAP_BINS,
+                 level: float = 0.95) -> list[tuple[float, float, float]]:
+    """Per equal-count bin of sigma (all corners pooled): (median ln sigma^2, coverage at 1.96 sigma, the
+    conformal factor for `level`); [] with fewer than SIGMA_MAP_MIN_PER_BIN values a bin."""
+    ok = np.isfinite(err) & np.isfinite(sigma) & (sigma > 0)
+    v, z = np.log(sigma[ok] ** 2), np.abs(err[ok]) / sigma[ok]
+    if v.size < bins * SIGMA_MAP_MIN_PER_BIN:
+        return []
+    order = np.argsort(v, kind="stable")
+    return [(float(np.median(v[p])), float(np.mean(z[p] <= 1.959964)),
+             float(np.quantile(z[p], level, method="higher")) / 1.959964) for p in np.array_split(order, bins)]
+
+
 def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32) -> dict:
-    """Split-conformal sigma scale on the labelled val rows, per corner: first the physics band
-    (floor + rel |Fz|, used where the estimate blends toward physics), then the model's MC sigma
-    (inside the envelope). Returns the factors and the val coverage after calibration."""
+    """Split-conformal sigma scale on the labelled val rows: first the physics band (floor + rel |Fz|, used
+    where the estimate blends toward physics) per corner, then the model's MC sigma (inside the envelope) per
+    corner, then per sigma level (`sigma_map_knots`). Returns the factors and the val coverage after."""
     set_calibration(net, [1.0] * 4, [1.0] * 4)
     y = va["fz_true"]
     fzp = base_fz(va, base)
@@ -350,10 +390,15 @@ def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32)
     cp = _conformal(y - fzp, band)
     m, s = predict(net, va, base, k=k, seed=seed, envelope=False)
     cm = _conformal(y - m, s)
-    set_calibration(net, cm, cp)
+    s = s * cm
+    knots = sigma_map_knots(y - m, s)
+    levels = [[round(math.exp(c / 2), 2), round(cov, 4)] for c, cov, _ in sigma_levels(y - m, s)]
+    set_calibration(net, cm, cp, knots)
     m, s, _, w = predict(net, va, base, k=k, seed=seed, details=True)
     cov = float(np.mean(np.abs(y - m) <= 1.959964 * s))
-    return {"cal_model": cm.tolist(), "cal_phys": cp.tolist(), "val_coverage": cov,
+    return {"cal_model": cm.tolist(), "cal_phys": cp.tolist(), "sig_map_x": knots[0], "sig_map_y": knots[1],
+            "sigma_levels": levels,
+            "val_coverage": cov,
             "val_rmse_blended": float(np.sqrt(np.mean((m - y) ** 2))),
             "val_rmse_physics": float(np.sqrt(np.mean((fzp - y) ** 2))),
             "val_envelope_fraction": float(np.mean(w > 0))}
