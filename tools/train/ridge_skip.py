@@ -4,8 +4,9 @@ A jointly trained linear skip (`ModelConfig.linear_skip`, zero start) was no bet
 none (docs/model.md). Ridge on the physics residual over a causal window is the best FS method
 without upright accelerometers in docs/results.md, so the skip starts where that baseline ends:
 the exact ridge solution on the network's own first-layer input x = [normalised history, mask]
-for the residual target r = (Fz_true - Fz_linkage) / s, with the penalty chosen by leave-one-segment-out over the train segments plus val (`fit_skip_ridge`). The MLP
-(with FiLM, NS-Dropout and the Bayesian output) then learns what a linear map of the window leaves.
+for the residual target r = (Fz_true - Fz_linkage) / s, with the penalty chosen by leave-one-segment-out
+over the train segments plus val (`fit_skip_ridge`). The MLP (with FiLM, NS-Dropout and the Bayesian
+output) then learns what a linear map of the window leaves.
 """
 
 from __future__ import annotations
