@@ -424,6 +424,7 @@ def write_results(env, args, cmd, tasks, out: Path, img: Path, wall: float, meth
     lines += per_car_table(res, methods, cmd)
     lines += uncertainty_table(res, methods, sensors, cmd)
     lines += group_coverage_table(res, cmd)
+    lines += sigma_level_table(res, cmd)
     lines += budget_table(res, methods, cmd, b)
     for fold in ("fs_car", "passenger"):
         lines += per_segment_table(res, f"{fold}@{SENSORS[0]}", cmd)
@@ -561,6 +562,47 @@ def group_coverage_table(res, cmd) -> list[str]:
             for g, s in group_cov(a).items():
                 ok = 0.90 <= s[0] <= 0.98
                 lines.append(f"| {_label(m)} | {g} | {fmt(s, 3)} | {'yes' if ok else '**no**'} |")
+    return lines + [""]
+
+
+SIGMA_LEVELS = 5
+
+
+def sigma_level_cov(a: Agg, sel: np.ndarray) -> list[tuple[tuple, float]]:
+    """Per fifth of each run's own test sigma (all corners pooled): (coverage over seeds, seed 0's median sigma)."""
+    y = a.ft.te["fz_true"]
+    sel = sel & np.isfinite(y).all(1)
+    per_run = []
+    for r in a.runs:
+        if r.sigma is None:
+            return []
+        s, e = r.sigma[sel].ravel(), np.abs(r.mean[sel] - y[sel]).ravel()
+        parts = np.array_split(np.argsort(s, kind="stable"), SIGMA_LEVELS)
+        per_run.append([(float(np.mean(e[p] <= 1.959964 * s[p])), float(np.median(s[p]))) for p in parts])
+    out = []
+    for j in range(SIGMA_LEVELS):
+        v = [run[j][0] for run in per_run]
+        out.append(((float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, len(v)), per_run[0][j][1]))
+    return out
+
+
+def sigma_level_table(res, cmd) -> list[str]:
+    """Is sigma right at every size, not just on average? (docs/model.md "Sigma-level map")."""
+    lines = ["## 95 % coverage per sigma level (no upright)", "", _cmd(cmd), "",
+             f"Each run's test rows (all corners pooled) in {SIGMA_LEVELS} equal-count bins of its own σ, smallest "
+             "first; coverage mean ± sd over seeds, in brackets seed 0's median σ of the bin [N]. A well-shaped σ "
+             "covers ~0.95 in every bin; the overall figure can hide small σ too narrow and large σ too wide.", "",
+             "| Method | fold | " + " | ".join(f"σ bin {j + 1}" for j in range(SIGMA_LEVELS)) + " |",
+             "|---|---|" + "---|" * SIGMA_LEVELS]
+    for m in ("physics", "det", "ensemble", "ours"):
+        for fold in ("fs_car", "passenger"):
+            a = res.get((m, f"{fold}@{SENSORS[0]}"))
+            if a is None:
+                continue
+            cells = sigma_level_cov(a, np.ones(len(a.ft.te["fz_true"]), bool))
+            if cells:
+                lines.append(f"| {_label(m)} | {fold} | " + " | ".join(f"{fmt(c, 3)} ({med:.0f})" for c, med in cells)
+                             + " |")
     return lines + [""]
 
 
