@@ -589,9 +589,9 @@ def sigma_level_cov(a: Agg, sel: np.ndarray) -> list[tuple[tuple, float]]:
 def sigma_level_table(res, cmd) -> list[str]:
     """Is sigma right at every size, not just on average? (docs/model.md "Sigma-level map")."""
     lines = ["## 95 % coverage per sigma level (no upright)", "", _cmd(cmd), "",
-             f"Each run's test rows (all corners pooled) in {SIGMA_LEVELS} equal-count bins of its own σ, smallest "
-             "first; coverage mean ± sd over seeds, in brackets seed 0's median σ of the bin [N]. A well-shaped σ "
-             "covers ~0.95 in every bin; the overall figure can hide small σ too narrow and large σ too wide.", "",
+             (f"Each run's test rows (all corners pooled) in {SIGMA_LEVELS} equal-count bins of its own σ, smallest "
+              "first; coverage mean ± sd over seeds, in brackets seed 0's median σ of the bin [N]. A well-shaped σ "
+              "covers ~0.95 in every bin; the overall figure can hide small σ too narrow and large σ too wide."), "",
              "| Method | fold | " + " | ".join(f"σ bin {j + 1}" for j in range(SIGMA_LEVELS)) + " |",
              "|---|---|" + "---|" * SIGMA_LEVELS]
     for m in ("physics", "det", "ensemble", "ours"):
