@@ -188,3 +188,22 @@ def test_quick_bench_end_to_end_and_resume(sim_two_cars, tmp_path, capsys):
     assert A.main(args) == 0  # everything cached: resumes, trains nothing
     out = capsys.readouterr().out
     assert " 0 not cached" in out and "[1/" not in out
+
+
+def test_sigma_level_table_finds_a_badly_shaped_sigma():
+    """The report's per-sigma-level coverage: a sigma right on average but too narrow where small and too wide
+    where large shows up bin by bin; a well-shaped one covers ~0.95 in every bin."""
+    rng = np.random.default_rng(0)
+    n = 20000
+    sigma = np.exp(rng.uniform(np.log(10.0), np.log(300.0), (n, 4)))
+    ft = R.FoldTest(R.Fold("car", "fs_car"), {}, [], {"fz_true": np.zeros((n, 4))}, np.zeros(n, int), ("fs_car",))
+    shaped = rng.normal(size=(n, 4)) * sigma
+    bad = rng.normal(size=(n, 4)) * sigma * 0.51 * (sigma / 55.0) ** -0.7
+    runs = lambda err: [R.RunResult("ours", s, "fs_car@no_upright", err, sigma, {}) for s in (0, 1)]
+    good = A.sigma_level_cov(A.Agg(runs(shaped), ft), np.ones(n, bool))
+    wrong = A.sigma_level_cov(A.Agg(runs(bad), ft), np.ones(n, bool))
+    assert len(good) == A.SIGMA_LEVELS and all(0.94 <= c[0][0] <= 0.96 for c in good)
+    assert wrong[0][0][0] < 0.90 and wrong[-1][0][0] > 0.99
+    assert [med for _, med in good] == sorted(med for _, med in good)  # smallest sigma first
+    table = "\n".join(A.sigma_level_table({("ours", "fs_car@no_upright"): A.Agg(runs(bad), ft)}, "cmd"))
+    assert "| **Damper-B-PINN** | fs_car |" in table and "σ bin 5" in table
