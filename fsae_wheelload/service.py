@@ -305,6 +305,10 @@ class EstimatorService:
             if self._jump_n >= max(1, self.config.clock_resync_frames):
                 self._jump_n = 0
                 self.stats.clock_resyncs += 1
+                # the frames kept coming: a stepped clock, not missing samples (a real gap shows in the
+                # sensor clock as usual); what holds stamps moves with it
+                self.assembler.clock_step(ts - predicted)
+                self.tracker.clock_step(ts - predicted)
                 self._last_ts, self._last_mono = ts, mono
                 self.rlog("resync", f"frame clock stepped by {ts - predicted:+.3f} s: service clock follows "
                           f"(resyncs {self.stats.clock_resyncs})")

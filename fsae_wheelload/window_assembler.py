@@ -73,12 +73,21 @@ class WindowAssembler:
         self.time_gap = False
         self.gaps = 0  # real gaps seen
         self.last_trigger_t: float = _NAN
+        self._clock_offset = 0.0  # frames' clock - the sample clock's, after stepped clocks (`clock_step`)
         self.frames = 0
         self.triggers = 0
 
     def reset(self) -> None:
         tb, k, order, trig, band = self.timebase, self.k, self.order, self.trigger, self.pot_noise_band
         self.__init__(trig, k, rate_order=order, timebase=tb, pot_noise=band)  # type: ignore[misc]
+
+    def clock_step(self, dt: float) -> None:
+        """The frames' clock was stepped by ``dt`` [s] while the samples kept coming (the service's resync):
+        the sensor clock runs on (no gap, no history break), the stored stamps move with the frames' clock."""
+        self._clock_offset += dt
+        for k in self.stamps:
+            self.stamps[k] += dt
+        self.last_trigger_t += dt
 
     def update(self, frame: DecodedFrame) -> bool:
         """Store a decoded frame; True if it is a damper sample (a trigger in trigger mode)."""
@@ -93,7 +102,7 @@ class WindowAssembler:
             return False
         g = ch.get
         x = (g("damper_fl", _NAN), g("damper_fr", _NAN), g("damper_rl", _NAN), g("damper_rr", _NAN))
-        run, gap = self.clock.step(ts)
+        run, gap = self.clock.step(ts - self._clock_offset)
         if run == 0 and self.triggers:
             self.gaps += 1
         sx = self._sx = self.noise.push(x, run)

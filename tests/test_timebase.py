@@ -259,14 +259,12 @@ def test_real_gap_bit_with_the_model_fused_path(demo, rt_db):
     assert est.fused is None or est.fused_rows > 0
 
 
-@pytest.mark.xfail(strict=True, reason="known defect (session 14): a forward step of the frames' wall clock (NTP, a GPS "
-                   "fix) with no pause in the frames is resynced by the service but read by the time base as a real "
-                   "gap: TIME_GAP for ~1 s, the history restarts, PHYSICS_FALLBACK (docs/runtime.md 'Time base'). "
-                   "The fix: tell the sample clock, the assembler's stamps and the tracker about the step.")
-@pytest.mark.parametrize("step_s", [0.5])
+@pytest.mark.parametrize("step_s", [0.5, 5.0, -0.5, -3600.0])
 def test_forward_wall_clock_step_is_not_a_gap(step_s, demo, offline, rt_reference_estimator, rt_db):
     """The frames arrive without a pause, but from mid-run their stamps are step_s later (the logger's clock
-    was stepped): the service resyncs its clock; the estimate must be the offline replay's, with no gap bit."""
+    was stepped: NTP, a GPS fix): the service resyncs its clock; the estimate is the offline replay's, with
+    no gap bit and no stale bit (before session 14 a forward step read as a real gap: TIME_GAP for 1 s, the
+    history restarted, PHYSICS_FALLBACK and up to 381 N off)."""
     _, msgs = demo
     t0 = msgs[0].timestamp
     stamps = np.array([m.timestamp for m in msgs])
@@ -274,5 +272,7 @@ def test_forward_wall_clock_step_is_not_a_gap(step_s, demo, offline, rt_referenc
     assert svc.stats.clock_resyncs == 1  # the service saw the step (re-stamped the first frames, then followed)
     n = live["fz"].shape[0]
     ok = np.isfinite(offline.estimate.fz[:n]).all(1)
-    assert svc.assembler.gaps == 0 and not ((live["stale_bits"] & GAP_BIT) != 0).any()
+    assert svc.assembler.gaps == 0
+    np.testing.assert_array_equal(live["stale_bits"], offline.estimate.stale_bits[:n])
+    np.testing.assert_array_equal(live["mode"], offline.estimate.mode[:n])
     np.testing.assert_allclose(live["fz"][ok], offline.estimate.fz[:n][ok], atol=1e-6)

@@ -362,6 +362,17 @@ class ValidityTracker:
     def timeout_of(self, message: str) -> float:
         return self._msgs[message].timeout
 
+    def clock_step(self, dt: float) -> None:
+        """The frames' clock was stepped by ``dt`` [s] while frames kept coming (the service's resync): what
+        was seen stays as old as it was, so nothing turns stale (or fresh) by the step."""
+        for m in self._msgs.values():
+            if m.last_seen is not None:
+                m.last_seen += dt
+        for ch in self._last_change:
+            self._last_change[ch] += dt
+        if self._last_bus_error is not None:
+            self._last_bus_error += dt
+
     def mark_bus_error(self, now: float) -> None:
         """Record a bus error (sets BUS_ERROR for ``bus_error_hold_s``)."""
         self._last_bus_error = now
