@@ -39,6 +39,7 @@ Design for a small logger that must run for hours whatever the bus throws at it:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import sys
@@ -92,6 +93,8 @@ class ServiceConfig:
     # a logger that gives the service a core of its own). The supervisor still gets the GIL
     # every gil_switch_interval_s.
     busy_poll: bool = False
+    # gc.freeze() when serving starts: what is loaded by then is never walked by the cyclic collector again
+    gc_freeze: bool = True
     # Trigger mode: status with bit 0 while no trigger is handled for the Dampers stale timeout,
     # every watchdog_period_s (None: EstimatorStatus's GenMsgCycleTime from the DBC, else Dampers',
     # else 10 ms). 0 disables it.
@@ -516,6 +519,11 @@ class EstimatorService:
         cfg = self.config
         if cfg.gil_switch_interval_s is not None:
             sys.setswitchinterval(cfg.gil_switch_interval_s)
+        if cfg.gc_freeze:
+            # everything loaded so far (database, model sessions, a replayed log) lives for the whole run: out of
+            # the collector's sight, so a full collection does not walk it (in `make demo` a 138 ms pass over the
+            # demo's 90 000 frames stalled every thread and shed a trigger; docs/runtime.md "Time base")
+            gc.freeze()
         end = None if duration is None else time.monotonic() + duration
         backoff = cfg.reconnect_min_s
         period = 1.0 / cfg.rate_hz if self._fixed else None
