@@ -223,3 +223,22 @@ def test_cli_run_stops_cleanly_on_signal(sig):
             p.kill()
     assert p.returncode == 0, err
     assert "frames in 0" in out and "stopped" in err
+
+
+@pytest.mark.parametrize("freeze", [True, False])
+def test_serving_freezes_what_is_loaded_out_of_the_collector(freeze, rt_estimator, rt_db):
+    """A full collection walks every object of the process: in `make demo` one took 138 ms, stalled every thread
+    and shed a trigger. run() puts what is loaded by then out of its sight (ServiceConfig.gc_freeze)."""
+    import gc
+
+    gc.unfreeze()
+    chan = f"freeze-{os.getpid()}-{freeze}"
+    svc = EstimatorService(rt_estimator, make_bus_factory("virtual", chan), db=rt_db,
+                           config=ServiceConfig(stats_interval_s=0, gc_freeze=freeze))
+    th = _start(svc)
+    try:
+        assert (gc.get_freeze_count() > 0) == freeze
+    finally:
+        svc.stop()
+        th.join(timeout=5)
+        gc.unfreeze()
