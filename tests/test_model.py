@@ -161,7 +161,9 @@ def test_export_parity_torch_vs_ort(onnx_file):
                                 {"linear_skip": True}, {"mlp_bound": 1.5},
                                 {"linear_skip": True, "mlp_bound": 2.0}, {"linear_target": True},
                                 {"linear_target": True, "env": (0.0, 1.0, float("inf"))}, {"sig_map": True},
-                                {"linear_target": True, "sig_map": True}, {"aleatoric": False, "sig_map": True}])
+                                {"linear_target": True, "sig_map": True}, {"aleatoric": False, "sig_map": True},
+                                {"linear_skip": True, "linear_target": True, "mlp_bound": 2.0,
+                                 "env": (0.0, 1.0, float("inf"))}])
 def test_lean_head_equals_predictive_head(kw):
     """The exported head (tools/train/lean_head.py: normalisation, FiLM and biases folded) is the
     reference head's maths: every output, every model variant the bench trains, rows far outside the

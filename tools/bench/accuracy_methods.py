@@ -258,10 +258,10 @@ PAPER_BASE = {"linear_skip": False, "mlp_bound": 0.0, "linear_target": False}
 
 
 def ours_config(fd, **kw):
-    """The Damper-B-PINN's configuration on this fold, as `python -m tools.train` builds it: the linear blend
-    target on a one-vehicle fold only (a pooled or leave-one-vehicle-out model keeps physics-only as its target:
-    a linear fit to several cars extrapolates badly on each and on a new one, docs/model.md)."""
-    return replace(default_config(linear_target=fd.fold.kind == "car"), **kw)
+    """The Damper-B-PINN's configuration on this fold, as `python -m tools.train` builds it: the linear part
+    (train.ONE_VEHICLE) on a one-vehicle fold only (a pooled or leave-one-vehicle-out model keeps physics-only
+    as its target: a linear fit to several cars extrapolates badly on each and on a new one, docs/model.md)."""
+    return replace(default_config(one_vehicle=fd.fold.kind == "car"), **kw)
 
 
 def run_mlp(fd, seed, env):

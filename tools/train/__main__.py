@@ -104,7 +104,8 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--noise-sigma", type=float, default=1.0)
     p.add_argument("--linear-skip", action=argparse.BooleanOptionalAction, default=None,
                    help="a linear path from the input to the residual beside the MLP, the blend target outside the "
-                        "envelope (ModelConfig.linear_skip; default: off, docs/model.md)")
+                        "envelope (ModelConfig.linear_skip; default: on for a one-vehicle model, off with --all-vehicles: "
+                        "train.ONE_VEHICLE, docs/model.md)")
     p.add_argument("--linear-target", action=argparse.BooleanOptionalAction, default=None,
                    help="outside the training envelope blend toward physics + a ridge on the physics residual "
                         "instead of physics-only (ModelConfig.linear_target; default: on for a one-vehicle model, "
@@ -133,11 +134,6 @@ def parse(argv: list[str] | None) -> argparse.Namespace:
     if a.linear_target and a.all_vehicles:
         p.error("--linear-target needs a model of one vehicle: a linear fit to several cars extrapolates "
                 "badly on each (docs/model.md \"Linear blend target\"); drop --all-vehicles or --linear-target")
-    if a.linear_target and a.linear_skip:
-        p.error("--linear-target and --linear-skip exclude each other: the linear part is either the blend target "
-                "only or in the MLP's residual")
-    if a.linear_target is None:
-        a.linear_target = not a.all_vehicles and not a.linear_skip
     return a
 
 
@@ -181,14 +177,15 @@ def main(argv: list[str] | None = None) -> int:
           f"[{time.time() - t0:.0f} s]", flush=True)
     hidden = args.hidden_sizes
     n_lab = sum(1 for s in segs if s.split == "train" and s.labelled and s.has_truth)
-    if args.linear_target and n_lab < LINEAR_TARGET_MIN_SEGMENTS:
+    extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip),
+                               ("linear_target", args.linear_target)) if v is not None}
+    cfg = default_config(one_vehicle=not args.all_vehicles, hidden=hidden, noise_sigma=args.noise_sigma, lags=lags,
+                         **extra)
+    if cfg.linear_target and n_lab < LINEAR_TARGET_MIN_SEGMENTS:
         print(f"warning: the linear blend target is fitted on {n_lab} labelled train segments (fewer than "
               f"{LINEAR_TARGET_MIN_SEGMENTS}): with 6 of them, one bench seed of three extrapolated to a 5.5 kN error "
               "on rough road (docs/model.md \"Why the issue-9 targets are missed\"); consider --no-linear-target",
               file=sys.stderr, flush=True)
-    extra = {k: v for k, v in (("mlp_bound", args.mlp_bound), ("linear_skip", args.linear_skip),
-                               ("linear_target", args.linear_target)) if v is not None}
-    cfg = default_config(hidden=hidden, noise_sigma=args.noise_sigma, lags=lags, **extra)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
                      physics_weight=args.physics_weight, physics_sigma=args.physics_sigma,
@@ -328,10 +325,13 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             "window + mask) for the training residual, fitted in closed form (penalty "
             f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val and train segments held out; "
             "val RMSE of linkage + this "
-            f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is not in "
-            "the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
-            "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. "
-            "It is clipped per corner to the residual range of the labelled training rows ("
+            f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is "
+            + ("in the MLP's residual as well (the skip above): the MLP learns what it leaves, and outside the "
+               "training envelope the estimate is this linear part, which extrapolates as the linear dynamics it "
+               "fits do and the MLP does not. " if cfg.linear_skip else
+               "not in the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
+               "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. ")
+            + "It is clipped per corner to the residual range of the labelled training rows ("
             + ", ".join(f"{c} {lo:.0f}…{hi:.0f} N" for c, (lo, hi) in zip(
                 ("FL", "FR", "RL", "RR"), (hist.get('skip') or {}).get('bound_N', [])))
             + "), so a ridge fitted on few segments cannot extrapolate to kilonewtons.")]
@@ -365,12 +365,14 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          f"w = clip((d - {net_norm.env_d0}) / ({net_norm.env_d1} - {net_norm.env_d0}), 0, 1): mean = (1 - w) model + "
          "w t, variance = the mixture's (physics band for t), sigma never below the model's and widened by "
          f"(1 + {net_norm.env_widen} w); StaleInputs bit 12 (ENVELOPE) is set where w > 0. "
-         + (f"t is the model's linear part (physics + the ridge skip), which extrapolates as the linear dynamics it "
-            f"fits do, faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - "
-            f"{net_norm.env_d1}), 0, 1) far outside (a car unlike the training cars)."
-            if cfg.linear_skip and cfg.residual else
-            (f"t is the linear blend target (physics + the ridge above), {_target_fade(net_norm)}; the variance "
-             "still uses the physics band." if cfg.linear_target and cfg.residual else "t is physics-only."))),
+         + ((f"t is the linear blend target (physics + the ridge above"
+             + (", the same clipped linear part the MLP's residual carries" if cfg.linear_skip else "")
+             + f"), {_target_fade(net_norm)}; the variance still uses the physics band.")
+            if cfg.linear_target and cfg.residual else
+            (f"t is the model's linear part (physics + the ridge skip), which extrapolates as the linear dynamics it "
+             f"fits do, faded to physics-only by w2 = clip((d - {net_norm.env_d1}) / ({net_norm.env_d2} - "
+             f"{net_norm.env_d1}), 0, 1) far outside (a car unlike the training cars)."
+             if cfg.linear_skip and cfg.residual else "t is physics-only."))),
         ("* Sigma calibration: split conformal on the val split, per corner: the factor that makes "
          "|error| <= 1.96 sigma hold on 95 % of the labelled val rows, first for the physics band "
          f"(floor {net_norm.phys_floor:g} N + {net_norm.phys_rel:g} |Fz|, used in the blend), then for the model's "

@@ -71,6 +71,7 @@ class LeanHead(nn.Module):
         biases = [c0] + [d(lin.bias) for lin in net.hidden[1:]]
         self.skip = net.skip is not None
         self.linear_target = bool(cfg.linear_target)
+        self.linear_skip = bool(cfg.linear_skip)
         if self.skip:
             a_s, c_s = fold(d(net.skip.weight).T, d(net.skip.bias))
             reg("skip_w", a_s)
@@ -232,9 +233,9 @@ class LeanHead(nn.Module):
             r = torch.tanh(r) * self.mlp_bound
         if self.skip:
             r_lin = torch.addmm(self.skip_b, x, self.skip_w)
-            if self.linear_target:  # the linear part is the blend target only, clipped to the train range
+            if self.linear_target:  # the blend target's linear part is clipped to the train range
                 r_lin = torch.maximum(torch.minimum(r_lin, self.lin_hi), self.lin_lo)
-            else:
+            if self.linear_skip:  # in the MLP's residual as well
                 r = r + r_lin
         m_r = r.mean(0)
         dr = r - m_r

@@ -79,6 +79,8 @@ class ModelConfig:
     # default model's (same weights), and outside the envelope the estimate blends toward the linear part
     # instead of physics-only (it extrapolates as the linear dynamics it fits do). Needs a model trained on
     # one vehicle: a linear fit to other cars extrapolates badly on a new one (docs/model.md).
+    # With linear_skip as well, the same (clipped) linear part is in the MLP's residual *and* the target:
+    # the MLP learns what the ridge leaves, and outside the envelope the estimate is the ridge's.
     linear_target: bool = False
 
     def to_dict(self) -> dict:
@@ -250,9 +252,6 @@ class DamperBPINN(nn.Module):
             self.out.weight.data *= 0.1
             nn.init.zeros_(self.out.bias)
         self.dpc = DPC(cfg.dpc_dim, cfg.dpc_hidden, tuple(cfg.hidden)) if cfg.dpc else None
-        if cfg.linear_skip and cfg.linear_target:
-            raise ValueError("ModelConfig: linear_skip (the linear part in the residual) and linear_target (the "
-                             "linear part as the blend target only) exclude each other")
         if cfg.linear_skip or cfg.linear_target:
             self.skip = nn.Linear(cfg.n_features * len(cfg.lags) + g, N_CORNERS)
             nn.init.zeros_(self.skip.weight)
@@ -360,8 +359,11 @@ class DamperBPINN(nn.Module):
         if self.cfg.mlp_bound > 0:
             b = self.cfg.mlp_bound
             r = b * torch.tanh(r / b)
-        if self.skip is not None and not self.cfg.linear_target:
-            r = r + self.skip(x)
+        if self.skip is not None and self.cfg.linear_skip:
+            r_lin = self.skip(x)
+            if self.cfg.linear_target:  # both: the same clipped linear part in the residual and as the target
+                r_lin = torch.maximum(torch.minimum(r_lin, self.lin_hi), self.lin_lo)
+            r = r + r_lin
         if self.cfg.aleatoric:
             logvar = self.cfg.logvar_min + (self.cfg.logvar_max - self.cfg.logvar_min) * torch.sigmoid(
                 o[..., N_CORNERS:] + 0.8)  # init: logvar ~ 0, var ~ s^2

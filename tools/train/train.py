@@ -404,9 +404,21 @@ def calibrate(net: DamperBPINN, va: dict, base: str, seed: int = 0, k: int = 32)
             "val_envelope_fraction": float(np.mean(w > 0))}
 
 
-def default_config(**kw) -> ModelConfig:
-    """The Damper-B-PINN's configuration for this runtime's features (history lags, mask groups)."""
+# A model of one vehicle (it runs on that car only: the ONNX metadata's vehicle hash): the ridge on the
+# physics residual over the history window is the blend target (clipped to the training residual range)
+# and also in the MLP's residual, frozen, with the MLP bounded by B tanh(o / B), B = 2 (chosen on val,
+# docs/model.md "Ridge skip in the residual of a one-vehicle model"). A pooled or leave-one-vehicle-out
+# model has none of it: a linear fit to several cars extrapolates badly on each and on a new one.
+ONE_VEHICLE = {"linear_target": True, "linear_skip": True, "mlp_bound": 2.0}
+
+
+def default_config(one_vehicle: bool = False, **kw) -> ModelConfig:
+    """The Damper-B-PINN's configuration for this runtime's features (history lags, mask groups);
+    `one_vehicle` adds ONE_VEHICLE's parts where `kw` does not set them."""
     kw.setdefault("lags", DEFAULT_LAGS)
+    if one_vehicle:
+        for k, v in ONE_VEHICLE.items():
+            kw.setdefault(k, v)
     return ModelConfig(n_features=feat.N_FEATURES, dpc_dim=DPC_DIM, group_features=feat.GROUP_FEATURES, **kw)
 
 
