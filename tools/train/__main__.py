@@ -320,17 +320,18 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
             "held out; "
             f"{'frozen' if tc.skip_fit == 'ridge' else 'trained on'}; val RMSE of linkage + skip alone "
             f"{(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). The MLP learns what it leaves.")]
-          if cfg.linear_skip and tc.skip_fit != "sgd" else []),
-        *([("* Linear blend target: W_s, b_s, the ridge solution on the first layer's input (normalised history "
+          if cfg.linear_skip and tc.skip_fit != "sgd" and not cfg.linear_target else []),
+        *([(("* Linear part (skip and blend target): " if cfg.linear_skip else "* Linear blend target: ")
+            + "W_s, b_s, the ridge solution on the first layer's input (normalised history "
             "window + mask) for the training residual, fitted in closed form (penalty "
             f"{(hist.get('skip') or {}).get('lambda', float('nan')):.0e} chosen on val and train segments held out; "
             "val RMSE of linkage + this "
             f"linear part alone {(hist.get('skip') or {}).get('val_rmse_skip', float('nan')):.1f} N). It is "
-            + ("in the MLP's residual as well (the skip above): the MLP learns what it leaves, and outside the "
-               "training envelope the estimate is this linear part, which extrapolates as the linear dynamics it "
+            + ("in the MLP's residual, frozen (r = x W_s + b_s + MLP): the MLP learns what it leaves, and "
+               "outside the training envelope the estimate is this linear part, which extrapolates as the linear dynamics it "
                "fits do and the MLP does not. " if cfg.linear_skip else
-               "not in the MLP's residual (the MLP is trained exactly as without it): it is only the estimate outside the "
-               "training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. ")
+               "not in the MLP's residual (the MLP is trained exactly as without it): it is only the estimate "
+               "outside the training envelope, where it extrapolates as the linear dynamics it fits do and the MLP does not. ")
             + "It is clipped per corner to the residual range of the labelled training rows ("
             + ", ".join(f"{c} {lo:.0f}…{hi:.0f} N" for c, (lo, hi) in zip(
                 ("FL", "FR", "RL", "RR"), (hist.get('skip') or {}).get('bound_N', [])))
@@ -365,7 +366,7 @@ def write_card(card: Path, args, vehicle, lut, segs, by, tr, cfg, tc, hist, test
          f"w = clip((d - {net_norm.env_d0}) / ({net_norm.env_d1} - {net_norm.env_d0}), 0, 1): mean = (1 - w) model + "
          "w t, variance = the mixture's (physics band for t), sigma never below the model's and widened by "
          f"(1 + {net_norm.env_widen} w); StaleInputs bit 12 (ENVELOPE) is set where w > 0. "
-         + ((f"t is the linear blend target (physics + the ridge above"
+         + (("t is the linear blend target (physics + the ridge above"
              + (", the same clipped linear part the MLP's residual carries" if cfg.linear_skip else "")
              + f"), {_target_fade(net_norm)}; the variance still uses the physics band.")
             if cfg.linear_target and cfg.residual else
