@@ -1,6 +1,9 @@
 """Where the linear blend target beats physics-only, and its envelope thresholds, on FS data no training saw.
 
-    python -m tools.bench.linear_target_check [--model models/fs_car/damper_b_pinn.pt] [--fresh data/fresh]
+    python -m tools.bench.linear_target_check --model M.pt [--fresh data/fresh]
+
+M: a model trained with the linear blend target only (`tools.train --no-linear-skip --mlp-bound 0`, the shipped
+model of sessions 12-14); the shipped model has the linear part in its residual too since session 15.
 
 docs/model.md "Linear blend target" holds the two tables this prints:
 1. RMSE of physics-only, the linear part (physics + the ridge on the physics residual) and the MLP without
@@ -30,7 +33,7 @@ VARIANTS = ((0.5, 3.0, 20.0), (0.0, 1.0, 20.0), (0.0, 1.0, 50.0), (0.0, 1.0, mat
 BINS = ((0.0, 0.0), (0.0, 1.0), (1.0, 3.0), (3.0, 10.0), (10.0, 30.0), (30.0, math.inf))
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--model", type=Path, default=Path("models/fs_car/damper_b_pinn.pt"),
+    ap.add_argument("--model", type=Path, required=True,
                     help="training checkpoint (.pt) beside its exported ONNX (whose metadata holds the calibration)")
     ap.add_argument("--fresh", type=Path, default=Path("data/fresh"))
     ap.add_argument("--data", default="data/sim")
@@ -51,8 +54,10 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{machine_line()}; {load_line()}")
     ck = torch.load(a.model, weights_only=False)
     if ck["cfg"].get("linear_skip"):
-        raise SystemExit(f"{a.model}: a linear-skip model (its MLP is trained on top of the linear part); "
-                         "this check is for the default model")
+        raise SystemExit(f"{a.model}: a linear-skip model (its MLP is trained on top of the linear part, as the "
+                         "shipped one-vehicle model's is since session 15): this check compares targets under one "
+                         "MLP, so it needs a model trained with `tools.train --no-linear-skip --mlp-bound 0` "
+                         "(docs/model.md \"Linear blend target\"); `tools.bench.fresh_check --compare` scores any model")
     lags = tuple(ck["cfg"]["lags"])
 
     def make(target: bool, d0: float, d1: float, d2: float = 20.0):
