@@ -168,6 +168,46 @@ def test_linear_target_keeps_the_mlp_and_takes_over_outside_the_envelope():
     np.testing.assert_allclose(m1 - far["fz_phys"], np.broadcast_to(res.max(0), m1.shape), rtol=1e-4, atol=1e-2)
 
 
+def test_one_vehicle_model_has_the_linear_part_in_its_residual_and_as_its_target():
+    """train.ONE_VEHICLE: the frozen ridge in the MLP's residual *and* as the clipped blend target. Inside
+    the envelope the mean pass is physics + s (B tanh(o / B) + the clipped linear part); far outside, physics
+    + the linear part alone; explicit options win over the defaults."""
+    from dataclasses import replace
+
+    from tools.train.network import DamperBPINN
+    from tools.train.train import LINEAR_TARGET_ENVELOPE, ONE_VEHICLE
+
+    cfg = default_config(one_vehicle=True, hidden=(16,), dpc_hidden=8)
+    assert all(getattr(cfg, k) == v for k, v in ONE_VEHICLE.items())
+    assert not default_config(one_vehicle=True, linear_skip=False).linear_skip
+    assert not any((default_config().linear_skip, default_config().linear_target, default_config().mlp_bound))
+
+    def linear(n, seed):
+        d = synthetic(n, seed)
+        d["fz_true"] = d["fz_phys"] + 50.0 * d["features"][:, 4:8] + np.random.default_rng(seed).normal(0, 5, (n, 4))
+        return d
+    tr, va = linear(3000, 0), linear(800, 1)
+    net, h = fit(cfg, tr, va, TrainConfig(max_steps=200, eval_every=100, batch=256), progress=False)
+    assert h["skip"]["frozen"] and not net.skip.weight.requires_grad and h["skip"]["val_rmse_skip"] < 8.0
+    assert (net.norm.env_d0, net.norm.env_d1, net.norm.env_d2) == LINEAR_TARGET_ENVELOPE
+    f32 = lambda k: torch.as_tensor(np.asarray(va[k], np.float32))
+    with torch.no_grad():
+        r, _ = net(f32("history"), f32("dpc_now"), f32("dpc_prev"), f32("mask"))
+        lin = net.linear_residual(f32("history"), f32("mask"))
+        target_only = DamperBPINN(replace(cfg, linear_skip=False), net.norm)  # the same weights, no skip in r
+        target_only.load_state_dict(net.state_dict())
+        r_mlp, _ = target_only(f32("history"), f32("dpc_now"), f32("dpc_prev"), f32("mask"))
+    np.testing.assert_allclose((r - r_mlp)[0].numpy(), lin.numpy(), atol=1e-5)  # the residual carries the part
+    assert np.abs(r_mlp.numpy()).max() < ONE_VEHICLE["mlp_bound"] and np.abs(lin.numpy()).max() > 0.1
+    raw, _ = predict(net, va, "linkage", mc=False, envelope=False)  # the mean pass carries both parts
+    np.testing.assert_allclose(raw, va["fz_phys"] + (net.res_scale * r[0]).numpy(), rtol=1e-5, atol=1e-2)
+    far = {k: (v[:50].copy() if isinstance(v, np.ndarray) else v) for k, v in va.items()}
+    far["history"][:, :, 4:8] += 1e3  # the channels the linear part rides on, far out: full blend, clipped
+    m, _ = predict(net, far, "linkage", mc=False)
+    res = (tr["fz_true"] - tr["fz_phys"])[tr["labelled"]]
+    np.testing.assert_allclose(m - far["fz_phys"], np.broadcast_to(res.max(0), m.shape), rtol=1e-4, atol=1e-2)
+
+
 def test_tiny_training_reduces_loss():
     tr, va = synthetic(4000, 0), synthetic(1000, 1)
     cfg = default_config(hidden=(32, 32), dpc_hidden=16)
