@@ -73,11 +73,13 @@ def demo_messages(log: str | os.PathLike[str] | None = None) -> tuple[list[can.M
 @dataclass
 class DemoResult:
     t: list[float] = field(default_factory=list)
-    fz: list[list[float]] = field(default_factory=list)
-    sigma: list[list[float]] = field(default_factory=list)
+    # per-estimate rows as tuples of floats: the cyclic collector untracks those, so 15 000 of them
+    # do not lengthen every full collection while the service runs (lists would stay tracked)
+    fz: list[tuple[float, ...]] = field(default_factory=list)
+    sigma: list[tuple[float, ...]] = field(default_factory=list)
     mode: list[int] = field(default_factory=list)
     truth_t: list[float] = field(default_factory=list)
-    truth: list[list[float]] = field(default_factory=list)
+    truth: list[tuple[float, ...]] = field(default_factory=list)
     status_frames: int = 0
     crc_errors: int = 0
     counter_errors: int = 0
@@ -120,8 +122,8 @@ class _Reader(can.Listener):
     def __init__(self, db: Any) -> None:
         self.dec = FrameDecoder(db, ChannelMap.default())
         self.res = DemoResult()
-        self._sigma: list[float] | None = None
-        self._fz: list[float] | None = None
+        self._sigma: tuple[float, ...] | None = None
+        self._fz: tuple[float, ...] | None = None
         self._alive: int | None = None
         self.output_frames = 0  # the service's frames received (estimate, sigma, status)
         self.lock = threading.Lock()
@@ -135,9 +137,9 @@ class _Reader(can.Listener):
             if f.message in _OUTPUT_MESSAGES:
                 self.output_frames += 1
             if f.message == "WheelLoadEstimate":
-                self._fz = [ch[f"FzEst{c}"] for c in ("FL", "FR", "RL", "RR")]
+                self._fz = tuple(ch[f"FzEst{c}"] for c in ("FL", "FR", "RL", "RR"))
             elif f.message == "WheelLoadSigma":
-                self._sigma = [ch[f"FzSigma{c}"] for c in ("FL", "FR", "RL", "RR")]
+                self._sigma = tuple(ch[f"FzSigma{c}"] for c in ("FL", "FR", "RL", "RR"))
             elif f.message == "EstimatorStatus":
                 from .canio.encode import crc8_sae_j1850
                 r = self.res
@@ -157,7 +159,7 @@ class _Reader(can.Listener):
                 self._fz = self._sigma = None
             elif f.message == "WheelForceTransducer":
                 self.res.truth_t.append(f.timestamp)
-                self.res.truth.append([ch[f"fz_true_{c}"] for c in ("fl", "fr", "rl", "rr")])
+                self.res.truth.append(tuple(ch[f"fz_true_{c}"] for c in ("fl", "fr", "rl", "rr")))
 
     def on_error(self, exc: Exception) -> None:  # keep the Notifier alive
         pass
@@ -195,6 +197,15 @@ def _wait_while_moving(count: Callable[[], int], target: int | Callable[[], int]
         if now != last:
             last, moved = now, time.monotonic()
     return True
+
+
+def _drain(bus: can.BusABC) -> None:
+    """Discard what a send-only bus has received: python-can's virtual bus queues every frame the
+    others send (the service's 3 per trigger) for each bus on the channel, read or not. Unread, the
+    feeder's queue held ~43 000 frames by the end of the demo, and full collections walked them all
+    (52-83 ms: shed triggers, docs/runtime.md)."""
+    while bus.recv(timeout=0) is not None:
+        pass
 
 
 def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float = 1.0, duration: float | None = None,
@@ -235,7 +246,9 @@ def run_demo(estimator: Estimator, messages: list[can.Message], *, speed: float 
     next_print = start
     shown_lines = 0
     try:
-        for m in messages:
+        for k, m in enumerate(messages):
+            if not k % 64:
+                _drain(feeder)
             due = start + (m.timestamp - t_first) / speed
             now = time.monotonic()
             if due - now > 0.0005:

@@ -36,6 +36,32 @@ def test_run_demo_collects_live_estimates(rt_estimator, rt_messages, tmp_path):
     fz = np.array(res.fz)
     assert np.isfinite(fz[10:]).all()
     assert png.stat().st_size > 10_000
+    # the collected rows are tuples of floats, which the cyclic collector untracks: they do not
+    # lengthen the full collections that stall every thread of the demo (docs/runtime.md)
+    import gc
+
+    gc.collect()
+    assert not any(gc.is_tracked(r) for r in (res.fz[-1], res.sigma[-1], res.truth[-1]))
+
+
+def test_a_send_only_virtual_bus_is_drained():
+    """python-can's virtual bus queues every frame the other buses send for each bus on the
+    channel; the demo's feeder never reads, so `_drain` empties it (unread, it held ~43 000 frames
+    by the end of a demo, and each full collection walked them)."""
+    import can
+
+    from fsae_wheelload.demo import _drain
+
+    a, b = (can.Bus(interface="virtual", channel="fsae-test-drain") for _ in range(2))
+    try:
+        for i in range(500):
+            a.send(can.Message(arbitration_id=i, data=b"\x01"))
+        assert b.recv(timeout=0) is not None
+        _drain(b)
+        assert b.recv(timeout=0) is None
+    finally:
+        a.shutdown()
+        b.shutdown()
 
 
 def _demo_json(args, capsys) -> tuple[dict, str]:
