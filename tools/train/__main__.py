@@ -184,7 +184,8 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.linear_target and n_lab < LINEAR_TARGET_MIN_SEGMENTS:
         print(f"warning: the linear blend target is fitted on {n_lab} labelled train segments (fewer than "
               f"{LINEAR_TARGET_MIN_SEGMENTS}): with 6 of them, one bench seed of three extrapolated to a 5.5 kN error "
-              "on rough road (docs/model.md \"Why the issue-9 targets are missed\"); consider --no-linear-target",
+              "on rough road (docs/model.md \"Why the issue-9 targets are missed\"); consider --no-linear-skip "
+              "--no-linear-target --mlp-bound 0 (the linear part out of the model)",
               file=sys.stderr, flush=True)
     steps = args.max_steps if args.epochs is None else int(args.epochs * len(tr["t"]) / 512)
     tc = TrainConfig(max_steps=steps, max_minutes=args.max_minutes, seed=args.seed,
